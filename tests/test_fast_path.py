@@ -206,3 +206,36 @@ def test_fused_baselines_equal_their_general_path_on_the_same_draws(learner, obs
     l_f.act(o_f)
     l_f.learn(torch.zeros(K, dtype=F64), o_f)
     assert l_f.step == n + 1
+
+
+@pytest.mark.parametrize("m", [2, 3])
+def test_fused_kernel_with_a_history_window_equals_the_general_path(m):
+    from envs.history import HistoryWindow
+
+    K, n = 10, 300
+    pairs = []
+    for _ in range(2):
+        env = HistoryWindow(Crawler(K, observation=3, dtype=F64, seed=3), m)
+        o, _ = env.reset()
+        pairs.append((env, SGALearner.bernoulli(env.obs_dim, K, init_scale=1.0, seed=4, dtype=F64), o))
+    (env_g, l_g, o_g), (env_f, l_f, o_f) = pairs
+    assert o_g.shape == (K, 9 * m) and torch.equal(o_g.sum(-1), torch.full((K,), float(m), dtype=F64))
+    draws = _draws(n, K, seed=8)
+    # the general path on the same draws, through the window's own bookkeeping
+    rewards_g = []
+    for t in range(n):
+        dist = l_g.policy(o_g)
+        y = (draws[t, :, 0:2] < dist.base_dist.probs).to(F64)
+        l_g.optimizer.zero_grad()
+        dist.log_prob(y).sum().backward()
+        state, obs1, reward, *_ = env_step(env_g.params, env_g.env.state, y, draws[t, :, 2:4], draws[t, :, 4:6])
+        env_g.env._state = state
+        env_g._window = torch.cat([obs1.unsqueeze(1), env_g._window[:, :-1]], dim=1)
+        o_g = env_g._obs()
+        l_g.optimizer.step(reward=reward)
+        rewards_g.append(reward)
+    engine = FusedSGACrawler(env_f, l_f)
+    rewards_f = engine.advance(n, o_f, BinnedCurve(100, K), torch.zeros(K, dtype=F64), draws=draws, return_rewards=True)
+    assert torch.allclose(rewards_f, torch.stack(rewards_g), atol=1e-9, rtol=0)
+    assert torch.allclose(l_f.policy.weight, l_g.policy.weight, atol=1e-9, rtol=0)
+    assert torch.equal(o_f, o_g) and torch.equal(env_f._window, env_g._window)

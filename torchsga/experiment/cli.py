@@ -10,7 +10,7 @@ import typing
 from typing import Any
 
 from torchsga.experiment.checkpoint import CheckpointError
-from torchsga.experiment.config import Config, ConfigError, config_from_dict, load_toml
+from torchsga.experiment.config import ENV_PRESETS, Config, ConfigError, config_from_dict, load_toml
 
 __all__ = ["build_parser", "parse_config", "main"]
 
@@ -69,10 +69,24 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namesp
     """Defaults, then the TOML file, then the flags; raises ConfigError on a bad setting."""
     parser = build_parser()
     ns = parser.parse_args(argv)
-    base = load_toml(ns.config) if ns.config else Config()
     names = {f.name for f in dataclasses.fields(Config)}
     given = {k: v for k, v in vars(ns).items() if k in names}
-    return config_from_dict(given, base, source="the command line"), ns
+    file_values: dict[str, Any] = {}
+    if ns.config:
+        file_values = load_toml(ns.config).to_dict()
+        file_keys = _toml_keys(ns.config)
+        file_values = {k: v for k, v in file_values.items() if k in file_keys}
+    env = given.get("env", file_values.get("env", Config.env))
+    preset = {k: v for k, v in ENV_PRESETS.get(env, {}).items() if k not in given and k not in file_values}
+    config = config_from_dict({**preset, **file_values}, Config(), source=f"config file {ns.config}" if ns.config else "defaults")
+    return config_from_dict(given, config, source="the command line"), ns
+
+
+def _toml_keys(path: str) -> set[str]:
+    from torchsga.experiment.config import tomllib
+
+    with open(path, "rb") as fh:
+        return set(tomllib.load(fh))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -93,7 +107,12 @@ def main(argv: list[str] | None = None) -> int:
     from torchsga.experiment.runner import RunInterrupted, run
 
     try:
-        result = run(config)
+        if config.env != "crawler":
+            from torchsga.experiment.gym_runner import run_gym
+
+            result = run_gym(config)
+        else:
+            result = run(config)
     except RunInterrupted as e:
         print(f"\n{e}; resume with: python train.py --resume {e.checkpoint}", file=sys.stderr)
         return 130

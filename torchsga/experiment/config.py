@@ -8,14 +8,18 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["Config", "ConfigError", "load_toml", "config_from_dict", "RESUMABLE_FIELDS"]
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+__all__ = ["Config", "ConfigError", "ENV_PRESETS", "load_toml", "config_from_dict", "RESUMABLE_FIELDS"]
 
 
 class ConfigError(ValueError):
@@ -31,11 +35,13 @@ class Config:
     """Everything that defines a crawler run (defaults: the paper's SGA at 16 cells)."""
 
     # what to run
+    env: str = _f("crawler", "'crawler' (the paper's robot, batched trials) or a Gymnasium id with a Discrete or Box "
+                  "action space, e.g. CartPole-v1 (one shared MLP policy on --num-envs envs)")
     learner: str = _f("sga", "learning method: sga (Bernoulli policy + SGAOptimizer), q (Q-learning: tabular on "
                       "cells, linear on continuous input) or jsj (Jaakkola-Singh-Jordan)", choices=("sga", "q", "jsj"))
     observation: int | str = _f(4, "cells per joint k (k*k grid cells, one-hot) or 'continuous' for (u1, u2, 1)")
-    trials: int = _f(100, "independent trials, batched in one run")
-    steps: int = _f(10_000, "environment steps per trial")
+    trials: int = _f(100, "independent trials, batched in one run (crawler)")
+    steps: int = _f(10_000, "environment steps per trial (crawler); in total over all envs (Gymnasium)")
     seed: int = _f(1, "seed: the learner's generator gets seed, the environment's seed + 1")
     # SGA (section 4.2.1)
     lr: float = _f(0.4, "SGA learning rate alpha")
@@ -50,6 +56,22 @@ class Config:
     # JSJ (section 4.2.3)
     jsj_gamma: float = _f(0.95, "JSJ evaluation discount gamma_t (fixed)")
     jsj_increment: float = _f(0.005, "JSJ policy-improvement increment added to the best action's weight")
+    # Gymnasium tasks (--env ID): one MLP policy shared by num_envs envs, per-environment traces
+    num_envs: int = _f(16, "Gymnasium: parallel environments sharing the policy")
+    hidden_sizes: str = _f("64", "Gymnasium: hidden layer sizes of the MLP policy, e.g. 64,64 ('' for linear)")
+    optimizer: str = _f("sgd", "Gymnasium: the optimizer taking the SGA direction as .grad: sgd (plain SGA), adam, "
+                        "rmsprop", choices=("sga", "sgd", "adam", "rmsprop"))
+    max_grad_norm: float = _f(0.0, "Gymnasium: clip the gradient norm to this (0: no clipping)")
+    init_log_std: float = _f(0.0, "Gymnasium, Box actions: the Gaussian policy's initial log standard deviation")
+    env_kwargs: str = _f("", "Gymnasium: keyword arguments of gymnasium.make, e.g. sutton_barto_reward=True")
+    target_return: float = _f(0.0, "Gymnasium: report the env step at which the mean of the last 100 episodes' "
+                              "figure (--report) first reaches this (0: none)")
+    report: str = _f("return", "Gymnasium: the per-episode figure of the summary and --target-return: the env's "
+                     "return, or the episode length (CartPole's standard return when training on another reward)",
+                     choices=("return", "length"))
+    # the paper's future work: finite history windows
+    history: int = _f(1, "observation = the last H observations concatenated (1: memory-less, the paper's setting)")
+    history_action: bool = _f(False, "also append the previous action to the observation")
     # the crawler (docs/crawler.md)
     noise_std: float = _f(1.0, "sensor noise standard deviation, degrees")
     substeps: int = _f(8, "contact-integration substeps per step")
@@ -84,15 +106,23 @@ class Config:
             raise ConfigError(f"Invalid observation value: {obs!r} (expected a cells-per-joint integer >= 1 or 'continuous')")
         if isinstance(obs, int) and obs < 1:
             raise ConfigError(f"Invalid observation value: {obs!r} (expected a cells-per-joint integer >= 1 or 'continuous')")
+        if self.env != "crawler" and self.learner != "sga":
+            raise ConfigError(f"Invalid learner value: {self.learner!r} on a Gymnasium env (only sga runs there)")
+        try:
+            self.hidden_tuple
+        except ValueError:
+            raise ConfigError(f"Invalid hidden_sizes value: {self.hidden_sizes!r} (expected sizes separated by commas)") from None
+        if self.learner == "jsj" and (self.history > 1 or self.history_action):
+            raise ConfigError("Invalid learner value: 'jsj' needs one cell per observation, not a history window")
         if self.learner == "jsj" and obs == "continuous":
             raise ConfigError("Invalid learner value: 'jsj' needs grid-cell observations, not observation='continuous'")
-        for name in ("trials", "steps", "log_interval", "curve_bin", "summary_window", "substeps"):
+        for name in ("trials", "steps", "log_interval", "curve_bin", "summary_window", "substeps", "num_envs", "history"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"Invalid {name} value: {getattr(self, name)!r} (expected an integer >= 1)")
         for name in ("hist_interval", "checkpoint_interval", "seed", "threads"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"Invalid {name} value: {getattr(self, name)!r} (expected an integer >= 0)")
-        for name in ("lr", "q_alpha", "jsj_increment", "noise_std", "init_scale"):
+        for name in ("lr", "q_alpha", "jsj_increment", "noise_std", "init_scale", "max_grad_norm"):
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0:
                 raise ConfigError(f"Invalid {name} value: {v!r} (expected a finite number >= 0)")
@@ -116,10 +146,26 @@ class Config:
     # ------------------------------------------------------------------------------------------
     @property
     def obs_label(self) -> str:
-        return "continuous" if self.observation == "continuous" else f"cells{int(self.observation) ** 2}"
+        label = "continuous" if self.observation == "continuous" else f"cells{int(self.observation) ** 2}"
+        return label if self.history == 1 else f"{label}_hist{self.history}"
+
+    @property
+    def hidden_tuple(self) -> tuple[int, ...]:
+        sizes = tuple(int(x) for x in self.hidden_sizes.replace(" ", "").split(",") if x)
+        if any(h < 1 for h in sizes):
+            raise ValueError(self.hidden_sizes)
+        return sizes
 
     def default_run_name(self) -> str:
+        if self.env != "crawler":
+            return f"{self.env.replace('/', '_')}__sga__seed{self.seed}__{int(time.time())}"
         return f"crawler__{self.learner}__{self.obs_label}__seed{self.seed}__{int(time.time())}"
+
+    @classmethod
+    def for_env(cls, env: str, **overrides: Any) -> Config:
+        """The config ``train.py --env ENV`` uses: the defaults, then the preset for ``env`` (see
+        ``ENV_PRESETS``), then ``overrides``."""
+        return cls(env=env, **{**ENV_PRESETS.get(env, {}), **overrides})
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -127,6 +173,16 @@ class Config:
     def replace(self, **changes: Any) -> Config:
         return dataclasses.replace(self, **changes)
 
+
+#: defaults ``train.py --env ID`` uses for these Gymnasium ids (any flag overrides them); chosen on
+#: CartPole by benchmarks/cartpole.py, documented in README.md
+ENV_PRESETS: dict[str, dict[str, Any]] = {
+    "CartPole-v1": dict(num_envs=16, hidden_sizes="32", optimizer="adam", lr=0.01, gamma=0.99, baseline=0.0,
+                        env_kwargs="sutton_barto_reward=True", steps=300_000, target_return=475.0, report="length",
+                        log_interval=2_000),
+    "Pendulum-v1": dict(num_envs=16, hidden_sizes="32", optimizer="adam", lr=0.003, gamma=0.95, baseline="running",
+                        init_log_std=0.0, steps=500_000, log_interval=4_000),
+}
 
 #: fields that may differ between a checkpoint and the run resuming it (they do not change the numbers)
 RESUMABLE_FIELDS = frozenset(

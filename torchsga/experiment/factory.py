@@ -21,10 +21,16 @@ def resolve_device(name: str) -> torch.device:
 
 
 def make_env(config: Config, device: torch.device) -> Crawler:
-    return Crawler(
+    """The crawler, wrapped in a history window when ``config.history > 1`` or ``history_action``."""
+    env = Crawler(
         config.trials, observation=config.observation, noise_std=config.noise_std, substeps=config.substeps,
         device=device, dtype=getattr(torch, config.dtype), seed=config.seed + 1,
     )
+    if config.history > 1 or config.history_action:
+        from envs.history import HistoryWindow
+
+        return HistoryWindow(env, config.history, include_action=config.history_action)
+    return env
 
 
 def make_learner(config: Config, obs_dim: int, device: torch.device) -> Learner:
@@ -38,7 +44,9 @@ def make_learner(config: Config, obs_dim: int, device: torch.device) -> Learner:
     if config.learner == "q":
         from torchsga.learners import BoltzmannSchedule, LinearQLearner, TabularQLearner
 
-        cls = LinearQLearner if config.observation == "continuous" else TabularQLearner
+        # a window of cells is multi-hot: Q is then linear in it (a table needs one cell per observation)
+        windowed = config.history > 1 or config.history_action
+        cls = LinearQLearner if config.observation == "continuous" or windowed else TabularQLearner
         schedule = BoltzmannSchedule(config.q_temp_numerator, config.q_temp_offset)
         return cls(obs_dim, config.trials, alpha=config.q_alpha, gamma=config.q_gamma, temperature=schedule, **common)
     if config.learner == "jsj":

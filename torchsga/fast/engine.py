@@ -36,7 +36,7 @@ class _Params(ctypes.Structure):
         (name, ctypes.c_int64) for name in ("substeps", "k", "obs_dim", "running_baseline", "flush_denormals")] + [
         (name, ctypes.c_double) for name in (
             "q_alpha", "q_gamma", "temp_numerator", "temp_offset", "gamma_t", "increment")] + [
-        ("n_actions", ctypes.c_int64)]
+        ("n_actions", ctypes.c_int64), ("hist", ctypes.c_int64)]
 
 
 _P = ctypes.c_void_p
@@ -94,10 +94,23 @@ class _FusedCrawler:
 
     kind: str
 
+    #: history windows (envs.history.HistoryWindow of cells) this kernel runs
+    supports_history = False
+
     def __init__(self, env: Any, learner: Any, *, threads: int | None = None, flush_denormals: bool = True) -> None:
         from envs import Crawler
+        from envs.history import HistoryWindow
 
-        if not isinstance(env, Crawler):
+        self.window = env if isinstance(env, HistoryWindow) else None
+        self.hist = 1
+        if self.window is not None:
+            if not self.supports_history or self.window.include_action or env.params.cells_per_joint is None:
+                raise NotApplicable("the fused kernels run history windows of cells (without actions) for SGA only")
+            if not 1 <= self.window.m <= 16:
+                raise NotApplicable("the fused kernel runs history windows of at most 16 observations")
+            self.hist = self.window.m
+        base = env.env if self.window is not None else env
+        if not isinstance(base, Crawler):
             raise NotApplicable("the fast path runs envs.Crawler only")
         if env.params.max_steps is not None:
             raise NotApplicable("the fast path runs the continuing crawler (max_steps=None)")
@@ -140,7 +153,8 @@ class _FusedCrawler:
             lo1=ep.theta1_min, hi1=ep.theta1_max, lo2=ep.theta2_min, hi2=ep.theta2_max,
             motor_low=ep.motor_low, motor_high=ep.motor_high, noise_std=ep.noise_std,
             contact_theta1=b1, contact_theta12=b12, substeps=ep.substeps, k=ep.cells_per_joint or 0,
-            obs_dim=ep.obs_dim, flush_denormals=int(self.flush_denormals), **self._learner_params())
+            obs_dim=self.env.obs_dim, flush_denormals=int(self.flush_denormals), hist=self.hist,
+            **self._learner_params())
 
     def _learner_params(self) -> dict[str, Any]:
         return {}
@@ -156,6 +170,9 @@ class _FusedCrawler:
         K, dtype = self.learner.n_trials, env.dtype
         head, learner_tensors = self._learner_args(n)
         st = env.state
+        caller_obs = obs
+        if self.window is not None:  # the window's own buffer [K, m, X0] is the observation [K, m * X0]
+            obs = self.window._window
         tensors = [*learner_tensors, st.theta, st.body_x, st.steps, obs, self.rng, log_acc, curve._acc]
         if any(not t.is_contiguous() or t.device.type != "cpu" for t in tensors):
             raise NotApplicable("the fast path needs contiguous CPU tensors")
@@ -174,6 +191,8 @@ class _FusedCrawler:
                      ptr(st.theta), ptr(st.body_x), ptr(st.steps), ptr(obs), ptr(self.rng), ptr(draws),
                      ptr(curve._acc), curve._count, curve.bin_size, ptr(bins), ptr(log_acc), ptr(rewards))
         self._after(n)
+        if self.window is not None:
+            caller_obs.copy_(obs.view(K, -1))
         curve.extend_from_sums(bins[:nbins], (curve._count + n) % curve.bin_size)
         return rewards
 
@@ -202,6 +221,7 @@ class FusedSGACrawler(_FusedCrawler):
     """
 
     kind = "sga"
+    supports_history = True
 
     def _check_learner(self, env: Any, learner: Any) -> None:
         from torchsga.learners import SGALearner

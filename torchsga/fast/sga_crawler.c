@@ -48,13 +48,16 @@ typedef struct {
     double lr, gamma, baseline;
     int64_t substeps;
     int64_t k;               /* cells per joint; 0: continuous input (u1, u2, 1) */
-    int64_t obs_dim;         /* k * k, or 3 */
+    int64_t obs_dim;         /* the observation's length: hist * (k * k), or 3 */
     int64_t running_baseline;
     int64_t flush_denormals; /* set FTZ/DAZ for the call (x86); 0 only to show its effect is nil */
     /* Q-learning (section 4.2.2) and JSJ (section 4.2.3) */
     double q_alpha, q_gamma, temp_numerator, temp_offset, gamma_t, increment;
     int64_t n_actions;
+    int64_t hist;            /* SGA with cells: a history window of the last hist observations (<= MAX_HIST) */
 } Params;
+
+#define MAX_HIST 16
 
 static inline uint64_t rotl(uint64_t x, int k) { return (x << k) | (x >> (64 - k)); }
 
@@ -244,10 +247,12 @@ static inline void acc_add(Acc *a, real r, int64_t bin_size, double *bins_out, i
 
 /* SGA (Figure 8) with the paper's Bernoulli policy.
  *   W, D        [K, obs_dim, 2]  weights and traces (in place)
- *   reward_mean [K] running baseline (used if p->running_baseline); reward_count: earlier steps */
+ *   reward_mean [K] running baseline (used if p->running_baseline); reward_count: earlier steps
+ * With cells and p->hist = m > 1 the observation is m one-hot blocks, newest first (a history
+ * window, envs.history.HistoryWindow); the logits add one weight row per block. */
 void FN(sga_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *W, real *D,
                          real *reward_mean, int64_t reward_count, COMMON_ARGS) {
-    const int64_t X = p->obs_dim, k = p->k;
+    const int64_t X = p->obs_dim, k = p->k, m = p->hist > 0 ? p->hist : 1, X0 = X / m;
     const real gamma = (real)p->gamma, scale = (real)(p->lr * (1.0 - p->gamma)), b = (real)p->baseline;
 #pragma omp parallel num_threads(nthreads) if (nthreads > 1 && K >= 32)
     {
@@ -257,12 +262,21 @@ void FN(sga_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
             TRIAL_BEGIN
             real *w = W + i * X * 2, *d = D + i * X * 2;
             real mean = reward_mean[i];
+            int64_t row[MAX_HIST];  /* cells: the weight row of each block, s * X0 + cell_s */
+            if (k > 0) {
+                for (int64_t h = 0; h < m; ++h) {
+                    row[h] = h * X0;
+                    for (int64_t c = 0; c < X0; ++c) if (o[h * X0 + c] > (real)0.5) { row[h] = h * X0 + c; break; }
+                }
+            }
             for (int64_t t = 0; t < n; ++t) {
                 STEP_DRAWS
                 /* policy: f_j = sigmoid(sum_i x_i w_ij), y_j = [u_j < f_j] */
                 real l0, l1;
-                if (k > 0) { l0 = w[2 * cell]; l1 = w[2 * cell + 1]; }
-                else { l0 = x0 * w[0] + x1 * w[2] + w[4]; l1 = x0 * w[1] + x1 * w[3] + w[5]; }
+                if (k > 0) {
+                    l0 = w[2 * row[0]]; l1 = w[2 * row[0] + 1];
+                    for (int64_t h = 1; h < m; ++h) { l0 += w[2 * row[h]]; l1 += w[2 * row[h] + 1]; }
+                } else { l0 = x0 * w[0] + x1 * w[2] + w[4]; l1 = x0 * w[1] + x1 * w[3] + w[5]; }
                 real f0 = (real)1 / ((real)1 + EXP(-l0));
                 real f1 = (real)1 / ((real)1 + EXP(-l1));
                 real pu0 = DRAW(0), pu1 = DRAW(1);
@@ -280,7 +294,7 @@ void FN(sga_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
                 real e0 = y0 - f0, e1 = y1 - f1;
                 if (k > 0) {
                     for (int64_t q = 0; q < 2 * X; ++q) { d[q] *= gamma; }
-                    d[2 * cell] += e0; d[2 * cell + 1] += e1;
+                    for (int64_t h = 0; h < m; ++h) { d[2 * row[h]] += e0; d[2 * row[h] + 1] += e1; }
                     for (int64_t q = 0; q < 2 * X; ++q) { w[q] += c * d[q]; }
                 } else {
                     real e[6] = {x0 * e0, x0 * e1, x1 * e0, x1 * e1, e0, e1};
@@ -288,9 +302,17 @@ void FN(sga_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
                 }
                 RECORD(r)
                 OBSERVE_NEXT
+                if (k > 0) {  /* the window moves: block s takes block s - 1's cell */
+                    for (int64_t h = m - 1; h > 0; --h) row[h] = row[h - 1] + X0;
+                    row[0] = cell;
+                }
             }
             reward_mean[i] = mean;
-            TRIAL_END
+            theta[2 * i] = t1; theta[2 * i + 1] = t2; body_x[i] = bx;
+            env_steps[i] += n;
+            curve_acc[i] = acc.cacc; log_acc[i] = acc.lacc;
+            if (k > 0) { memset(o, 0, sizeof(real) * X); for (int64_t h = 0; h < m; ++h) o[row[h]] = 1; }
+            else obs_write(p, o, cell, x0, x1);
         }
         FTZ_LEAVE()
     }

@@ -1,0 +1,125 @@
+"""Gymnasium training: autoreset modes, episode bookkeeping, train.py --env."""
+
+import re
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+from torchsga.experiment import Config
+from torchsga.experiment.gym_runner import GymRunner, first_step_reaching
+
+
+class Scripted(gym.Env):
+    """Episodes of a fixed length; the reward of step k (1-based) is k; the observation is k."""
+
+    def __init__(self, length):
+        self.length = length
+        self.observation_space = gym.spaces.Box(0.0, 100.0, (1,), np.float32)
+        self.action_space = gym.spaces.Discrete(2)
+        self.k = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.k = 0
+        return np.array([0.0], np.float32), {}
+
+    def step(self, action):
+        self.k += 1
+        return np.array([self.k], np.float32), float(self.k), self.k == self.length, False, {}
+
+
+def _runner(mode, lengths=(3, 5)):
+    vec = SyncVectorEnv([lambda n=n: Scripted(n) for n in lengths], autoreset_mode=mode)
+    cfg = Config(env="Scripted", num_envs=len(lengths), hidden_sizes="", optimizer="sgd", lr=0.0, gamma=0.5,
+                 baseline="running", progress=False)
+    return GymRunner(cfg, envs=vec)
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP, AutoresetMode.DISABLED])
+def test_episodes_and_credited_rewards_in_every_autoreset_mode(mode):
+    runner = _runner(mode)
+    assert runner.autoreset == mode.name.lower()
+    seen_zero_traces = 0
+    for _ in range(31):
+        pending = runner._pending.copy()
+        runner.advance(1)
+        for n in np.flatnonzero(pending):  # a NEXT_STEP reset step: nothing entered that env's trace
+            assert all(torch.count_nonzero(t[n]) == 0 for t in runner.traces.traces)
+            seen_zero_traces += 1
+    eps = list(runner.episodes)
+    for n, length in enumerate((3, 5)):
+        mine = [e for e in eps if e["length"] == length]
+        assert mine and all(e["return"] == length * (length + 1) / 2 for e in mine)  # 1 + 2 + ... + length
+    assert {e["length"] for e in eps} == {3.0, 5.0}
+    # the running baseline saw only the envs' own rewards: for env 0 the mean of 1, 2, 3, 1, 2, 3, ...
+    real = [[], []]
+    for n, length in enumerate((3, 5)):
+        per_episode = length + (1 if mode == AutoresetMode.NEXT_STEP else 0)  # NEXT_STEP: one reset step each
+        k = 0
+        for t in range(31):
+            k = t % per_episode
+            if k < length:
+                real[n].append(k + 1)
+    assert torch.allclose(runner.traces.reward_mean, torch.tensor([np.mean(real[0]), np.mean(real[1])], dtype=torch.float64))
+    assert (seen_zero_traces > 0) == (mode == AutoresetMode.NEXT_STEP)
+    env_steps = sum(len(r) for r in real)
+    assert runner.env_steps == env_steps
+
+
+def test_first_step_reaching_a_target():
+    from torchsga.experiment.curve import ScalarHistory
+
+    h = ScalarHistory()
+    for i in range(150):
+        h.append({"step": 10 * (i + 1), "return": 1.0 if i < 120 else 5.0, "length": 1.0})
+    assert first_step_reaching(h, 5.0) is None
+    # the last 100 episodes hold five 5s first at episode index 124: mean 1 + 4 * 5 / 100 = 1.2
+    assert first_step_reaching(h, 1.2) == 10 * 125
+    assert first_step_reaching(h, 1.0) == 10 * 100  # the first full window
+
+
+def test_train_py_env_cartpole_smoke(tmp_path, capsys):
+    from torchsga.experiment.cli import main
+
+    assert main(["--env", "CartPole-v1", "--steps", "3000", "--logdir", str(tmp_path), "--no-progress",
+                 "--run-name", "cp"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()[-1]
+    m = re.search(r"sga on CartPole-v1, 16 envs x ([0-9,]+) env steps, ([0-9,]+) episodes: mean episode length of "
+                  r"the last (\d+) episodes (-?[0-9.]+)", out)
+    assert m, out
+    assert int(m.group(1).replace(",", "")) >= 3000
+    run_dir = tmp_path / "cp"
+    names = {p.name for p in run_dir.iterdir()}
+    assert {"checkpoint.pt", "episodes.csv", "learning_curve.png"} <= names
+    lines = (run_dir / "episodes.csv").read_text().splitlines()
+    assert lines[0] == "env_step,return,length" and len(lines) - 1 == int(m.group(2).replace(",", ""))
+    # the preset: Sutton & Barto's reward (0 per step, -1 at a fall), so a return is -1 or 0
+    assert all(float(line.split(",")[1]) in (-1.0, 0.0) for line in lines[1:])
+    # resume continues from the checkpoint, with more steps
+    from torchsga.experiment import load_checkpoint
+
+    first = load_checkpoint(run_dir / "checkpoint.pt")
+    assert main(["--env", "CartPole-v1", "--steps", "5000", "--resume", str(run_dir / "checkpoint.pt"),
+                 "--no-progress"]) == 0
+    resumed = load_checkpoint(run_dir / "checkpoint.pt")
+    assert resumed["env_steps"] >= 5000 > first["env_steps"]
+    assert resumed["episodes"]["values"].shape[0] > first["episodes"]["values"].shape[0]
+    assert torch.equal(resumed["episodes"]["values"][: first["episodes"]["values"].shape[0]], first["episodes"]["values"])
+
+
+def test_gym_env_errors(tmp_path, capsys):
+    from torchsga.experiment.cli import main
+
+    assert main(["--env", "NoSuchEnv-v0", "--logdir", str(tmp_path), "--no-progress"]) == 2
+    assert re.search(r"Invalid env value: 'NoSuchEnv-v0' \(\w+: .*NoSuchEnv", capsys.readouterr().err)
+    with pytest.raises(SystemExit) as info:
+        main(["--env", "CartPole-v1", "--learner", "q", "--logdir", str(tmp_path), "--no-progress"])
+    assert info.value.code == 2
+    assert "Invalid learner value: 'q' on a Gymnasium env" in capsys.readouterr().err
+    assert main(["--env", "CartPole-v1", "--env-kwargs", "no_such_option=1", "--logdir", str(tmp_path),
+                 "--no-progress"]) == 2
+    assert "Invalid env_kwargs value: 'no_such_option=1'" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
