@@ -3,12 +3,12 @@
 Prints, per seed, the environment step at which the mean standard return of the last 100 episodes
 first reaches 475 and its final value after 300,000 steps, and draws the 5 learning curves
 (docs/img/cartpole_seeds.png, shown in the README). The defaults (``ENV_PRESETS["CartPole-v1"]`` in
-torchsga/experiment/config.py): 16 environments sharing a 4-32-2 tanh MLP categorical policy,
-per-environment traces with gamma = 0.99 and baseline 0, the SGA direction through Adam (lr 0.01),
-and Gymnasium's ``sutton_barto_reward=True`` (0 per step, -1 when the pole falls). CartPole's
+torchsga/experiment/config.py): 32 environments sharing a 4-32-2 tanh MLP categorical policy,
+per-environment traces with gamma = 0.99 and baseline 0, the SGA direction through Adam (lr 0.01,
+betas (0.9, 0.99)), and Gymnasium's ``sutton_barto_reward=True`` (0 per step, -1 when the pole falls). CartPole's
 standard return is +1 per step, so it equals the episode length, which is what is reported.
 
-    python benchmarks/cartpole.py               # ~2-3 minutes on 2 cores
+    python benchmarks/cartpole.py               # about 1-5 minutes on 2 cores
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from torchsga.experiment import Config
-from torchsga.experiment.gym_runner import first_step_reaching, run_gym
+from torchsga.experiment.gym_runner import first_step_reaching, parse_kwargs, run_gym
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -29,11 +29,16 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     p.add_argument("--out", default=str(ROOT / "docs" / "img" / "cartpole_seeds.png"))
+    p.add_argument("--set", default="", metavar="KEY=VALUE,...",
+                   help="change settings of the defaults, e.g. \"num_envs=16, optim_kwargs=''\" (no figure is drawn)")
     a = p.parse_args()
+    overrides = parse_kwargs(a.set, "--set")
+    if overrides:
+        print(f"defaults changed: {overrides}")
     curves, hits = {}, {}
     print(f"{'seed':>4} {'env steps to 475':>17} {'final mean of 100':>18} {'episodes':>9} {'wall (s)':>9}")
     for seed in a.seeds:
-        cfg = Config.for_env("CartPole-v1", seed=seed, progress=False)
+        cfg = Config.for_env("CartPole-v1", seed=seed, progress=False, **overrides)
         t0 = time.perf_counter()
         result = run_gym(cfg, log=False)
         wall = time.perf_counter() - t0
@@ -46,18 +51,26 @@ def main() -> None:
         print(f"{seed:>4} {hit if hit is not None else 'not reached':>17} {result.final_mean:>18.1f} {len(eps):>9,} {wall:>9.1f}")
     reached = sum(h is not None and h <= 300_000 for h in hits.values())
     print(f"\n{reached} of {len(a.seeds)} seeds reached a mean of 475 over 100 episodes within 300,000 env steps")
+    if overrides:
+        return
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
-    for seed, (x, y) in curves.items():
-        ax.plot(x, y, lw=1.5, label=f"seed {seed}")
+    for i, (seed, (x, y)) in enumerate(curves.items()):
+        hit = hits[seed]
+        label = f"seed {seed}: 475 at {hit:,} steps" if hit is not None else f"seed {seed}: 475 not reached"
+        line, = ax.plot(x, y, lw=1.4, alpha=0.9, ls=("-", "--", "-.", ":", "-")[i % 5], label=label)
+        if hit is not None:
+            ax.plot([hit], [475], marker="o", ms=5, color=line.get_color())
     ax.axhline(475, color="0.4", ls=":", lw=1)
+    ax.set_xlim(0, max(300_000, max(float(x[-1]) for x, _ in curves.values())))
     ax.set_xlabel("environment steps")
     ax.set_ylabel("mean return of the last 100 episodes")
-    ax.set_title("CartPole-v1: SGA with per-env traces through Adam, train.py defaults")
+    ax.set_title("CartPole-v1: SGA with per-env traces through Adam, train.py defaults\n"
+                 "(curves that reach 500 overlap there)", fontsize=10)
     ax.legend(loc="lower right", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()

@@ -8,7 +8,7 @@ import pytest
 import torch
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
-from torchsga.experiment import Config
+from torchsga.experiment import Config, load_checkpoint
 from torchsga.experiment.gym_runner import GymRunner, first_step_reaching
 
 
@@ -87,7 +87,7 @@ def test_train_py_env_cartpole_smoke(tmp_path, capsys):
     assert main(["--env", "CartPole-v1", "--steps", "3000", "--logdir", str(tmp_path), "--no-progress",
                  "--run-name", "cp"]) == 0
     out = capsys.readouterr().out.strip().splitlines()[-1]
-    m = re.search(r"sga on CartPole-v1, 16 envs x ([0-9,]+) env steps, ([0-9,]+) episodes: mean episode length of "
+    m = re.search(r"sga on CartPole-v1, 32 envs x ([0-9,]+) env steps, ([0-9,]+) episodes: mean episode length of "
                   r"the last (\d+) episodes (-?[0-9.]+)", out)
     assert m, out
     assert int(m.group(1).replace(",", "")) >= 3000
@@ -123,3 +123,24 @@ def test_gym_env_errors(tmp_path, capsys):
                  "--no-progress"]) == 2
     assert "Invalid env_kwargs value: 'no_such_option=1'" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_presets_apply_unless_a_flag_overrides_them_and_box_actions_get_a_gaussian_policy(tmp_path, capsys):
+    from torchsga.experiment.cli import main
+    from torchsga.experiment.config import ENV_PRESETS
+    from torchsga.experiment.gym_runner import GymRunner
+    from torchsga.policies import GaussianPolicy
+
+    assert main(["--env", "CartPole-v1", "--num-envs", "4", "--steps", "400", "--logdir", str(tmp_path),
+                 "--no-progress", "--run-name", "small"]) == 0
+    assert "sga on CartPole-v1, 4 envs x" in capsys.readouterr().out
+    saved = load_checkpoint(tmp_path / "small" / "checkpoint.pt")["config"]
+    assert saved["num_envs"] == 4 and saved["lr"] == ENV_PRESETS["CartPole-v1"]["lr"]  # flag, then preset
+    cfg = Config.for_env("Pendulum-v1", num_envs=3, steps=600, progress=False)
+    runner = GymRunner(cfg)
+    assert isinstance(runner.policy, GaussianPolicy) and isinstance(runner.optimizer, torch.optim.SGD)
+    runner.advance(201)  # one 200-step episode per env, then NEXT_STEP's reset step
+    rets = runner.episodes.column("return")
+    assert len(runner.episodes) == 3 and bool((rets < 0).all())  # Pendulum's reward is <= 0
+    assert torch.equal(runner.episodes.column("length"), torch.full((3,), 200.0, dtype=torch.float64))
+    assert runner.env_steps == 600  # the reset step is not an env step

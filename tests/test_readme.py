@@ -66,3 +66,38 @@ def test_readme_train_summary_is_what_train_py_prints(tmp_path, capsys):
     readme = (ROOT / "README.md").read_text()
     quoted = re.search(r"final mean reward per step ([0-9.]+) \+- ([0-9.]+)", readme).groups()
     assert re.search(r"final mean reward per step ([0-9.]+) \+- ([0-9.]+)", printed).groups() == quoted
+
+
+def test_readme_shared_policy_example_is_verbatim_and_prints_what_the_readme_quotes():
+    readme = (ROOT / "README.md").read_text()
+    example = (ROOT / "examples" / "shared_policy.py").read_text()
+    assert example in _python_blocks(readme)
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "shared_policy.py")],
+        capture_output=True, text=True, timeout=300, check=True, cwd=ROOT,
+    ).stdout
+    mean = float(re.search(r"x 16 envs: ([0-9.]+)", out).group(1))
+    assert mean > 0.45  # uniform random earns 1/3, every deterministic memory-less policy <= 0
+    quoted = re.search(r"It prints `mean reward per step, last 500 steps x 16 envs: ([0-9.]+)", readme)
+    assert quoted and float(quoted.group(1)) == mean, "the README quotes the example's own output"
+
+
+def test_readme_cartpole_table_matches_the_benchmark_defaults():
+    from torchsga.experiment.config import ENV_PRESETS
+
+    readme = (ROOT / "README.md").read_text()
+    preset = ENV_PRESETS["CartPole-v1"]
+    line = re.search(r"CartPole-v1 defaults: (.*)", readme).group(1)
+    for key in ("num_envs", "hidden_sizes", "optimizer", "lr", "gamma", "baseline", "env_kwargs", "optim_kwargs"):
+        assert f"{key}={preset[key]!r}" in line, key
+    assert (ROOT / "docs" / "img" / "cartpole_seeds.png").is_file()
+
+
+def test_readme_history_window_table_is_the_committed_reports():
+    readme = (ROOT / "README.md").read_text()
+    report = (ROOT / "reports" / "paper" / "REPORT.md").read_text()
+    section = readme[readme.index("## History windows"):]
+    rows = [line for line in section.splitlines() if re.match(r"\| \d+ \| \d \|", line)]
+    assert len(rows) == 6  # 4 and 9 cells, m = 1, 2, 3
+    for row in rows:
+        assert row in report, row

@@ -59,10 +59,12 @@ class Config:
     # Gymnasium tasks (--env ID): one MLP policy shared by num_envs envs, per-environment traces
     num_envs: int = _f(16, "Gymnasium: parallel environments sharing the policy")
     hidden_sizes: str = _f("64", "Gymnasium: hidden layer sizes of the MLP policy, e.g. 64,64 ('' for linear)")
-    optimizer: str = _f("sgd", "Gymnasium: the optimizer taking the SGA direction as .grad: sgd (plain SGA), adam, "
-                        "rmsprop", choices=("sga", "sgd", "adam", "rmsprop"))
+    optimizer: str = _f("sgd", "Gymnasium: the torch optimizer taking the SGA direction as .grad: sga (plain SGA: "
+                        "SGD, no options), sgd (takes --optim-kwargs, e.g. momentum=0.9), adam, rmsprop",
+                        choices=("sga", "sgd", "adam", "rmsprop"))
     max_grad_norm: float = _f(0.0, "Gymnasium: clip the gradient norm to this (0: no clipping)")
     init_log_std: float = _f(0.0, "Gymnasium, Box actions: the Gaussian policy's initial log standard deviation")
+    optim_kwargs: str = _f("", "Gymnasium: keyword arguments of the torch optimizer, e.g. betas=(0.9, 0.99)")
     env_kwargs: str = _f("", "Gymnasium: keyword arguments of gymnasium.make, e.g. sutton_barto_reward=True")
     target_return: float = _f(0.0, "Gymnasium: report the env step at which the mean of the last 100 episodes' "
                               "figure (--report) first reaches this (0: none)")
@@ -174,13 +176,13 @@ class Config:
         return dataclasses.replace(self, **changes)
 
 
-#: defaults ``train.py --env ID`` uses for these Gymnasium ids (any flag overrides them); chosen on
-#: CartPole by benchmarks/cartpole.py, documented in README.md
+#: defaults ``train.py --env ID`` uses for these Gymnasium ids (any flag overrides them); chosen by
+#: benchmarks/cartpole.py and benchmarks/pendulum.py, documented in README.md
 ENV_PRESETS: dict[str, dict[str, Any]] = {
-    "CartPole-v1": dict(num_envs=16, hidden_sizes="32", optimizer="adam", lr=0.01, gamma=0.99, baseline=0.0,
-                        env_kwargs="sutton_barto_reward=True", steps=300_000, target_return=475.0, report="length",
-                        log_interval=2_000),
-    "Pendulum-v1": dict(num_envs=16, hidden_sizes="32", optimizer="adam", lr=0.003, gamma=0.95, baseline="running",
+    "CartPole-v1": dict(num_envs=32, hidden_sizes="32", optimizer="adam", optim_kwargs="betas=(0.9, 0.99)",
+                        lr=0.01, gamma=0.99, baseline=0.0, env_kwargs="sutton_barto_reward=True", steps=300_000,
+                        target_return=475.0, report="length", log_interval=2_000),
+    "Pendulum-v1": dict(num_envs=16, hidden_sizes="32", optimizer="sga", lr=0.003, gamma=0.95, baseline="running",
                         init_log_std=0.0, steps=500_000, log_interval=4_000),
 }
 

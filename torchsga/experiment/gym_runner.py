@@ -28,20 +28,26 @@ from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.curve import ScalarHistory
 from torchsga.stats import mean_ci
 
-__all__ = ["GymRunner", "GymResult", "run_gym", "parse_env_kwargs", "make_vector_env"]
+__all__ = ["GymRunner", "GymResult", "run_gym", "parse_kwargs", "make_vector_env"]
 
 
-def parse_env_kwargs(text: str) -> dict[str, Any]:
-    """``"sutton_barto_reward=True,max_episode_steps=200"`` -> a dict of Python literals."""
+def parse_kwargs(text: str, name: str = "env_kwargs") -> dict[str, Any]:
+    """``"sutton_barto_reward=True,max_episode_steps=200"`` -> a dict of Python literals. Values may be
+    tuples or lists (``betas=(0.9, 0.99)``); a bare word that is not a literal stays a string."""
+    if not text.strip():
+        return {}
+    try:
+        call = ast.parse(f"f({text})", mode="eval").body
+    except SyntaxError:
+        call = None
+    if not isinstance(call, ast.Call) or call.args or any(k.arg is None for k in call.keywords):
+        raise ConfigError(f"Invalid {name} value: {text!r} (expected key=value pairs separated by commas)")
     out: dict[str, Any] = {}
-    for part in filter(None, (p.strip() for p in text.split(","))):
-        key, sep, value = part.partition("=")
-        if not sep or not key.strip().isidentifier():
-            raise ConfigError(f"Invalid env_kwargs value: {text!r} (expected key=value pairs separated by commas)")
+    for kw in call.keywords:
         try:
-            out[key.strip()] = ast.literal_eval(value.strip())
-        except (ValueError, SyntaxError):
-            out[key.strip()] = value.strip()
+            out[kw.arg] = ast.literal_eval(kw.value)
+        except ValueError:
+            out[kw.arg] = ast.get_source_segment(f"f({text})", kw.value)
     return out
 
 
@@ -52,7 +58,7 @@ def make_vector_env(config: Config) -> Any:
 
     import envs  # noqa: F401  (registers torchsga/Crawler-v1)
 
-    kwargs = parse_env_kwargs(config.env_kwargs)
+    kwargs = parse_kwargs(config.env_kwargs)
     wrappers = []
     if config.history > 1 or config.history_action:
         from envs.history import HistoryWindowGym
@@ -221,14 +227,18 @@ def _autoreset_mode(vec: Any) -> str:
 
 
 def _make_optimizer(config: Config, policy: torch.nn.Module) -> torch.optim.Optimizer:
-    params = policy.parameters()
-    if config.optimizer in ("sga", "sgd"):
-        return torch.optim.SGD(params, lr=config.lr)
-    if config.optimizer == "adam":
-        return torch.optim.Adam(params, lr=config.lr)
-    if config.optimizer == "rmsprop":
-        return torch.optim.RMSprop(params, lr=config.lr)
-    raise ConfigError(f"Invalid optimizer value: {config.optimizer!r}")
+    classes = {"sga": torch.optim.SGD, "sgd": torch.optim.SGD, "adam": torch.optim.Adam,
+               "rmsprop": torch.optim.RMSprop}
+    if config.optimizer not in classes:
+        raise ConfigError(f"Invalid optimizer value: {config.optimizer!r} (expected one of {sorted(classes)})")
+    kwargs = parse_kwargs(config.optim_kwargs, "optim_kwargs")
+    if config.optimizer == "sga" and kwargs:
+        raise ConfigError(f"Invalid optim_kwargs value: {config.optim_kwargs!r} (optimizer 'sga' is plain SGD on "
+                          "the SGA direction and takes no options; use optimizer 'sgd' for momentum)")
+    try:
+        return classes[config.optimizer](policy.parameters(), lr=config.lr, **kwargs)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"Invalid optim_kwargs value: {config.optim_kwargs!r} for {config.optimizer} ({e})") from None
 
 
 class GymResult:

@@ -50,7 +50,19 @@ def paper_runs(discrete_steps: int = 10_000, continuous_steps: int = 30_000) -> 
     runs.append(PaperRun("q_cont", "linear Q, temp 1000/(100+t)", "q", "continuous", continuous_steps))
     runs.append(PaperRun("q_cont_t2", "linear Q, temp 10000/(1000+t)", "q", "continuous", continuous_steps,
                          {"q_temp_numerator": 10_000.0, "q_temp_offset": 1_000.0}))
+    runs += history_runs(discrete_steps)
     return runs
+
+
+#: the paper's future work (section 5): SGA on a finite history window of the last m observations
+HISTORY_CELLS = (2, 3)  # k: 4 and 9 cells
+HISTORY_LENGTHS = (2, 3)  # m = 1 is the memory-less run above
+
+
+def history_runs(discrete_steps: int = 10_000) -> list[PaperRun]:
+    return [PaperRun(f"sga_c{k * k}_h{m}", f"SGA, {k * k} cells, last {m} obs", "sga", k, discrete_steps,
+                     {"history": m})
+            for k in HISTORY_CELLS for m in HISTORY_LENGTHS]
 
 
 FIGURES: dict[str, tuple[str, list[str]]] = {
@@ -60,6 +72,10 @@ FIGURES: dict[str, tuple[str, list[str]]] = {
     "fig14": ("Figure 14: 16 cells", ["sga_c16", "q_c16", "jsj_c16"]),
     "fig15": ("Figure 15: 64 cells", ["sga_c64", "q_c64", "jsj_c64"]),
     "fig16": ("Figure 16: continuous input", ["sga_cont", "q_cont", "q_cont_t2"]),
+    "history4": ("History windows, 4 cells: SGA on the last m observations",
+                 ["sga_c4", "sga_c4_h2", "sga_c4_h3"]),
+    "history9": ("History windows, 9 cells: SGA on the last m observations",
+                 ["sga_c9", "sga_c9_h2", "sga_c9_h3"]),
 }
 
 
@@ -430,6 +446,32 @@ def _write_csv(path: Path, results: dict[str, RunCurves]) -> Path:
     return path
 
 
+def _history_section(results: dict[str, RunCurves], files: dict[str, Path]) -> list[str]:
+    """The paper's future work: SGA with a window of the last m observations, against m = 1."""
+    if not all(f"sga_c{k * k}_h{m}" in results and f"sga_c{k * k}" in results
+               for k in HISTORY_CELLS for m in HISTORY_LENGTHS):
+        return []
+    lines = ["", "## History windows (the paper's future work)", "",
+             "Section 5 leaves \"the combination of SGA method and some state estimation (finite history windows, "
+             "...)\" to future work. Here the SGA policy sees the last m one-hot cell observations concatenated "
+             "(`--history m`, envs/history.py: m·k² inputs, one Bernoulli unit per joint as before, same "
+             "hyperparameters); m = 1 is the memory-less run above. Difference = final(m) − final(m = 1) with a "
+             "95% Welch interval.", "",
+             "| cells | m | inputs | final mean reward per step (95% CI) | early (first 2,000) | "
+             "difference to m = 1 (95% CI) |", "|---:|---:|---:|---:|---:|---:|"]
+    for k in HISTORY_CELLS:
+        one = results[f"sga_c{k * k}"]
+        for m in (1, *HISTORY_LENGTHS):
+            rc = one if m == 1 else results[f"sga_c{k * k}_h{m}"]
+            diff = "—" if m == 1 else _signed(rc.final, one.final)[0]
+            lines.append(f"| {k * k} | {m} | {m * k * k} | {_fmt(*mean_ci(rc.final))} | "
+                         f"{_fmt(*mean_ci(rc.window(first=EARLY_STEPS)))} | {diff} |")
+    for name in ("history4", "history9"):
+        if name in files:
+            lines += ["", f"![{name}]({files[name].name})"]
+    return lines
+
+
 def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunCurves], verdicts: list[Verdict],
                   wall: float, files: dict[str, Path]) -> Path:
     lines = [
@@ -466,6 +508,7 @@ def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunC
               "| claim | criterion | measured | verdict |", "|---|---|---|---|"]
     for v in verdicts:
         lines.append(f"| {v.claim} | {v.criterion} | {v.measured} | **{v.verdict}** |")
+    lines += _history_section(results, files)
     lines += ["", "## Figures", ""]
     for name in ("fig10", "fig12", "fig13", "fig14", "fig15", "fig16", "fig17"):
         if name in files:
