@@ -156,12 +156,14 @@ def HistoryWindowGym(env: Any, m: int, *, include_action: bool = False) -> Any: 
             return self._obs(), info
 
         def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
+            if self._window is None:
+                raise RuntimeError("HistoryWindowGym.step() called before reset(): call env.reset() first")
             obs, reward, terminated, truncated, info = self.env.step(action)
             self._window = np.concatenate([np.asarray(obs, dtype=np.float32).ravel()[None], self._window[:-1]])
             if self.include_action:
                 if isinstance(self.env.action_space, gym.spaces.Discrete):
                     self._last = np.zeros(self._act_dim, np.float32)
-                    self._last[int(action)] = 1.0
+                    self._last[int(action) - int(self.env.action_space.start)] = 1.0
                 else:
                     self._last = np.asarray(action, dtype=np.float32).ravel()
             return self._obs(), reward, terminated, truncated, info

@@ -98,12 +98,27 @@ def test_train_py_env_cartpole_smoke(tmp_path, capsys):
     assert lines[0] == "env_step,return,length" and len(lines) - 1 == int(m.group(2).replace(",", ""))
     # the preset: Sutton & Barto's reward (0 per step, -1 at a fall), so a return is -1 or 0
     assert all(float(line.split(",")[1]) in (-1.0, 0.0) for line in lines[1:])
+    # TensorBoard: episodic return and length; the final figure is the mean of the last 100 lengths
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    assert {"charts/episodic_return", "charts/episodic_length", "charts/mean_length_100",
+            "policy/entropy"} <= set(acc.Tags()["scalars"])
+    lengths = [float(line.split(",")[2]) for line in lines[1:]]
+    assert all(-1.0 <= e.value <= 0.0 for e in acc.Scalars("charts/episodic_return"))
+    assert all(8.0 <= e.value <= 500.0 for e in acc.Scalars("charts/episodic_length"))
+    final = acc.Scalars("final/mean_length_100")[0].value
+    assert final == pytest.approx(sum(lengths[-100:]) / len(lengths[-100:]), rel=1e-6)
     # resume continues from the checkpoint, with more steps
     from torchsga.experiment import load_checkpoint
 
     first = load_checkpoint(run_dir / "checkpoint.pt")
-    assert main(["--env", "CartPole-v1", "--steps", "5000", "--resume", str(run_dir / "checkpoint.pt"),
-                 "--no-progress"]) == 0
+    # a Gymnasium checkpoint counts env steps: fewer steps than it has done is refused
+    assert main(["--steps", "1000", "--resume", str(run_dir / "checkpoint.pt"), "--no-progress"]) == 2
+    assert f"is at step {first['env_steps']}, beyond steps=1000" in capsys.readouterr().err
+    # --resume alone takes the run's settings (env id, preset) from the checkpoint
+    assert main(["--steps", "5000", "--resume", str(run_dir / "checkpoint.pt"), "--no-progress"]) == 0
     resumed = load_checkpoint(run_dir / "checkpoint.pt")
     assert resumed["env_steps"] >= 5000 > first["env_steps"]
     assert resumed["episodes"]["values"].shape[0] > first["episodes"]["values"].shape[0]
@@ -144,3 +159,56 @@ def test_presets_apply_unless_a_flag_overrides_them_and_box_actions_get_a_gaussi
     assert len(runner.episodes) == 3 and bool((rets < 0).all())  # Pendulum's reward is <= 0
     assert torch.equal(runner.episodes.column("length"), torch.full((3,), 200.0, dtype=torch.float64))
     assert runner.env_steps == 600  # the reset step is not an env step
+
+
+def test_settings_of_the_other_mode_and_bad_spaces_are_refused(tmp_path, capsys):
+    from torchsga.experiment.cli import main
+    from torchsga.experiment.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"Invalid num_envs value: 8 \(a Gymnasium setting; it has no effect with "
+                                          r"env='crawler'"):
+        Config(num_envs=8)
+    with pytest.raises(ConfigError, match=r"Invalid optimizer value: 'adam' \(a Gymnasium setting"):
+        Config(optimizer="adam")
+    with pytest.raises(ConfigError, match=r"Invalid trials value: 5 \(a crawler setting; it has no effect with "
+                                          r"env='CartPole-v1'"):
+        Config.for_env("CartPole-v1", trials=5)
+    with pytest.raises(ConfigError, match="Invalid device value: 'cuda' \\(a crawler setting"):
+        Config.for_env("CartPole-v1", device="cuda")
+    for name in ("init_log_std", "target_return"):
+        with pytest.raises(ConfigError, match=f"Invalid {name} value: nan \\(expected a finite number\\)"):
+            Config.for_env("Pendulum-v1", **{name: float("nan")})
+    # the env id comes from the flags even when the file or the preset is read first
+    toml = tmp_path / "run.toml"
+    toml.write_text('num_envs = 4\nhidden_sizes = "8"\nsteps = 200\n')
+    assert main(["--config", str(toml), "--env", "CartPole-v1", "--logdir", str(tmp_path), "--no-progress"]) == 0
+    assert "sga on CartPole-v1, 4 envs x" in capsys.readouterr().out
+    # a Discrete observation space is refused with a clear error (the MLP reads a vector)
+    assert main(["--env", "FrozenLake-v1", "--logdir", str(tmp_path / "fl"), "--no-progress"]) == 2
+    assert "Invalid env value: 'FrozenLake-v1' has a Discrete observation space (expected Box" in capsys.readouterr().err
+
+
+class _ShiftedActions(gym.Env):
+    """Discrete(2, start=5) actions; the observation says which action came last."""
+
+    observation_space = gym.spaces.Box(-10.0, 10.0, (1,), np.float32)
+    action_space = gym.spaces.Discrete(2, start=5)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        assert self.action_space.contains(action), action
+        return np.array([float(action)], np.float32), 0.0, False, False, {}
+
+
+def test_discrete_spaces_with_a_start_get_actions_in_the_space():
+    from envs.history import HistoryWindowGym
+
+    envs = SyncVectorEnv([lambda: HistoryWindowGym(_ShiftedActions(), 2, include_action=True) for _ in range(3)])
+    runner = GymRunner(Config(env="CartPole-v1", num_envs=3, hidden_sizes="", steps=30, progress=False), envs=envs)
+    runner.advance(10)  # the env asserts each action is in Discrete(2, start=5)
+    obs = runner.obs
+    assert set(obs[:, 0].tolist()) <= {5.0, 6.0}
+    assert torch.equal(obs[:, 2:].argmax(-1) + 5, obs[:, 0].long())  # the one-hot of the last action, shifted

@@ -1,6 +1,8 @@
 """History windows (envs/history.py): contents, shapes, episode restarts, errors, and the config flags
 that build them (``--history``, ``--history-action``) and the Gymnasium optimizer options."""
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -78,6 +80,8 @@ def test_crawler_window_state_dict_round_trip_and_errors():
     assert torch.equal(twin.step(a)[0], wrapped.step(a)[0])
     with pytest.raises(ValueError, match="window of shape"):
         HistoryWindow(Crawler(5, observation=3, dtype=F64), 3).load_state_dict(state)
+    with pytest.raises(RuntimeError, match="before reset"):
+        HistoryWindowGym(__import__("gymnasium").make("CartPole-v1"), 2).step(0)
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ValueError, match=f"Invalid m value: {bad!r}"):
             HistoryWindow(Crawler(2), bad)
@@ -145,12 +149,15 @@ def test_gym_optimizer_options_are_parsed_and_checked():
     pytest.importorskip("gymnasium")
     from torchsga.experiment.gym_runner import GymRunner, parse_kwargs
 
-    assert parse_kwargs("betas=(0.9, 0.99), eps=1e-3, amsgrad=True, mode=fast") == {
+    assert parse_kwargs("betas=(0.9, 0.99), eps=1e-3, amsgrad=True, mode='fast'") == {
         "betas": (0.9, 0.99), "eps": 1e-3, "amsgrad": True, "mode": "fast"}
     assert parse_kwargs("") == {}
     for bad in ("0.9", "betas", "a=1,,", "**x"):
-        with pytest.raises(ConfigError, match="Invalid env_kwargs value"):
+        with pytest.raises(ConfigError, match="Invalid env_kwargs value.*expected key=value pairs"):
             parse_kwargs(bad)
+    for bad, part in (("sutton_barto_reward=false", "sutton_barto_reward=false"), ("x=[a, 1]", "x=[a, 1]")):
+        with pytest.raises(ConfigError, match=re.escape(part) + " is not a Python literal"):
+            parse_kwargs(bad)  # a bare word is refused, not passed on as a (truthy) string
     base = dict(env="CartPole-v1", num_envs=2, hidden_sizes="4", steps=100, progress=False)
     runner = GymRunner(Config(optimizer="adam", optim_kwargs="betas=(0.5, 0.75)", **base))
     assert runner.optimizer.param_groups[0]["betas"] == (0.5, 0.75)
@@ -163,8 +170,6 @@ def test_gym_optimizer_options_are_parsed_and_checked():
 
 
 def test_paper_report_has_the_history_window_table(tmp_path):
-    import re
-
     from torchsga.experiment.paper import history_runs, paper_runs, run_paper
     from torchsga.stats import welch_ci
 

@@ -9,8 +9,8 @@ import types
 import typing
 from typing import Any
 
-from torchsga.experiment.checkpoint import CheckpointError
-from torchsga.experiment.config import ENV_PRESETS, Config, ConfigError, config_from_dict, load_toml
+from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint
+from torchsga.experiment.config import ENV_PRESETS, Config, ConfigError, check_values, read_toml
 
 __all__ = ["build_parser", "parse_config", "main"]
 
@@ -66,34 +66,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namespace]:
-    """Defaults, then the TOML file, then the flags; raises ConfigError on a bad setting."""
+    """Defaults (or, with ``--resume``, the checkpoint's settings), then the env's preset for the
+    settings not given, then the TOML file, then the flags; raises ConfigError on a bad setting."""
     parser = build_parser()
     ns = parser.parse_args(argv)
     names = {f.name for f in dataclasses.fields(Config)}
-    given = {k: v for k, v in vars(ns).items() if k in names}
-    file_values: dict[str, Any] = {}
-    if ns.config:
-        file_values = load_toml(ns.config).to_dict()
-        file_keys = _toml_keys(ns.config)
-        file_values = {k: v for k, v in file_values.items() if k in file_keys}
-    env = given.get("env", file_values.get("env", Config.env))
-    preset = {k: v for k, v in ENV_PRESETS.get(env, {}).items() if k not in given and k not in file_values}
-    config = config_from_dict({**preset, **file_values}, Config(), source=f"config file {ns.config}" if ns.config else "defaults")
-    return config_from_dict(given, config, source="the command line"), ns
-
-
-def _toml_keys(path: str) -> set[str]:
-    from torchsga.experiment.config import tomllib
-
-    with open(path, "rb") as fh:
-        return set(tomllib.load(fh))
+    given = check_values({k: v for k, v in vars(ns).items() if k in names}, source="the command line")
+    file_values = read_toml(ns.config) if ns.config else {}
+    resume = given.get("resume", file_values.get("resume", ""))
+    if resume:  # a setting that conflicts with the checkpoint's is refused when it is loaded
+        base = {k: v for k, v in load_checkpoint(resume)["config"].items() if k in names and k != "resume"}
+        base = check_values(base, source=f"checkpoint {resume}")
+    else:
+        env = given.get("env", file_values.get("env", Config.env))
+        base = {k: v for k, v in ENV_PRESETS.get(env, {}).items() if k not in given and k not in file_values}
+    return Config(**{**base, **file_values, **given}), ns
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         config, ns = parse_config(argv)
-    except ConfigError as e:
+    except (ConfigError, CheckpointError) as e:
         parser.error(str(e))  # exits with status 2
     if config.threads:
         import torch
@@ -114,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             result = run(config)
     except RunInterrupted as e:
-        print(f"\n{e}; resume with: python train.py --resume {e.checkpoint}", file=sys.stderr)
+        print(f"\n{e}; resume with: python train.py --resume {e.checkpoint}", file=sys.stderr)  # its settings come from the checkpoint
         return 130
     except (ConfigError, CheckpointError) as e:
         print(f"{parser.prog}: error: {e}", file=sys.stderr)

@@ -110,6 +110,16 @@ class Config:
             raise ConfigError(f"Invalid observation value: {obs!r} (expected a cells-per-joint integer >= 1 or 'continuous')")
         if self.env != "crawler" and self.learner != "sga":
             raise ConfigError(f"Invalid learner value: {self.learner!r} on a Gymnasium env (only sga runs there)")
+        defaults = Config.__dataclass_fields__
+        unused = GYM_ONLY_FIELDS if self.env == "crawler" else CRAWLER_ONLY_FIELDS
+        for name in unused:
+            if getattr(self, name) != defaults[name].default:
+                where = "a Gymnasium setting" if self.env == "crawler" else "a crawler setting"
+                raise ConfigError(f"Invalid {name} value: {getattr(self, name)!r} ({where}; it has no effect with "
+                                  f"env={self.env!r}: leave it at its default {defaults[name].default!r})")
+        for name in ("init_log_std", "target_return"):
+            if not math.isfinite(getattr(self, name)):
+                raise ConfigError(f"Invalid {name} value: {getattr(self, name)!r} (expected a finite number)")
         try:
             self.hidden_tuple
         except ValueError:
@@ -149,7 +159,9 @@ class Config:
     @property
     def obs_label(self) -> str:
         label = "continuous" if self.observation == "continuous" else f"cells{int(self.observation) ** 2}"
-        return label if self.history == 1 else f"{label}_hist{self.history}"
+        if self.history > 1:
+            label += f"_hist{self.history}"
+        return label + "_act" if self.history_action else label
 
     @property
     def hidden_tuple(self) -> tuple[int, ...]:
@@ -186,6 +198,14 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
                         init_log_std=0.0, steps=500_000, log_interval=4_000),
 }
 
+#: settings that only the Gymnasium runner reads, and those that only the crawler runs read: giving one
+#: in the other mode is an error rather than a silent no-op
+GYM_ONLY_FIELDS = ("num_envs", "hidden_sizes", "optimizer", "max_grad_norm", "init_log_std", "optim_kwargs",
+                   "env_kwargs", "target_return", "report")
+CRAWLER_ONLY_FIELDS = ("observation", "trials", "q_alpha", "q_gamma", "q_temp_numerator", "q_temp_offset",
+                       "jsj_gamma", "jsj_increment", "noise_std", "substeps", "device", "curve_bin", "fast",
+                       "summary_window", "hist_interval")
+
 #: fields that may differ between a checkpoint and the run resuming it (they do not change the numbers)
 RESUMABLE_FIELDS = frozenset(
     {"steps", "logdir", "run_name", "log_interval", "hist_interval", "checkpoint_interval", "progress", "resume",
@@ -211,21 +231,26 @@ def _check_type(f: dataclasses.Field, value: Any) -> None:
         raise ConfigError(f"Invalid {f.name} value: {value!r} of type {type(value).__name__} (expected {names})")
 
 
-def config_from_dict(values: dict[str, Any], base: Config | None = None, *, source: str = "config") -> Config:
-    """``base`` (default: the defaults) with ``values`` applied; unknown keys and wrong types raise."""
+def check_values(values: dict[str, Any], *, source: str = "config") -> dict[str, Any]:
+    """``values`` with unknown keys and wrong types refused (ConfigError naming ``source``) and ints
+    of float fields made floats; the combination is checked when a :class:`Config` is built."""
     names = {f.name: f for f in dataclasses.fields(Config)}
     unknown = sorted(set(values) - set(names))
     if unknown:
         raise ConfigError(f"Unknown key(s) {unknown} in {source}; valid keys: {', '.join(names)}")
     for k, v in values.items():
         _check_type(names[k], v)
-    cleaned = {k: (float(v) if float in _allowed_types(names[k]) and int not in _allowed_types(names[k])
-                   and isinstance(v, int) else v) for k, v in values.items()}
-    return dataclasses.replace(base or Config(), **cleaned)
+    return {k: (float(v) if float in _allowed_types(names[k]) and int not in _allowed_types(names[k])
+                and isinstance(v, int) else v) for k, v in values.items()}
 
 
-def load_toml(path: str | Path, base: Config | None = None) -> Config:
-    """Read a TOML file whose top-level keys are :class:`Config` field names."""
+def config_from_dict(values: dict[str, Any], base: Config | None = None, *, source: str = "config") -> Config:
+    """``base`` (default: the defaults) with ``values`` applied; unknown keys and wrong types raise."""
+    return dataclasses.replace(base or Config(), **check_values(values, source=source))
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The top-level keys of a TOML file, checked by :func:`check_values`."""
     path = Path(path)
     try:
         with path.open("rb") as fh:
@@ -234,4 +259,9 @@ def load_toml(path: str | Path, base: Config | None = None) -> Config:
         raise ConfigError(f"Config file not found: {path}") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"Config file {path} is not valid TOML: {e}") from None
-    return config_from_dict(values, base, source=f"config file {path}")
+    return check_values(values, source=f"config file {path}")
+
+
+def load_toml(path: str | Path, base: Config | None = None) -> Config:
+    """Read a TOML file whose top-level keys are :class:`Config` field names."""
+    return config_from_dict(read_toml(path), base, source=f"config file {path}")

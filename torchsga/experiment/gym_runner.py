@@ -32,8 +32,9 @@ __all__ = ["GymRunner", "GymResult", "run_gym", "parse_kwargs", "make_vector_env
 
 
 def parse_kwargs(text: str, name: str = "env_kwargs") -> dict[str, Any]:
-    """``"sutton_barto_reward=True,max_episode_steps=200"`` -> a dict of Python literals. Values may be
-    tuples or lists (``betas=(0.9, 0.99)``); a bare word that is not a literal stays a string."""
+    """``"sutton_barto_reward=True, max_episode_steps=200"`` -> a dict of Python literals: numbers,
+    True/False/None, quoted strings, tuples and lists (``betas=(0.9, 0.99)``). Anything else (a bare
+    word such as ``false``) is a ConfigError, not a string."""
     if not text.strip():
         return {}
     try:
@@ -47,7 +48,8 @@ def parse_kwargs(text: str, name: str = "env_kwargs") -> dict[str, Any]:
         try:
             out[kw.arg] = ast.literal_eval(kw.value)
         except ValueError:
-            out[kw.arg] = ast.get_source_segment(f"f({text})", kw.value)
+            raise ConfigError(f"Invalid {name} value: {text!r} ({kw.arg}={ast.get_source_segment(f'f({text})', kw.value)} "
+                              "is not a Python literal: write True/False, numbers, tuples or quoted strings)") from None
     return out
 
 
@@ -71,6 +73,13 @@ def make_vector_env(config: Config) -> Any:
         raise ConfigError(f"Invalid env value: {config.env!r} ({type(e).__name__}: {e})") from None
     except TypeError as e:
         raise ConfigError(f"Invalid env_kwargs value: {config.env_kwargs!r} for {config.env} ({e})") from None
+    except ValueError as e:
+        raise ConfigError(f"Invalid env value: {config.env!r} ({e})") from None
+    obs_space = vec.single_observation_space
+    if not isinstance(obs_space, gym.spaces.Box):
+        vec.close()
+        raise ConfigError(f"Invalid env value: {config.env!r} has a {type(obs_space).__name__} observation space "
+                          "(expected Box: the MLP policy reads a vector of numbers)")
     space = vec.single_action_space
     if not isinstance(space, (gym.spaces.Discrete, gym.spaces.Box)):
         vec.close()
@@ -100,13 +109,18 @@ class GymRunner:
         if self.envs.num_envs != self.N:
             raise ConfigError(f"Invalid num_envs value: {self.N} (the vector env has {self.envs.num_envs})")
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
+        if not isinstance(obs_space, gym.spaces.Box):
+            raise ConfigError(f"Invalid envs: a {type(obs_space).__name__} observation space (expected Box)")
         self.obs_dim = int(np.prod(obs_space.shape))
         hidden = config.hidden_tuple
-        g = torch.Generator().manual_seed(config.seed)
+        # three independent streams from one seed: policy initialization, actions, environments
+        init_seed, action_seed, self._env_seed = (int(x) for x in np.random.SeedSequence(config.seed).generate_state(3))
+        g = torch.Generator().manual_seed(init_seed)
         if isinstance(act_space, gym.spaces.Discrete):
             self.policy = CategoricalPolicy(self.obs_dim, int(act_space.n), hidden, init_scale=config.init_scale,
                                             generator=g, dtype=self.dtype, validate_args=False)
             self.discrete = True
+            self._start = int(act_space.start)  # Discrete(n, start): the env's actions are start .. start + n - 1
         else:
             self.policy = GaussianPolicy(self.obs_dim, int(np.prod(act_space.shape)), hidden, init_scale=config.init_scale,
                                          init_log_std=config.init_log_std, generator=g, dtype=self.dtype,
@@ -117,11 +131,11 @@ class GymRunner:
         self.traces = EligibilityTraces(self.policy.named_parameters(), n_envs=self.N, gamma=config.gamma,
                                         baseline=config.baseline)
         self.optimizer = _make_optimizer(config, self.policy)
-        self.generator = torch.Generator().manual_seed(config.seed + 1)
+        self.generator = torch.Generator().manual_seed(action_seed)
         self.autoreset = _autoreset_mode(self.envs)
         self.step = 0  # vector steps
         self.env_steps = 0
-        self._reset_envs(config.seed + 2)
+        self._reset_envs(self._env_seed)
         self.episodes = ScalarHistory(capacity=1024)  # {"step", "return", "length"}
         self._log: dict[str, float] = {}
 
@@ -145,7 +159,7 @@ class GymRunner:
             action = sample(dist, self.generator)
             elig = per_env_grads(self.policy, self.obs, action)
             if self.discrete:
-                env_action = action.numpy()
+                env_action = action.numpy() + self._start
             else:  # the env gets the action clipped to its bounds; the log-probability is the sample's
                 env_action = torch.maximum(torch.minimum(action, self._high), self._low).numpy().reshape(
                     (self.N, *self.envs.single_action_space.shape))
@@ -203,7 +217,8 @@ class GymRunner:
         internal states are not saved: a resumed run starts fresh episodes (and clears the traces)."""
         return {"policy": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "traces": self.traces.state_dict(), "generator": self.generator.get_state(),
-                "step": self.step, "env_steps": self.env_steps, "episodes": self.episodes.state_dict(),
+                "step": self.env_steps, "vector_steps": self.step, "env_steps": self.env_steps,
+                "episodes": self.episodes.state_dict(),
                 "torch_rng": torch.get_rng_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -212,10 +227,10 @@ class GymRunner:
         self.traces.load_state_dict(state["traces"])
         self.traces.reset()  # the episodes in progress are not resumed
         self.generator.set_state(state["generator"])
-        self.step, self.env_steps = int(state["step"]), int(state["env_steps"])
+        self.step, self.env_steps = int(state["vector_steps"]), int(state["env_steps"])
         self.episodes.load_state_dict(state["episodes"])
         torch.set_rng_state(state["torch_rng"])
-        self._reset_envs(self.config.seed + 2 + self.step)
+        self._reset_envs(self._env_seed + self.step)
 
 
 def _autoreset_mode(vec: Any) -> str:
@@ -297,13 +312,14 @@ def run_gym(config: Config, *, log: bool = True, progress: bool | None = None,
     if ckpt is not None:
         history.load_state_dict(ckpt["history"])
     logger = None
+    final_tag = f"final/mean_{config.report}_100"  # the mean of the last 100 episodes' --report figure
     if run_dir is not None:
         from torchsga.logging import TensorBoardLogger
 
         run_dir.mkdir(parents=True, exist_ok=True)
         logger = TensorBoardLogger(run_dir)
         if ckpt is None:
-            logger.config(config.to_dict(), ["final/mean_return_100"])
+            logger.config(config.to_dict(), [final_tag])
     ckpt_path = run_dir / "checkpoint.pt" if run_dir is not None else None
 
     def checkpoint() -> None:
@@ -319,7 +335,8 @@ def run_gym(config: Config, *, log: bool = True, progress: bool | None = None,
     try:
         with sigint:
             while runner.env_steps < config.steps:
-                runner.advance(per_log)
+                # stop within one vector step of config.steps (NEXT_STEP reset steps are not env steps)
+                runner.advance(min(per_log, -(-(config.steps - runner.env_steps) // config.num_envs)))
                 now = time.perf_counter()
                 rec = runner.interval_record(episodes_last)
                 rec["charts/steps_per_second"] = (runner.env_steps - steps_last) / max(now - t_last, 1e-9)
@@ -353,7 +370,7 @@ def run_gym(config: Config, *, log: bool = True, progress: bool | None = None,
     files: dict[str, Path] = {}
     result = GymResult(config, runner, wall, run_dir, history, files)
     if logger is not None:
-        logger.scalars(runner.env_steps, {"final/mean_return_100": result.final_mean})
+        logger.scalars(runner.env_steps, {final_tag: result.final_mean})
         checkpoint()
         files["checkpoint"] = ckpt_path
         files["episodes_csv"] = _write_episodes(run_dir / "episodes.csv", runner.episodes)

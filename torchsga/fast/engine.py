@@ -191,8 +191,8 @@ class _FusedCrawler:
                      ptr(st.theta), ptr(st.body_x), ptr(st.steps), ptr(obs), ptr(self.rng), ptr(draws),
                      ptr(curve._acc), curve._count, curve.bin_size, ptr(bins), ptr(log_acc), ptr(rewards))
         self._after(n)
-        if self.window is not None:
-            caller_obs.copy_(obs.view(K, -1))
+        if self.window is not None:  # the kernel wrote the window; the caller's tensor (which may be the
+            caller_obs.copy_(obs.view(K, -1))  # window's own view, a harmless self-copy) gets the new observation
         curve.extend_from_sums(bins[:nbins], (curve._count + n) % curve.bin_size)
         return rewards
 
