@@ -133,6 +133,13 @@ def _greater(d: float, h: float) -> str:
     return "inconclusive"
 
 
+def _all_hold(*verdicts: str) -> str:
+    """A claim that needs every part: holds if all hold, does not hold if any does not."""
+    if all(v == "holds" for v in verdicts):
+        return "holds"
+    return "does not hold" if "does not hold" in verdicts else "inconclusive"
+
+
 def _bootstrap(fn: Callable[[Callable[[RunCurves], Tensor]], float], n: int = 400, seed: int = 0) -> tuple[float, float, float]:
     """Point value and 95% percentile interval of ``fn`` under resampling of trials.
 
@@ -181,7 +188,7 @@ def evaluate_claims(r: dict[str, RunCurves], stochasticity: tuple[Tensor, Tensor
         "Final mean reward per step (last 1,000 steps) of SGA at 4 cells: holds if its 95% CI lies above 0, "
         "does not hold if it lies below 0.",
         f"SGA 4 cells: {_fmt(m, h)}",
-        "holds" if m - h > 0 else "does not hold" if m + h < 0 else "inconclusive",
+        _greater(m, h),
     ))
     # 2
     s1, d1, h1 = _signed(fin["sga_c9"], fin["sga_c4"])
@@ -192,7 +199,7 @@ def evaluate_claims(r: dict[str, RunCurves], stochasticity: tuple[Tensor, Tensor
         "Welch 95% CIs of final(9) - final(4) and final(16) - final(9): holds if both lie above 0; does not "
         "hold if either lies below 0; inconclusive otherwise.",
         f"9 - 4: {s1}; 16 - 9: {s2}",
-        "holds" if v1 == v2 == "holds" else "does not hold" if "does not hold" in (v1, v2) else "inconclusive",
+        _all_hold(v1, v2),
     ))
     # 3
     s, d, h = _signed(r["sga_c16"].window(first=EARLY_STEPS), r["sga_c49"].window(first=EARLY_STEPS))
@@ -247,7 +254,7 @@ def evaluate_claims(r: dict[str, RunCurves], stochasticity: tuple[Tensor, Tensor
         "hold if either lies below 0.",
         f"Q - SGA {s_qs}; Q - JSJ {s_qj} (Q {_fmt(*mean_ci(fin['q_c64']))}, SGA {_fmt(*mean_ci(fin['sga_c64']))}, "
         f"JSJ {_fmt(*mean_ci(fin['jsj_c64']))})",
-        "holds" if v_a == v_b == "holds" else "does not hold" if "does not hold" in (v_a, v_b) else "inconclusive",
+        _all_hold(v_a, v_b),
     ))
     # 7
     def ratio_gap(pick: Callable[[RunCurves], Tensor]) -> float:
