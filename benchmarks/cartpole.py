@@ -13,52 +13,27 @@ standard return is +1 per step, so it equals the episode length, which is what i
 
 from __future__ import annotations
 
-import argparse
-import time
-from pathlib import Path
+from _gym_seeds import figure, parse_args, save, train
 
-import numpy as np
-
-from torchsga.experiment import Config
-from torchsga.experiment.gym_runner import first_step_reaching, parse_kwargs, run_gym
-
-ROOT = Path(__file__).resolve().parents[1]
+from torchsga.experiment.gym_runner import first_step_reaching, moving_mean
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
-    p.add_argument("--out", default=str(ROOT / "docs" / "img" / "cartpole_seeds.png"))
-    p.add_argument("--set", default="", metavar="KEY=VALUE,...",
-                   help="change settings of the defaults, e.g. \"num_envs=16, optim_kwargs=''\" (no figure is drawn)")
-    a = p.parse_args()
-    overrides = parse_kwargs(a.set, "--set")
-    if overrides:
-        print(f"defaults changed: {overrides}")
+    a = parse_args(__doc__.splitlines()[0], [1, 2, 3, 4, 5], "cartpole_seeds.png")
     curves, hits = {}, {}
     print(f"{'seed':>4} {'env steps to 475':>17} {'final mean of 100':>18} {'episodes':>9} {'wall (s)':>9}")
     for seed in a.seeds:
-        cfg = Config.for_env("CartPole-v1", seed=seed, progress=False, **overrides)
-        t0 = time.perf_counter()
-        result = run_gym(cfg, log=False)
-        wall = time.perf_counter() - t0
+        result, wall = train("CartPole-v1", seed, a.overrides)
         eps = result.runner.episodes
         hit = first_step_reaching(eps, 475.0, column="length")
         hits[seed] = hit
-        lengths, steps = eps.column("length").numpy(), eps.column("step").numpy()
-        smooth = np.convolve(lengths, np.ones(100) / 100, mode="valid")
-        curves[seed] = (steps[99:], smooth)
+        curves[seed] = [t.numpy() for t in moving_mean(eps, "length")]
         print(f"{seed:>4} {hit if hit is not None else 'not reached':>17} {result.final_mean:>18.1f} {len(eps):>9,} {wall:>9.1f}")
     reached = sum(h is not None and h <= 300_000 for h in hits.values())
     print(f"\n{reached} of {len(a.seeds)} seeds reached a mean of 475 over 100 episodes within 300,000 env steps")
-    if overrides:
+    if a.overrides:
         return
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+    fig, ax = figure()
     for i, (seed, (x, y)) in enumerate(curves.items()):
         hit = hits[seed]
         label = f"seed {seed}: 475 at {hit:,} steps" if hit is not None else f"seed {seed}: 475 not reached"
@@ -66,16 +41,9 @@ def main() -> None:
         if hit is not None:
             ax.plot([hit], [475], marker="o", ms=5, color=line.get_color())
     ax.axhline(475, color="0.4", ls=":", lw=1)
-    ax.set_xlim(0, max(300_000, max(float(x[-1]) for x, _ in curves.values())))
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("mean return of the last 100 episodes")
-    ax.set_title("CartPole-v1: SGA with per-env traces through Adam, train.py defaults\n"
-                 "(curves that reach 500 overlap there)", fontsize=10)
-    ax.legend(loc="lower right", fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(a.out)
-    print(f"learning curves: {a.out}")
+    ax.set_xlim(0, max(300_000, max(float(x[-1]) for x, _ in curves.values() if len(x))))
+    save(fig, ax, a.out, "CartPole-v1: SGA with per-env traces through Adam, train.py defaults\n"
+                         "(curves that reach 500 overlap there)")
 
 
 if __name__ == "__main__":

@@ -12,18 +12,11 @@ defaults are ``ENV_PRESETS["Pendulum-v1"]`` in torchsga/experiment/config.py.
 
 from __future__ import annotations
 
-import argparse
-import time
-from pathlib import Path
-
-import numpy as np
 import torch
+from _gym_seeds import figure, parse_args, save, train
 
-from torchsga.experiment import Config
-from torchsga.experiment.gym_runner import parse_kwargs, run_gym
+from torchsga.experiment.gym_runner import moving_mean
 from torchsga.stats import mean_ci, welch_ci
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def random_policy_returns(episodes: int, seed: int) -> torch.Tensor:
@@ -46,53 +39,31 @@ def random_policy_returns(episodes: int, seed: int) -> torch.Tensor:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
-    p.add_argument("--random-episodes", type=int, default=400)
-    p.add_argument("--out", default=str(ROOT / "docs" / "img" / "pendulum_seeds.png"))
-    p.add_argument("--set", default="", metavar="KEY=VALUE,...",
-                   help="change settings of the defaults, e.g. \"num_envs=16, optim_kwargs=''\" (no figure is drawn)")
-    a = p.parse_args()
-    overrides = parse_kwargs(a.set, "--set")
-    if overrides:
-        print(f"defaults changed: {overrides}")
+    a = parse_args(__doc__.splitlines()[0], [1, 2, 3], "pendulum_seeds.png",
+                   **{"--random-episodes": dict(type=int, default=400)})
     rand = random_policy_returns(a.random_episodes, seed=10_000)
     rm, rh = mean_ci(rand)
     print(f"uniform random policy: mean return {rm:.1f} ± {rh:.1f} (95% CI, {len(rand)} episodes)\n")
     print(f"{'seed':>4} {'first 100 episodes':>20} {'last 100 episodes':>20} {'last - random':>16} {'wall (s)':>9}")
     curves = {}
     for seed in a.seeds:
-        cfg = Config.for_env("Pendulum-v1", seed=seed, progress=False, **overrides)
-        t0 = time.perf_counter()
-        result = run_gym(cfg, log=False)
-        wall = time.perf_counter() - t0
+        result, wall = train("Pendulum-v1", seed, a.overrides)
         eps = result.runner.episodes
-        rets, steps = eps.column("return"), eps.column("step").numpy()
+        rets = eps.column("return")
         fm, fh = mean_ci(rets[:100])
         lm, lh = mean_ci(rets[-100:])
         diff, half = welch_ci(rets[-100:], rand)  # 95% Welch interval of the difference
-        curves[seed] = (steps[99:], np.convolve(rets.numpy(), np.ones(100) / 100, mode="valid"))
+        curves[seed] = [t.numpy() for t in moving_mean(eps, "return")]
         print(f"{seed:>4} {fm:>11.1f} ± {fh:>6.1f} {lm:>11.1f} ± {lh:>6.1f} {diff:>+9.1f} ± {half:>5.1f} {wall:>9.1f}")
-    if overrides:
+    if a.overrides:
         return
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+    fig, ax = figure()
     for seed, (x, y) in curves.items():
         ax.plot(x, y, lw=1.4, label=f"seed {seed}")
     ax.axhspan(rm - rh, rm + rh, color="0.5", alpha=0.3, label="uniform random policy (95% CI)")
     ax.axhline(rm, color="0.3", lw=1)
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("mean return of the last 100 episodes")
-    ax.set_title("Pendulum-v1: Gaussian MLP policy, plain SGA (no critic), train.py defaults", fontsize=10)
-    ax.legend(loc="lower right", fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(a.out)
-    print(f"\nlearning curves: {a.out}")
+    print()
+    save(fig, ax, a.out, "Pendulum-v1: Gaussian MLP policy, plain SGA (no critic), train.py defaults")
 
 
 if __name__ == "__main__":

@@ -212,3 +212,22 @@ def test_discrete_spaces_with_a_start_get_actions_in_the_space():
     obs = runner.obs
     assert set(obs[:, 0].tolist()) <= {5.0, 6.0}
     assert torch.equal(obs[:, 2:].argmax(-1) + 5, obs[:, 0].long())  # the one-hot of the last action, shifted
+
+
+def test_an_interrupted_gym_run_saves_a_checkpoint_at_its_env_step(tmp_path):
+    from torchsga.experiment import RunInterrupted
+    from torchsga.experiment.gym_runner import run_gym
+
+    cfg = Config(env="CartPole-v1", num_envs=2, hidden_sizes="4", steps=2_000, log_interval=200,
+                 progress=False, logdir=str(tmp_path), run_name="cut")
+
+    def stop(runner, rec):
+        if runner.env_steps >= 600:
+            raise KeyboardInterrupt
+
+    with pytest.raises(RunInterrupted) as info:
+        run_gym(cfg, on_interval=stop)
+    saved = load_checkpoint(info.value.checkpoint)
+    assert info.value.step == saved["env_steps"] == saved["step"] >= 600
+    with pytest.raises(KeyboardInterrupt):  # without a run folder there is nothing to save: it goes through
+        run_gym(cfg, log=False, on_interval=stop)

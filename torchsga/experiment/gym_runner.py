@@ -28,7 +28,8 @@ from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.curve import ScalarHistory
 from torchsga.stats import mean_ci
 
-__all__ = ["GymRunner", "GymResult", "run_gym", "parse_kwargs", "make_vector_env"]
+__all__ = ["GymRunner", "GymResult", "run_gym", "parse_kwargs", "make_vector_env", "moving_mean",
+           "first_step_reaching"]
 
 
 def parse_kwargs(text: str, name: str = "env_kwargs") -> dict[str, Any]:
@@ -281,21 +282,28 @@ class GymResult:
                 f"| {self.wall_time:.1f} s{where}")
 
 
+def moving_mean(episodes: ScalarHistory, column: str = "return", window: int = 100) -> tuple[Tensor, Tensor]:
+    """``(steps, means)``: for each episode from the ``window``-th on, the env step at which it ended
+    and the mean ``column`` of the ``window`` episodes ending there (empty with fewer episodes)."""
+    if len(episodes) < window:
+        empty = torch.empty(0, dtype=torch.float64)
+        return empty, empty
+    values = episodes.column(column)
+    means = torch.nn.functional.avg_pool1d(values.view(1, 1, -1), window, stride=1).flatten()
+    return episodes.column("step")[window - 1:], means
+
+
 def first_step_reaching(episodes: ScalarHistory, target: float, window: int = 100, column: str = "return") -> int | None:
     """The env step at which the mean ``column`` of the last ``window`` episodes first reaches ``target``."""
-    n = len(episodes)
-    if n < window:
-        return None
-    rets = episodes.column(column)
-    means = torch.nn.functional.avg_pool1d(rets.view(1, 1, -1), window, stride=1).flatten()  # episodes window-1 ..
+    steps, means = moving_mean(episodes, column, window)
     hit = (means >= target).nonzero()
-    return None if hit.numel() == 0 else int(episodes.column("step")[int(hit[0]) + window - 1])
+    return None if hit.numel() == 0 else int(steps[int(hit[0])])
 
 
 def run_gym(config: Config, *, log: bool = True, progress: bool | None = None,
             on_interval: Callable[[GymRunner, dict[str, float]], None] | None = None) -> GymResult:
     """Train on a Gymnasium task (``config.env``) to ``config.steps`` environment steps."""
-    from torchsga.experiment.runner import RunInterrupted, _DeferredSigint, _new_run_dir, _progress_bar
+    from torchsga.experiment.runner import _DeferredSigint, _interrupted, _new_run_dir, _progress_bar
 
     config.validate()
     ckpt = load_checkpoint(config.resume, config) if config.resume else None
@@ -356,14 +364,7 @@ def run_gym(config: Config, *, log: bool = True, progress: bool | None = None,
                 if sigint.requested:
                     raise KeyboardInterrupt
     except KeyboardInterrupt:
-        if bar is not None:
-            bar.close()
-        if ckpt_path is None or sigint.hard:
-            raise
-        checkpoint()
-        if logger is not None:
-            logger.close()
-        raise RunInterrupted(runner.env_steps, ckpt_path) from None
+        _interrupted(runner.env_steps, ckpt_path, sigint, checkpoint, bar, logger)
     wall = time.perf_counter() - t0
     if bar is not None:
         bar.close()
@@ -413,8 +414,7 @@ def _plot_returns(result: GymResult, path: Path) -> Any:
         steps, rets = eps.column("step").numpy(), eps.column(result.config.report).numpy()
         ax.plot(steps, rets, ".", ms=2, alpha=0.3, label="episodes")
         w = min(100, len(rets))
-        smooth = np.convolve(rets, np.ones(w) / w, mode="valid")
-        ax.plot(steps[w - 1:], smooth, lw=1.8, label=f"mean of the last {w}")
+        ax.plot(*(t.numpy() for t in moving_mean(eps, result.config.report, w)), lw=1.8, label=f"mean of the last {w}")
     if result.config.target_return:
         ax.axhline(result.config.target_return, color="0.4", ls=":", lw=1)
     ax.set_xlabel("environment steps")

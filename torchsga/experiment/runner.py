@@ -18,7 +18,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NoReturn
 
 import torch
 from torch import Tensor
@@ -245,14 +245,7 @@ def run(
                 if sigint.requested:
                     raise KeyboardInterrupt
     except KeyboardInterrupt:
-        if bar is not None:
-            bar.close()
-        if ckpt_path is None or sigint.hard:
-            raise
-        checkpoint()
-        if logger is not None:
-            logger.close()
-        raise RunInterrupted(runner.step, ckpt_path) from None
+        _interrupted(runner.step, ckpt_path, sigint, checkpoint, bar, logger)
     wall = time.perf_counter() - t_start
     if bar is not None:
         bar.close()
@@ -300,6 +293,21 @@ class _DeferredSigint:
     def __exit__(self, *exc: Any) -> None:
         if self._previous is not None:
             signal.signal(signal.SIGINT, self._previous)
+
+
+def _interrupted(step: int, ckpt_path: Path | None, sigint: _DeferredSigint, checkpoint: Callable[[], None],
+                 bar: Any, logger: Any) -> NoReturn:
+    """Called while a KeyboardInterrupt is handled: close the progress bar; without a run folder, or
+    on a second Ctrl-C, let the interrupt through; otherwise save a checkpoint, close the logger
+    and raise RunInterrupted."""
+    if bar is not None:
+        bar.close()
+    if ckpt_path is None or sigint.hard:
+        raise  # the KeyboardInterrupt being handled
+    checkpoint()
+    if logger is not None:
+        logger.close()
+    raise RunInterrupted(step, ckpt_path) from None
 
 
 def _next_multiple(step: int, k: int) -> int:

@@ -1,0 +1,61 @@
+"""What benchmarks/cartpole.py and benchmarks/pendulum.py share: the command line (--seeds, --out,
+--set), one training run per seed with train.py's defaults for the env, and the figure's frame."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+from torchsga.experiment import Config
+from torchsga.experiment.gym_runner import GymResult, parse_kwargs, run_gym
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def parse_args(description: str, seeds: list[int], figure: str, **extra: dict[str, Any]) -> argparse.Namespace:
+    """``--seeds``, ``--out`` (default ``docs/img/<figure>``), ``--set`` and ``extra`` options; the
+    ``--set`` overrides come back parsed as ``overrides`` (and are printed when there are any)."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--seeds", type=int, nargs="+", default=seeds)
+    for name, kwargs in extra.items():
+        p.add_argument(name, **kwargs)
+    p.add_argument("--out", default=str(ROOT / "docs" / "img" / figure))
+    p.add_argument("--set", default="", metavar="KEY=VALUE,...",
+                   help="change settings of the defaults, e.g. \"num_envs=16, lr=0.01\" (no figure is drawn)")
+    a = p.parse_args()
+    a.overrides = parse_kwargs(a.set, "--set")
+    if a.overrides:
+        print(f"defaults changed: {a.overrides}")
+    return a
+
+
+def train(env: str, seed: int, overrides: dict[str, Any]) -> tuple[GymResult, float]:
+    """One run with ``train.py --env ENV``'s defaults (and ``overrides``), no files; its wall time."""
+    cfg = Config.for_env(env, seed=seed, progress=False, **overrides)
+    t0 = time.perf_counter()
+    result = run_gym(cfg, log=False)
+    return result, time.perf_counter() - t0
+
+
+def figure() -> tuple[Any, Any]:
+    """A headless figure and its axes, sized for the README."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt.subplots(figsize=(7, 4.2), dpi=110)
+
+
+def save(fig: Any, ax: Any, out: str, title: str) -> None:
+    """Label the 100-episode moving-mean axes, title them and write the PNG to ``out``."""
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("mean return of the last 100 episodes")
+    ax.set_title(title, fontsize=10)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out)
+    print(f"learning curves: {out}")
