@@ -7,6 +7,7 @@ one uniform per trial and step).
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 from collections.abc import Callable
@@ -70,9 +71,9 @@ class _BoltzmannQLearner(Learner):
     _table_key: str
 
     def __init__(
-        self, obs_dim: int, n_trials: int, *, n_actions: int, alpha: float, gamma: float,
-        temperature: BoltzmannSchedule | Callable[[int], float] | float, seed: int | None,
-        device: torch.device | str | None, dtype: torch.dtype | None, table_shape: tuple[int, ...],
+        self, obs_dim: int, n_trials: int, *, n_actions: int = 4, alpha: float = 0.4, gamma: float = 0.9,
+        temperature: BoltzmannSchedule | Callable[[int], float] | float = BoltzmannSchedule(),
+        seed: int | None = None, device: torch.device | str | None = None, dtype: torch.dtype | None = None,
     ) -> None:
         who = type(self).__name__
         for arg, x in (("obs_dim", obs_dim), ("n_trials", n_trials), ("n_actions", n_actions)):
@@ -100,7 +101,7 @@ class _BoltzmannQLearner(Learner):
         self.obs_dim, self.n_trials, self.n_actions = int(obs_dim), int(n_trials), int(n_actions)
         self.alpha, self.gamma, self.temperature = float(alpha), float(gamma), temperature
         self.generator = make_generator(seed, device)
-        self.table = torch.zeros(self.n_trials, *table_shape, device=device, dtype=dtype)
+        self.table = torch.zeros(self.n_trials, self.obs_dim, self.n_actions, device=device, dtype=dtype)
         self.step = 0
         self._rows = torch.arange(self.n_trials, device=self.table.device)
         self._last: tuple[Tensor, Tensor] | None = None  # (features of X_t, a_t) between act and learn
@@ -249,17 +250,11 @@ class TabularQLearner(_BoltzmannQLearner):
 
     _table_key = "q"
 
-    def __init__(
-        self, obs_dim: int, n_trials: int, *, n_actions: int = 4, alpha: float = 0.4, gamma: float = 0.9,
-        temperature: BoltzmannSchedule | Callable[[int], float] | float = BoltzmannSchedule(),
-        seed: int | None = None, device: torch.device | str | None = None, dtype: torch.dtype | None = None,
-    ) -> None:
-        super().__init__(obs_dim, n_trials, n_actions=n_actions, alpha=alpha, gamma=gamma,
-                         temperature=temperature, seed=seed, device=device, dtype=dtype,
-                         table_shape=(obs_dim, n_actions))
-        self._row_offset = self._rows * self.obs_dim
-
     # features: the row k * obs_dim + X of each trial's cell in the table viewed as [K * obs_dim, A]
+
+    @functools.cached_property
+    def _row_offset(self) -> Tensor:
+        return self._rows * self.obs_dim
 
     def _features(self, obs: Tensor) -> Tensor:
         return one_hot_index(obs, self.n_trials, self.obs_dim, type(self).__name__).add_(self._row_offset)
@@ -297,15 +292,6 @@ class LinearQLearner(_BoltzmannQLearner):
     """
 
     _table_key = "weight"
-
-    def __init__(
-        self, obs_dim: int, n_trials: int, *, n_actions: int = 4, alpha: float = 0.4, gamma: float = 0.9,
-        temperature: BoltzmannSchedule | Callable[[int], float] | float = BoltzmannSchedule(),
-        seed: int | None = None, device: torch.device | str | None = None, dtype: torch.dtype | None = None,
-    ) -> None:
-        super().__init__(obs_dim, n_trials, n_actions=n_actions, alpha=alpha, gamma=gamma,
-                         temperature=temperature, seed=seed, device=device, dtype=dtype,
-                         table_shape=(obs_dim, n_actions))
 
     def _features(self, obs: Tensor) -> Tensor:
         check_obs(obs, self.n_trials, self.obs_dim, type(self).__name__)
