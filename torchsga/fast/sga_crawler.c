@@ -326,6 +326,16 @@ static inline int64_t inverse_cdf(const real *probs, int64_t A, real u) {
     return a < A - 1 ? a : A - 1;
 }
 
+/* Q(a, X) for every action into out[A], tabular (k > 0: row `cell`) or linear (x0, x1, 1); returns the max. */
+static inline real q_values(const real *tab, int64_t k, int64_t cell, real x0, real x1, int64_t A, real *out) {
+    real m = -INFINITY;
+    for (int64_t a = 0; a < A; ++a) {
+        out[a] = k > 0 ? tab[cell * A + a] : x0 * tab[a] + x1 * tab[A + a] + tab[2 * A + a];
+        if (out[a] > m) m = out[a];
+    }
+    return m;
+}
+
 /* One-step Q-learning with Boltzmann exploration (section 4.2.2), tabular (cells: table [K, X, A]) or
  * linear (continuous: table [K, 3, A], Q(a, X) = sum_i x_i w_ia); step0 = learn calls so far. */
 void FN(q_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *table, int64_t step0,
@@ -345,11 +355,7 @@ void FN(q_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, 
                 const real temp = (real)(p->temp_numerator / (p->temp_offset + (double)(step0 + t)));
                 real fx0 = x0, fx1 = x1;  /* the features of X_t (continuous) */
                 int64_t cx = cell;
-                real m = -INFINITY;
-                for (int64_t a = 0; a < A; ++a) {
-                    qx[a] = k > 0 ? tab[cell * A + a] : x0 * tab[a] + x1 * tab[A + a] + tab[2 * A + a];
-                    if (qx[a] > m) m = qx[a];
-                }
+                const real m = q_values(tab, k, cell, x0, x1, A, qx);
                 real sum = 0;
                 for (int64_t a = 0; a < A; ++a) { probs[a] = EXP((qx[a] - m) / temp); sum += probs[a]; }
                 for (int64_t a = 0; a < A; ++a) probs[a] /= sum;
@@ -358,11 +364,7 @@ void FN(q_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, 
                 real r = crawler_move(p, &pose, &t1, &t2, &bx, (real)(act >> 1), (real)(act & 1), mu0, mu1);
                 RECORD(r)
                 OBSERVE_NEXT
-                real next_max = -INFINITY;
-                for (int64_t a = 0; a < A; ++a) {
-                    qn[a] = k > 0 ? tab[cell * A + a] : x0 * tab[a] + x1 * tab[A + a] + tab[2 * A + a];
-                    if (qn[a] > next_max) next_max = qn[a];
-                }
+                const real next_max = q_values(tab, k, cell, x0, x1, A, qn);
                 real step = ((r + qg * next_max) - qx[act]) * alpha;  /* alpha (r + gamma max Q' - Q) */
                 if (k > 0) tab[cx * A + act] += step;
                 else { tab[act] += step * fx0; tab[A + act] += step * fx1; tab[2 * A + act] += step; }
