@@ -1,6 +1,5 @@
 """The JSJ method (section 4.2.3): a hand-computed sequence, a plain-loop oracle, episode ends, state, validation."""
 
-import io
 
 import pytest
 import torch
@@ -10,15 +9,7 @@ from torchsga.learners import JSJLearner
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_intra_op_thread():
-    """Transcendental kernels (exp, log, softmax, logsigmoid) enter torch's OpenMP pool even for
-    ``[K, 4]`` inputs; on a loaded 2-core machine each call can then wait a scheduler slice
-    (~16 ms) for a descheduled worker. One intra-op thread keeps these tests fast; restored after."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 
 
 class _ScriptedRand:
@@ -167,34 +158,6 @@ def test_episode_end_zeroes_only_that_trials_traces():
     assert (jsj.beta_xa[[0, 2]] != 0).any() and (jsj.beta_x[[0, 2], 0] != 0).all()  # they only visit cell 0
     assert not torch.equal(jsj.q[1], before["q"][1])  # the final step was still evaluated
     assert jsj.k_x[1].sum() == 6
-
-
-@pytest.mark.parametrize("between_act_and_learn", [False, True])
-def test_state_dict_round_trip_continues_bit_identically(between_act_and_learn):
-    K, X = 4, 5
-    g = torch.Generator().manual_seed(3)
-    obs = [torch.nn.functional.one_hot(torch.randint(0, X, (K,), generator=g), X).float() for _ in range(81)]
-    rewards = torch.randn(80, K, generator=g)
-    a = JSJLearner(X, K, seed=1)
-    for t in range(40):
-        a.act(obs[t])
-        a.learn(rewards[t], obs[t + 1])
-    if between_act_and_learn:
-        a.act(obs[40])
-    buf = io.BytesIO()
-    torch.save(a.state_dict(), buf)
-    buf.seek(0)
-    b = JSJLearner(X, K, seed=99)
-    b.load_state_dict(torch.load(buf, weights_only=True))
-    for t in range(40, 80):
-        if not (between_act_and_learn and t == 40):
-            assert torch.equal(a.act(obs[t]), b.act(obs[t]))
-        a.learn(rewards[t], obs[t + 1])
-        b.learn(rewards[t], obs[t + 1])
-    for key, value in a.state_dict().items():
-        if isinstance(value, torch.Tensor):
-            assert torch.equal(value, b.state_dict()[key]), key
-    assert a.step == b.step == 80
 
 
 def test_metrics_and_parameters_are_per_trial():

@@ -1,5 +1,6 @@
 """Across methods: every learner batches K independent trials, and each one learns on an exact POMDP."""
 
+import io
 import math
 
 import pytest
@@ -12,15 +13,7 @@ from torchsga.learners import JSJLearner, Learner, LinearQLearner, SGALearner, T
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_intra_op_thread():
-    """Transcendental kernels (exp, log, softmax, logsigmoid) enter torch's OpenMP pool even for
-    ``[K, 4]`` inputs; on a loaded 2-core machine each call can then wait a scheduler slice
-    (~16 ms) for a descheduled worker. One intra-op thread keeps these tests fast; restored after."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 
 
 class _ScriptedRand:
@@ -167,3 +160,34 @@ def test_the_same_margin_does_not_credit_the_uniform_random_policy():
     mean, se = means.mean().item(), means.std().item() / math.sqrt(K)
     assert abs(mean - uniform) < 4 * se  # the simulation agrees with the exact value...
     assert not mean - 4 * se > uniform  # ...and the test above would reject a learner that learns nothing
+
+
+@pytest.mark.parametrize("cls", [TabularQLearner, LinearQLearner, JSJLearner])
+@pytest.mark.parametrize("between_act_and_learn", [False, True])
+def test_state_dict_round_trip_continues_bit_identically(cls, between_act_and_learn):
+    K, X = 4, 6
+    g = torch.Generator().manual_seed(3)
+    obs = [torch.nn.functional.one_hot(torch.randint(0, X, (K,), generator=g), X).float() for _ in range(81)]
+    rewards = torch.randn(80, K, generator=g)
+    a = cls(X, K, seed=1)
+    for t in range(40):
+        a.act(obs[t])
+        a.learn(rewards[t], obs[t + 1])
+    if between_act_and_learn:
+        a.act(obs[40])
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b = cls(X, K, seed=99)
+    b.load_state_dict(torch.load(buf, weights_only=True))
+    for t in range(40, 80):
+        if not (between_act_and_learn and t == 40):
+            assert torch.equal(a.act(obs[t]), b.act(obs[t]))
+        a.learn(rewards[t], obs[t + 1])
+        b.learn(rewards[t], obs[t + 1])
+        for key, value in a.state_dict().items():  # every tensor of the state, at every step
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(value, b.state_dict()[key]), (t, key)
+    assert a.step == b.step == 80
+    fresh = cls(X, K, seed=1).state_dict()  # and the state did move: a restored learner is not a fresh one
+    assert any(not torch.equal(v, a.state_dict()[k]) for k, v in fresh.items() if isinstance(v, torch.Tensor))

@@ -1,6 +1,5 @@
 """Tabular and linear Q-learning (section 4.2.2): hand-computed updates, Boltzmann draws, state, validation."""
 
-import io
 import math
 
 import pytest
@@ -11,15 +10,7 @@ from torchsga.learners import BoltzmannSchedule, LinearQLearner, TabularQLearner
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_intra_op_thread():
-    """Transcendental kernels (exp, log, softmax, logsigmoid) enter torch's OpenMP pool even for
-    ``[K, 4]`` inputs; on a loaded 2-core machine each call can then wait a scheduler slice
-    (~16 ms) for a descheduled worker. One intra-op thread keeps these tests fast; restored after."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 
 
 GREEDY = 1e-3  # a constant temperature so small that every action below is the greedy one
@@ -130,35 +121,6 @@ def test_large_q_values_do_not_overflow():
     learner.table.fill_(1e6)
     learner.table[:, 0, 2] = 1e6 + 1
     assert learner.act(torch.ones(3, 1)).tolist() == [2, 2, 2]
-
-
-@pytest.mark.parametrize("cls", [TabularQLearner, LinearQLearner])
-@pytest.mark.parametrize("between_act_and_learn", [False, True])
-def test_state_dict_round_trip_continues_bit_identically(cls, between_act_and_learn):
-    K, X = 4, 6
-    g = torch.Generator().manual_seed(3)
-    obs = [torch.nn.functional.one_hot(torch.randint(0, X, (K,), generator=g), X).float() for _ in range(81)]
-    rewards = torch.randn(80, K, generator=g)
-    a = cls(X, K, seed=1)
-    for t in range(40):
-        a.act(obs[t])
-        a.learn(rewards[t], obs[t + 1])
-    if between_act_and_learn:
-        a.act(obs[40])
-    buf = io.BytesIO()
-    torch.save(a.state_dict(), buf)
-    buf.seek(0)
-    b = cls(X, K, seed=99)
-    b.load_state_dict(torch.load(buf, weights_only=True))
-    for t in range(40, 80):
-        if not (between_act_and_learn and t == 40):
-            assert torch.equal(a.act(obs[t]), b.act(obs[t]))
-        a.learn(rewards[t], obs[t + 1])
-        b.learn(rewards[t], obs[t + 1])
-        assert torch.equal(a.table, b.table)
-    assert a.step == b.step == 80
-    fresh = cls(X, K, seed=1)
-    assert not torch.equal(fresh.table, a.table)
 
 
 def test_same_seed_same_run_and_global_rng_untouched():

@@ -1,0 +1,16 @@
+"""Fixtures shared by the test modules."""
+
+import pytest
+import torch
+
+
+@pytest.fixture
+def one_intra_op_thread():
+    """Transcendental kernels (exp, log, softmax, logsigmoid) enter torch's OpenMP pool even for
+    ``[K, 4]`` inputs; on a loaded 2-core machine each call can then wait a scheduler slice
+    (~16 ms) for a descheduled worker. One intra-op thread keeps these tests fast; restored after.
+    Modules use it with ``pytestmark = pytest.mark.usefixtures("one_intra_op_thread")``."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
