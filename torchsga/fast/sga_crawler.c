@@ -95,8 +95,10 @@ static void normal_pair(uint64_t *s, real *z0, real *z1) {  /* Marsaglia's polar
 static inline void small_sincos(real x, real *sn, real *cs) {
     if (FABS(x) >= (real)0.1) { *sn = SIN(x); *cs = COS(x); return; }
     real x2 = x * x;
-    *sn = x * (1 - x2 / 6 * (1 - x2 / 20 * (1 - x2 / 42 * (1 - x2 / 72 * (1 - x2 / 110)))));
-    *cs = 1 - x2 / 2 * (1 - x2 / 12 * (1 - x2 / 30 * (1 - x2 / 56 * (1 - x2 / 90 * (1 - x2 / 132)))));
+#define R(n) ((real)(1.0 / (n)))  /* multiply by reciprocals: a division costs several multiplications */
+    *sn = x * (1 - x2 * R(6) * (1 - x2 * R(20) * (1 - x2 * R(42) * (1 - x2 * R(72) * (1 - x2 * R(110))))));
+    *cs = 1 - x2 * R(2) * (1 - x2 * R(12) * (1 - x2 * R(30) * (1 - x2 * R(56) * (1 - x2 * R(90) * (1 - x2 * R(132))))));
+#undef R
 }
 
 /* The arm's trigonometry at one pose: cos and sin of theta1 and of theta1 + theta2. */
