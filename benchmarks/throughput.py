@@ -7,8 +7,8 @@ Four ways of running crawler model v1 (+ SGA at 16 cells), side by side in one p
 - fast:    the fused fast path (C kernel, ``torchsga.fast``), ``Runner``;
 - numpy:   benchmarks/numpy_sga.py, the same loop in plain NumPy (one core, float32).
 
-Each figure is the median of ``--reps`` repetitions, each long enough to take about
-``--seconds``. Run:
+Each figure is the median of ``--reps`` rounds; a round times every method once (about
+``--seconds`` each), and the ratio to NumPy is the median of the ratios within a round. Run:
 
     python benchmarks/throughput.py
 """
@@ -90,21 +90,21 @@ def main() -> None:
         torch.set_num_threads(a.threads)
     print(f"machine: {platform.machine()}, {_cpu_name()}, {os.cpu_count()} cores; torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads; python {platform.python_version()}")
-    print(f"median of {a.reps} repetitions of ~{a.seconds:g} s each; crawler model v1, SGA at 16 cells, float32\n")
+    print(f"median of {a.reps} rounds, each timing every method for ~{a.seconds:g} s; ratios within a round; "
+          "crawler model v1, SGA at 16 cells, float32\n")
     header = f"{'K':>6} {'method':>8} {'agent-steps/s':>15} {'us/step':>10} {'x numpy':>8}"
     print(header)
     print("-" * len(header))
     for K in a.trials:
         cases = make_cases(K)
-        rates = {}
-        for name, fn in cases.items():
-            steps = _calibrate(fn, a.seconds)
-            times = [_time(fn, steps) for _ in range(a.reps)]
-            dt = statistics.median(times)
-            rates[name] = (K * steps / dt, dt / steps * 1e6)
-        for name, (rate, us) in rates.items():
-            ratio = rate / rates["numpy"][0]
-            print(f"{K:>6} {name:>8} {rate:>15,.0f} {us:>10.1f} {ratio:>7.2f}x")
+        steps = {name: _calibrate(fn, a.seconds) for name, fn in cases.items()}
+        # Round-robin: each round times every method once, so a change in the machine's speed
+        # (it is shared) hits all methods alike; the ratio to NumPy is taken within each round.
+        rounds = [{name: K * steps[name] / _time(fn, steps[name]) for name, fn in cases.items()} for _ in range(a.reps)]
+        for name in cases:
+            rate = statistics.median(r[name] for r in rounds)
+            ratio = statistics.median(r[name] / r["numpy"] for r in rounds)
+            print(f"{K:>6} {name:>8} {rate:>15,.0f} {K / rate * 1e6:>10.1f} {ratio:>7.2f}x")
         print()
 
 

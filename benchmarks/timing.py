@@ -22,6 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from torchsga.experiment.runner import HISTORY_RECORDS
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # Runs train.py's main() in this process and prints its own peak RSS (ru_maxrss is in KiB on Linux).
@@ -75,11 +77,9 @@ def main() -> None:
             small = results["python train.py --steps 10000 (memory)"]["maxrss_kib"] / 1024
             big = results["python train.py --steps 1000000 (memory)"]["maxrss_kib"] / 1024
             curves = (1_000_000 - 10_000) / 100 * 100 * 8 / 2**20  # bins x trials x float64
-            history = (1_000_000 - 10_000) / 100 * 9 * 8 / 2**20  # log records x 9 scalars (SGA) x float64
-            print(f"\npeak RSS, 1,000,000 steps minus 10,000 steps: {big - small:.1f} MiB. What the long run keeps "
-                  f"more: binned curves {curves:.1f} MiB + logged scalar history {history:.1f} MiB = "
-                  f"{curves + history:.1f} MiB ({'within' if big - small <= curves + history else 'OVER'} that; "
-                  f"{'within' if big - small <= curves else 'over'} the curves alone)")
+            print(f"\npeak RSS, 1,000,000 steps minus 10,000 steps: {big - small:.1f} MiB; the binned curves of the "
+                  f"990,000 more steps: {curves:.1f} MiB ({'within' if big - small <= curves else 'OVER'} that). "
+                  f"The logged-scalar history is bounded ({HISTORY_RECORDS:,} records), so it adds nothing.")
 
 
 if __name__ == "__main__":

@@ -93,27 +93,50 @@ class BinnedCurve:
 
 class ScalarHistory:
     """The scalars logged at each interval (``{"step": s, tag: value, ...}``), stored compactly as
-    one float64 row per record, so a run of a million steps keeps a few MB, not a list of dicts.
+    one float64 row per record, not as a list of dicts.
+
+    With ``max_records`` (even, >= 2) the history is bounded: it keeps every ``stride``-th record
+    offered, ``stride`` starting at 1, and when ``max_records`` are stored it drops every other
+    one and doubles ``stride``. What it keeps is then always the records ``0, stride, 2 stride,
+    ...`` of everything offered, in a buffer of ``max_records`` rows allocated once, so its memory
+    does not grow with the run. Without it, every record is kept (the buffer grows by doubling).
 
     Behaves as a sequence of dicts: ``len(h)``, ``h[i]``, ``for rec in h``.
     """
 
-    def __init__(self, capacity: int = 64) -> None:
+    def __init__(self, capacity: int = 64, max_records: int | None = None) -> None:
+        if max_records is not None and (isinstance(max_records, bool) or not isinstance(max_records, int)
+                                        or max_records < 2 or max_records % 2):
+            raise ValueError(f"Invalid max_records value: {max_records!r} (expected an even int >= 2, or None)")
         self.tags: list[str] = []
-        self._capacity = max(1, capacity)
+        self.max_records = max_records
+        self._capacity = max_records if max_records is not None else max(1, capacity)
         self._store = torch.empty(0, 0, dtype=torch.float64)
         self._n = 0
+        self.stride = 1  # the records kept are every stride-th of those offered
+        self._offered = 0
 
     def append(self, record: dict[str, float]) -> None:
         if not self.tags:
             self.tags = list(record)
-            self._store = torch.empty(self._capacity, len(self.tags), dtype=torch.float64)
+            # bounded: allocated (and touched) once, whatever the run's length
+            alloc = torch.zeros if self.max_records is not None else torch.empty
+            self._store = alloc(self._capacity, len(self.tags), dtype=torch.float64)
         if list(record) != self.tags:
             raise ValueError(f"record tags {list(record)} differ from the history's {self.tags}")
+        index = self._offered
+        self._offered += 1
+        if index % self.stride:
+            return
         if self._n == self._store.shape[0]:
-            grown = torch.empty(2 * self._n, len(self.tags), dtype=torch.float64)
-            grown[: self._n] = self._store
-            self._store = grown
+            if self.max_records is not None:  # thin: keep records 0, 2 stride, 4 stride, ... (index is one of them)
+                half = self._n // 2
+                self._store[:half] = self._store[0 : self._n : 2].clone()
+                self._n, self.stride = half, 2 * self.stride
+            else:
+                grown = torch.empty(2 * self._n, len(self.tags), dtype=torch.float64)
+                grown[: self._n] = self._store
+                self._store = grown
         self._store[self._n] = torch.tensor([float(record[t]) for t in self.tags], dtype=torch.float64)
         self._n += 1
 
@@ -135,11 +158,18 @@ class ScalarHistory:
         return self._store[: self._n, self.tags.index(tag)].clone()
 
     def state_dict(self) -> dict[str, Any]:
-        return {"tags": list(self.tags), "values": self._store[: self._n].clone()}
+        return {"tags": list(self.tags), "values": self._store[: self._n].clone(), "stride": self.stride,
+                "offered": self._offered}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.tags = list(state["tags"])
         values = state["values"]
-        self._store = torch.empty(max(64, values.shape[0]), len(self.tags), dtype=torch.float64)
-        self._store[: values.shape[0]] = values
-        self._n = values.shape[0]
+        n = values.shape[0]
+        if self.max_records is not None and n > self.max_records:
+            raise ValueError(f"the history holds {n} records, more than max_records={self.max_records}")
+        self.tags = list(state["tags"])
+        rows = self.max_records if self.max_records is not None else max(64, n)
+        self._store = torch.zeros(rows, len(self.tags), dtype=torch.float64)
+        self._store[:n] = values
+        self._n = n
+        self.stride = int(state.get("stride", 1))
+        self._offered = int(state.get("offered", n))

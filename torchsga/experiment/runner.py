@@ -29,7 +29,11 @@ from torchsga.experiment.curve import BinnedCurve, ScalarHistory
 from torchsga.experiment.factory import make_env, make_learner, resolve_device
 from torchsga.stats import mean_ci
 
-__all__ = ["Runner", "RunResult", "RunInterrupted", "run"]
+__all__ = ["Runner", "RunResult", "RunInterrupted", "run", "HISTORY_RECORDS"]
+
+#: At most this many logged records stay in :attr:`RunResult.history` (one per ``log_interval``,
+#: thinned to every 2nd, 4th, ... record on longer runs, so memory stays flat); TensorBoard gets them all.
+HISTORY_RECORDS = 1024
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -147,7 +151,7 @@ class RunResult:
     final_ci: float
     wall_time: float
     run_dir: Path | None
-    history: ScalarHistory = field(default_factory=ScalarHistory)
+    history: ScalarHistory = field(default_factory=ScalarHistory)  # logged scalars, thinned past HISTORY_RECORDS
     files: dict[str, Path] = field(default_factory=dict)
 
     def summary(self) -> str:
@@ -191,7 +195,7 @@ def run(
             runner.load_state_dict(ckpt)
         except (KeyError, TypeError, ValueError, RuntimeError) as e:
             raise CheckpointError(f"Checkpoint {config.resume} does not fit this run ({type(e).__name__}: {e})") from None
-    history = ScalarHistory(capacity=min(config.steps // config.log_interval + 2, 2**20))
+    history = ScalarHistory(max_records=HISTORY_RECORDS)
     if ckpt is not None:
         history.load_state_dict(ckpt["history"])
 
@@ -344,8 +348,8 @@ def _write_curve_csv(path: Path, steps: Tensor, curve: Tensor) -> Path:
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["step", "mean_reward", "ci95_low", "ci95_high"])
-        for start in range(0, steps.numel(), 4096):  # in chunks: no list of every row at once
-            part = slice(start, start + 4096)
+        for start in range(0, steps.numel(), 512):  # in chunks: no list of every row at once
+            part = slice(start, start + 512)
             for row in zip(steps[part].tolist(), mean[part].tolist(), lo[part].tolist(), hi[part].tolist()):
                 w.writerow([row[0], *(f"{v:.6g}" for v in row[1:])])
     return path

@@ -19,7 +19,7 @@ def curve_band(curve: Tensor, level: float = 0.95) -> tuple[Tensor, Tensor, Tens
     (Student-t interval across the ``K`` trials)."""
     K = curve.shape[1]
     # in blocks of bins, so that a long curve never needs a temporary as large as itself
-    parts = [(c.double().mean(1), c.double().std(1) if K > 1 else None) for c in curve.split(4096)]
+    parts = [(c.double().mean(1), c.double().std(1) if K > 1 else None) for c in curve.split(512)]
     mean = torch.cat([m for m, _ in parts]) if parts else torch.zeros(0, dtype=torch.float64)
     if K < 2:
         return mean, mean, mean
@@ -45,7 +45,7 @@ def plot_learning_curves(
     title: str = "",
     ylabel: str = "mean reward per step",
     xlabel: str = "step",
-    max_points: int = 2000,
+    max_points: int = 500,
 ) -> Any:
     """Plot ``{label: (bin_end_steps [n_bins], per-trial curve [n_bins, K])}`` as mean lines with
     95% bands; save a PNG to ``path`` if given. Returns the matplotlib figure. Curves longer than

@@ -1,0 +1,99 @@
+"""The run's in-memory records: the bounded scalar history (flat memory on long runs)."""
+
+import pytest
+import torch
+
+from torchsga.experiment import Config, run
+from torchsga.experiment import runner as runner_module
+from torchsga.experiment.curve import ScalarHistory
+
+
+def _offer(h: ScalarHistory, start: int, stop: int) -> None:
+    for i in range(start, stop):
+        h.append({"step": i, "value": 0.5 * i})
+
+
+@pytest.mark.parametrize("offered", [1, 63, 64, 65, 128, 129, 1000, 4097])
+def test_bounded_history_keeps_every_stride_th_record(offered):
+    h = ScalarHistory(max_records=64)
+    _offer(h, 0, offered)
+    stride = h.stride
+    kept = list(range(0, offered, stride))
+    assert [rec["step"] for rec in h] == kept
+    assert [rec["value"] for rec in h] == [0.5 * i for i in kept]
+    assert len(h) <= 64 and (stride == 1 or len(h) > 32)  # never full, never more thinned than needed
+    assert stride & (stride - 1) == 0  # a power of two
+
+
+def test_bounded_history_allocates_once():
+    h = ScalarHistory(max_records=16)
+    _offer(h, 0, 1)
+    ptr, rows = h._store.data_ptr(), h._store.shape[0]
+    _offer(h, 1, 10_000)
+    assert (h._store.data_ptr(), h._store.shape[0]) == (ptr, rows) == (ptr, 16)
+    assert h.stride == 1024 and len(h) == 10  # records 0, 1024, ..., 9216
+
+
+def test_unbounded_history_keeps_everything():
+    h = ScalarHistory(capacity=4)
+    _offer(h, 0, 1000)
+    assert h.stride == 1 and [rec["step"] for rec in h] == list(range(1000))
+
+
+def test_bounded_history_state_dict_continues_exactly():
+    full = ScalarHistory(max_records=32)
+    _offer(full, 0, 777)
+    first = ScalarHistory(max_records=32)
+    _offer(first, 0, 300)
+    resumed = ScalarHistory(max_records=32)
+    resumed.load_state_dict(first.state_dict())
+    _offer(resumed, 300, 777)
+    assert resumed.stride == full.stride and list(resumed) == list(full)
+    with pytest.raises(ValueError, match="holds 20 records, more than max_records=8"):
+        small = ScalarHistory(max_records=40)
+        _offer(small, 0, 20)
+        ScalarHistory(max_records=8).load_state_dict(small.state_dict())
+
+
+@pytest.mark.parametrize("bad", [0, 1, 3, -2, 2.0, True, "8"])
+def test_bounded_history_rejects_bad_max_records(bad):
+    with pytest.raises(ValueError, match=r"Invalid max_records value: .*expected an even int >= 2"):
+        ScalarHistory(max_records=bad)
+
+
+def test_run_history_is_thinned_past_the_bound_and_tensorboard_is_not(tmp_path, monkeypatch):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    monkeypatch.setattr(runner_module, "HISTORY_RECORDS", 8)
+    cfg = Config(trials=4, steps=200, log_interval=10, logdir=str(tmp_path), run_name="r", progress=False)
+    result = run(cfg)
+    # 20 records offered to a history of 8: stride 4 keeps steps 10, 50, 90, ..., 170
+    assert result.history.stride == 4
+    assert [rec["step"] for rec in result.history] == list(range(10, 201, 40))
+    acc = EventAccumulator(str(tmp_path / "r"), size_guidance={"scalars": 0})
+    acc.Reload()
+    events = acc.Scalars("charts/mean_reward")
+    assert [e.step for e in events] == list(range(10, 201, 10))
+    logged = {e.step: e.value for e in events}
+    for rec in result.history:
+        assert logged[rec["step"]] == pytest.approx(rec["charts/mean_reward"], rel=1e-6)
+    assert torch.isfinite(result.history.column("charts/mean_reward")).all()
+
+
+def test_long_curves_are_plotted_from_means_of_adjacent_bins():
+    pytest.importorskip("matplotlib")
+    import matplotlib.pyplot as plt
+
+    from torchsga.plots import plot_learning_curves
+    from torchsga.plots.curves import _coarsen
+
+    n, K = 10_001, 3
+    steps = torch.arange(1, n + 1) * 100
+    curve = torch.arange(n * K, dtype=torch.float64).view(n, K)
+    xs, coarse = _coarsen(steps, curve, 500)
+    g = 21  # ceil(10,001 / 500): 476 whole groups; the last 5 bins, a partial group, are dropped
+    assert coarse.shape == (476, K) and xs.tolist() == (torch.arange(1, 477) * g * 100).tolist()
+    assert torch.equal(coarse[7], curve[7 * g : 8 * g].mean(0))
+    fig = plot_learning_curves({"run": (steps, curve)})
+    assert len(fig.axes[0].lines[0].get_xdata()) == 476
+    plt.close(fig)
