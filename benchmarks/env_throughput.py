@@ -31,6 +31,14 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+def load_average() -> str:
+    """``os.getloadavg()`` as ``"1.23, 1.50, 1.61"`` (``"n/a"`` where the platform has none)."""
+    try:
+        return ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    except (AttributeError, OSError):
+        return "n/a"
+
+
 def steps_per_second(num_envs: int, steps: int, reps: int, observation: int | str, dtype: torch.dtype, device: str) -> list[float]:
     env = Crawler(num_envs, observation=observation, seed=0, dtype=dtype, device=device)
     env.reset()
@@ -66,7 +74,8 @@ def main() -> None:
     observation = args.observation if args.observation == "continuous" else int(args.observation)
     dtype = getattr(torch, args.dtype)
 
-    print(f"machine: {cpu_name()}, {os.cpu_count()} CPUs, {platform.system()} {platform.release()}")
+    print(f"machine: {cpu_name()}, {os.cpu_count()} CPUs, {platform.system()} {platform.release()}, "
+          f"load average (1, 5, 15 min) at start: {load_average()}")
     print(f"torch {torch.__version__}, torch threads: {torch.get_num_threads()}, device: {args.device}")
     print(f"observation={observation!r}, dtype={args.dtype}, {args.reps} reps, median (min..max)")
     for n in args.num_envs:

@@ -91,6 +91,8 @@ class Crawler:
     - ``noise_std``: sensor noise standard deviation in degrees (1.0).
     - ``substeps``: parts a step's motion is cut into for the contact test (8).
     - ``device``, ``dtype``: where and in which floating dtype the state lives (CPU, float32).
+      ``device`` is a ``str``, ``torch.device`` or index; an unknown or unavailable one (e.g.
+      ``"cuda"`` without CUDA) raises ``ValueError`` naming it.
     - ``seed``: seeds the env's own ``torch.Generator``; ``None`` seeds it from the OS. The
       global RNG is never used.
     - ``max_steps``: episode length for truncation; ``None`` (default) never truncates.
@@ -140,7 +142,7 @@ class Crawler:
         )
         self.num_envs = int(num_envs)
         self.dtype = dtype
-        self.device = torch.empty(0, device=device).device  # normalizes "cuda" to "cuda:0"
+        self.device = _check_device(device)
         self.generator = torch.Generator(device=self.device)
         if seed is None:
             self.generator.seed()
@@ -315,6 +317,27 @@ def _check_seed(seed: object) -> None:
         return
     if not isinstance(seed, numbers.Integral) or isinstance(seed, bool) or not 0 <= seed < 2**64:
         raise ValueError(f"Invalid seed value: {seed!r} (expected None or an int in [0, 2**64))")
+
+
+def _check_device(device: object) -> torch.device:
+    """``device`` as a usable ``torch.device`` (``"cuda"`` normalized to ``"cuda:0"``, None: torch's
+    default device); a ``ValueError`` naming the value for a bad or unavailable one."""
+    bad = ValueError(f"Invalid device value: {device!r} (expected a torch device such as 'cpu' or 'cuda')")
+    if device is not None and (isinstance(device, bool) or not isinstance(device, (str, torch.device, int))):
+        raise bad
+    try:
+        parsed = None if device is None else torch.device(device)
+    except (RuntimeError, TypeError):
+        raise bad from None
+    try:
+        return torch.empty(0, device=parsed).device
+    except (RuntimeError, AssertionError, NotImplementedError) as err:  # e.g. "Torch not compiled with CUDA enabled"
+        reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        reason = reason if len(reason) <= 120 else reason.split(". ")[0][:120]
+        raise ValueError(
+            f"Invalid device value: {device!r} (a torch device, but not usable here: {reason}; expected an "
+            f"available device such as 'cpu')"
+        ) from err
 
 
 def scripted_gait(

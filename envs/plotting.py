@@ -1,6 +1,8 @@
 """Pictures of the crawler (the ``plot`` extra; matplotlib is imported inside the functions only).
 
 - :func:`draw_crawler`: the robot (body, arm, tip) in one state onto a matplotlib ``Axes``;
+- :func:`plot_state`: one state as a picture (body, arm and ground, the angles labelled), saved
+  as PNG on request;
 - :func:`plot_trajectory`: successive arm poses of one env along the ground over a window of
   steps, in the style of the paper's Figures 11 and 17;
 - :func:`plot_contact_map`: the joint-angle plane with the contact region (``ty <= 0``) and a
@@ -9,7 +11,8 @@
 
 The pictures in ``docs/img/`` come from::
 
-    python -m envs.plotting --out docs/img/crawler_gait.png --contact-out docs/img/crawler_contact.png
+    python -m envs.plotting --out docs/img/crawler_gait.png --contact-out docs/img/crawler_contact.png \
+        --state-out docs/img/crawler_state.png
 
 Body size is not part of the model (only the joint's position on it is); pictures draw a
 ``body_size = (32, 24)`` box with the joint on its front face.
@@ -18,6 +21,9 @@ Body size is not part of the model (only the joint's position on it is); picture
 from __future__ import annotations
 
 import argparse
+import math
+import numbers
+import os
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -28,7 +34,9 @@ from torch import Tensor
 from envs._crawler_core import CrawlerParams, elbow_position, in_contact, tip_position
 from envs.crawler import Crawler, scripted_gait
 
-__all__ = ["draw_crawler", "plot_trajectory", "plot_contact_map", "record_trajectory", "render_rgb", "main"]
+__all__ = [
+    "draw_crawler", "plot_state", "plot_trajectory", "plot_contact_map", "record_trajectory", "render_rgb", "main",
+]
 
 BODY_SIZE = (32.0, 24.0)
 
@@ -112,8 +120,9 @@ def plot_trajectory(
     """Successive arm poses of one env along the ground (the paper's Figures 11 and 17).
 
     ``thetas [T, 2]`` and ``body_xs [T]`` are the poses to draw (e.g. from
-    :func:`record_trajectory`). Arms are coloured from early (light) to late (dark); the body is
-    drawn at the first and last pose; the tip's path is dotted. Returns the figure.
+    :func:`record_trajectory`). Arms are coloured along viridis from early (dark purple) to
+    late (light yellow-green); the body is drawn at the first and last pose; the tip's path is
+    dotted. Returns the figure.
     """
     from matplotlib import colormaps
 
@@ -138,6 +147,81 @@ def plot_trajectory(
     ax.set_ylim(-6, top + 4)
     ax.set_title(title or f"{n - 1} steps: body moved {body_xs[-1] - body_xs[0]:+.1f}")
     return fig if fig is not None else ax.figure
+
+
+def plot_state(
+    params: CrawlerParams | Crawler,
+    theta: Tensor | Sequence[float] | None = None,
+    body_x: float | None = None,
+    *,
+    index: int = 0,
+    path: str | os.PathLike[str] | None = None,
+    ax: Any = None,
+    title: str | None = None,
+    body_size: tuple[float, float] = BODY_SIZE,
+    dpi: int = 120,
+) -> Any:
+    """One state of the robot: body, arm, tip (red when touching) and the ground, ``theta1`` and
+    ``theta2`` written next to their joints, the tip's height and contact in the title.
+
+    ``params`` is a :class:`CrawlerParams` (then ``theta = (theta1, theta2)`` in degrees is
+    required and ``body_x`` defaults to 0) or a :class:`Crawler` after ``reset()`` (then
+    ``theta`` and ``body_x`` default to env ``index``'s true state). Angles outside the joint
+    limits are refused. ``path``: also save the figure there as PNG (at ``dpi``). Returns the
+    figure.
+    """
+    if isinstance(params, Crawler):
+        env = params
+        if not isinstance(index, numbers.Integral) or isinstance(index, bool) or not 0 <= index < env.num_envs:
+            raise ValueError(f"Invalid index value: {index!r} (expected an int in [0, {env.num_envs}))")
+        params = env.params
+        theta = env.theta[index] if theta is None else theta
+        body_x = float(env.body_x[index]) if body_x is None else body_x
+    elif not isinstance(params, CrawlerParams):
+        raise TypeError(f"Invalid params value: {params!r} (expected a CrawlerParams or a Crawler)")
+    if theta is None:
+        raise ValueError("Invalid theta value: None (expected (theta1, theta2) in degrees; only a Crawler supplies its own)")
+    try:
+        th = torch.as_tensor(theta, dtype=torch.float64).detach().cpu()
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"Invalid theta value: {theta!r} (expected (theta1, theta2) in degrees)") from None
+    if th.shape != (2,) or not bool(torch.isfinite(th).all()):
+        raise ValueError(f"Invalid theta value: {theta!r} (expected two finite angles (theta1, theta2) in degrees)")
+    lo, hi = params.theta_min, params.theta_max
+    if not all(lo[j] <= float(th[j]) <= hi[j] for j in range(2)):
+        raise ValueError(
+            f"Invalid theta value: {tuple(th.tolist())} (expected angles within the joint limits "
+            f"theta1 in [{lo[0]}, {hi[0]}], theta2 in [{lo[1]}, {hi[1]}])"
+        )
+    body_x = 0.0 if body_x is None else body_x
+    if isinstance(body_x, Tensor) and body_x.numel() == 1:
+        body_x = body_x.item()
+    if not isinstance(body_x, numbers.Real) or isinstance(body_x, bool) or not math.isfinite(body_x):
+        raise ValueError(f"Invalid body_x value: {body_x!r} (expected a finite real number)")
+    body_x = float(body_x)
+
+    fig = None
+    if ax is None:
+        fig = _figure((6, 3.2))
+        ax = fig.subplots()
+    draw_crawler(ax, params, th, body_x, body_size=body_size)
+    pts = _points(params, th, body_x)
+    t1, t2 = th.tolist()
+    ax.annotate(f"theta1 = {t1:.1f}", pts[0], xytext=(4, 6), textcoords="offset points", ha="left", fontsize=8)
+    ax.annotate(f"theta2 = {t2:.1f}", pts[1], xytext=(4, 6), textcoords="offset points", ha="left", fontsize=8)
+    ty = float(tip_position(params, th)[1])
+    touching = bool(in_contact(params, th))
+    reach = params.joint_x + params.upper_arm + params.forearm
+    _ground(ax, body_x - 4, body_x + reach + 4)
+    ax.set_ylim(-6, max(body_size[1], pts[:, 1].max()) + 8)
+    ax.set_title(title or (
+        f"theta = ({t1:.1f}, {t2:.1f}) deg, body_x = {body_x:.1f}: tip at height {ty:+.1f}, "
+        f"{'touching the ground' if touching else 'in the air'}"
+    ), fontsize=10)
+    fig = fig if fig is not None else ax.figure
+    if path is not None:
+        fig.savefig(path, dpi=dpi)
+    return fig
 
 
 def plot_contact_map(params: CrawlerParams, k: int | None = 4, *, ax: Any = None, resolution: int = 300) -> Any:
@@ -181,39 +265,49 @@ def render_rgb(params: CrawlerParams, theta: Tensor | Sequence[float], body_x: f
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """``python -m envs.plotting --out PATH``: a trajectory picture of the scripted gait."""
+    """``python -m envs.plotting --out PATH``: a trajectory picture of the scripted gait (and, on
+    request, the contact region and one state)."""
     parser = argparse.ArgumentParser(description=main.__doc__)
-    parser.add_argument("--out", required=True, help="PNG path for the trajectory picture")
+    parser.add_argument("--out", help="PNG path for the trajectory picture")
     parser.add_argument("--contact-out", help="PNG path for the contact-region picture (optional)")
+    parser.add_argument("--state-out", help="PNG path for a picture of one state, --theta and --body-x (optional)")
+    parser.add_argument("--theta", type=float, nargs=2, default=(0.0, -90.0), metavar=("THETA1", "THETA2"),
+                        help="joint angles in degrees for --state-out")
+    parser.add_argument("--body-x", type=float, default=0.0, help="body position for --state-out")
     parser.add_argument("--policy", choices=("gait", "random"), default="gait", help="which policy to draw")
     parser.add_argument("--warmup", type=int, default=10, help="steps run before the window")
     parser.add_argument("--steps", type=int, default=24, help="steps in the drawn window")
     parser.add_argument("--cells", type=int, default=4, help="k for the contact-region grid")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    if not (args.out or args.contact_out or args.state_out):
+        parser.error("nothing to write: give --out, --contact-out and/or --state-out")
 
     env = Crawler(1, seed=args.seed, dtype=torch.float64)
-    env.reset()
-    if args.policy == "gait":
-        def policy(obs: Tensor | None, e: Crawler) -> Tensor:
-            return scripted_gait(e.theta)
-    else:
-        g = torch.Generator().manual_seed(args.seed)
+    if args.out:
+        env.reset()
+        if args.policy == "gait":
+            def policy(obs: Tensor | None, e: Crawler) -> Tensor:
+                return scripted_gait(e.theta)
+        else:
+            g = torch.Generator().manual_seed(args.seed)
 
-        def policy(obs: Tensor | None, e: Crawler) -> Tensor:
-            return torch.randint(0, 4, (e.num_envs,), generator=g)
-    record_trajectory(env, policy, args.warmup)
-    thetas, xs = record_trajectory(env, policy, args.steps)
-    fig = plot_trajectory(env.params, thetas, xs, title=(
-        f"{'scripted gait' if args.policy == 'gait' else 'random policy'}, steps {args.warmup}..{args.warmup + args.steps}"
-        f" (seed {args.seed}): body moved {xs[-1] - xs[0]:+.1f}"
-    ))
-    fig.savefig(args.out, dpi=120)
-    print(f"wrote {args.out}")
+            def policy(obs: Tensor | None, e: Crawler) -> Tensor:
+                return torch.randint(0, 4, (e.num_envs,), generator=g)
+        record_trajectory(env, policy, args.warmup)
+        thetas, xs = record_trajectory(env, policy, args.steps)
+        fig = plot_trajectory(env.params, thetas, xs, title=(
+            f"{'scripted gait' if args.policy == 'gait' else 'random policy'}, steps {args.warmup}..{args.warmup + args.steps}"
+            f" (seed {args.seed}): body moved {xs[-1] - xs[0]:+.1f}"
+        ))
+        fig.savefig(args.out, dpi=120)
+        print(f"wrote {args.out}")
     if args.contact_out:
         plot_contact_map(env.params, args.cells).savefig(args.contact_out, dpi=120)
         print(f"wrote {args.contact_out}")
-
+    if args.state_out:
+        plot_state(env.params, args.theta, args.body_x, path=args.state_out)
+        print(f"wrote {args.state_out}")
 
 if __name__ == "__main__":
     main()

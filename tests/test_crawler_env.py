@@ -277,6 +277,9 @@ def test_invalid_actions(action, error, match):
         (dict(substeps=0), ValueError, r"Invalid substeps value: 0 \(expected an int >= 1\)"),
         (dict(substeps=2.0), ValueError, r"Invalid substeps value: 2.0"),
         (dict(max_steps=0), ValueError, r"Invalid max_steps value: 0 \(expected an int >= 1 or None\)"),
+        (dict(max_steps=2.5), ValueError, r"Invalid max_steps value: 2.5 \(expected an int >= 1 or None\)"),
+        (dict(device="foo"), ValueError, r"Invalid device value: 'foo' \(expected a torch device such as 'cpu' or 'cuda'\)"),
+        (dict(device=1.5), ValueError, r"Invalid device value: 1.5 \(expected a torch device"),
         (dict(dtype=torch.int64), ValueError, r"Invalid dtype value: torch.int64 \(expected a floating dtype"),
         (dict(seed=-1), ValueError, r"Invalid seed value: -1 \(expected None or an int in \[0, 2\*\*64\)\)"),
         (dict(seed="7"), ValueError, r"Invalid seed value: '7'"),
@@ -293,6 +296,16 @@ def test_invalid_constructor_arguments(kwargs, error, match):
     kwargs = {"num_envs": 2, **kwargs}
     with pytest.raises(error, match=match):
         Crawler(**kwargs)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine where CUDA is not usable")
+def test_unavailable_device_is_named():
+    with pytest.raises(ValueError, match=r"Invalid device value: 'cuda' \(a torch device, but not usable here: .+; expected an available device"):
+        Crawler(2, device="cuda")
+
+
+def test_device_is_normalized():
+    assert Crawler(2, device="cpu:0").device == torch.device("cpu") == Crawler(2, device=torch.device("cpu")).device
 
 
 def test_invalid_reset_seed_params_and_state():
