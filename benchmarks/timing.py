@@ -2,14 +2,14 @@
 
 - ``python train.py`` (the default: SGA, 16 cells, 100 trials x 10,000 steps);
 - ``python train.py --experiment paper`` (every figure, 100 trials each);
-- memory on long runs: ``python train.py --steps 10000`` and ``--steps 1000000``; their peak
-  resident memory should differ by no more than the binned curves' size
-  (steps / curve_bin x trials x 8 bytes).
+- memory on long runs: ``python train.py --steps 10000``, ``--steps 100000`` and ``--steps 1000000``;
+  the peak resident memory of the long run should exceed a shorter one's by no more than the binned
+  curves of the extra steps (extra steps / curve_bin x trials x 8 bytes).
 
 Run:
 
     python benchmarks/timing.py            # all of it (the 1,000,000-step run takes ~20 s)
-    python benchmarks/timing.py --quick    # skips the 1,000,000-step run
+    python benchmarks/timing.py --quick    # skips the 100,000- and 1,000,000-step runs
 """
 
 from __future__ import annotations
@@ -63,8 +63,9 @@ def main() -> None:
             ("python train.py --steps 10000 (memory)", ["--no-progress", "--steps", "10000", "--logdir", str(tmp / "m")]),
         ]
         if not a.quick:
-            jobs.append(("python train.py --steps 1000000 (memory)",
-                         ["--no-progress", "--steps", "1000000", "--logdir", str(tmp / "m")]))
+            for n in (100_000, 1_000_000):
+                jobs.append((f"python train.py --steps {n} (memory)",
+                             ["--no-progress", "--steps", str(n), "--logdir", str(tmp / "m")]))
         results = {}
         print(f"{'job':44s} {'wall (s)':>9} {'process (s)':>12} {'peak RSS (MiB)':>15}")
         for name, args in jobs:
@@ -74,13 +75,16 @@ def main() -> None:
             if r["summary"]:
                 print(f"    {r['summary'].strip()}")
         if not a.quick:
-            small = results["python train.py --steps 10000 (memory)"]["maxrss_kib"] / 1024
-            big = results["python train.py --steps 1000000 (memory)"]["maxrss_kib"] / 1024
-            curves = (1_000_000 - 10_000) / 100 * 100 * 8 / 2**20  # bins x trials x float64
-            print(f"\npeak RSS, 1,000,000 steps minus 10,000 steps: {big - small:.1f} MiB; the binned curves of the "
-                  f"990,000 more steps: {curves:.1f} MiB ({'within' if big - small <= curves else 'OVER'} that). "
-                  f"The logged-scalar history is bounded ({HISTORY_RECORDS:,} records), so it adds nothing.")
-
+            rss = {n: results[f"python train.py --steps {n} (memory)"]["maxrss_kib"] / 1024
+                   for n in (10_000, 100_000, 1_000_000)}
+            print()
+            for lo in (10_000, 100_000):
+                grew = rss[1_000_000] - rss[lo]
+                curves = (1_000_000 - lo) / 100 * 100 * 8 / 2**20  # the extra bins x trials x float64
+                print(f"peak RSS, 1,000,000 steps minus {lo:,} steps: {grew:.2f} MiB; the binned curves of the "
+                      f"{1_000_000 - lo:,} more steps: {curves:.2f} MiB ({'within' if grew <= curves else 'OVER'} "
+                      f"that, by {abs(curves - grew):.2f} MiB)")
+            print(f"(the logged-scalar history is bounded, {HISTORY_RECORDS:,} records, so it adds nothing)")
 
 if __name__ == "__main__":
     main()

@@ -127,6 +127,7 @@ K, STEPS, WINDOW = 40, 1500, 500
 LEARNERS = {
     "sga": lambda: SGALearner.bernoulli(2, K, n_outputs=2, seed=1),  # bits (y1, y2), a = 2 y1 + y2
     "q_tabular": lambda: TabularQLearner(2, K, seed=2),
+    "q_linear": lambda: LinearQLearner(2, K, seed=4),  # Q(a, X) = sum_i x_i w_ia on the one-hot observation
     "jsj": lambda: JSJLearner(2, K, seed=3),
 }
 

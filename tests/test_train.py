@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchsga.experiment import CheckpointError, Config, RunInterrupted, load_checkpoint, run
+from torchsga.experiment import CheckpointError, Config, ConfigError, RunInterrupted, load_checkpoint, run
 from torchsga.experiment.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -101,11 +101,14 @@ def test_event_file_scalars_match_the_runners_numbers(tmp_path):
     assert any(t.startswith("_hparams_") for t in tags["tensors"]) or "_hparams_/experiment" in str(acc.summary_metadata)
 
 
-@pytest.mark.parametrize("learner", ["sga", "q", "jsj"])
-def test_resume_is_bit_identical_to_the_uninterrupted_run(tmp_path, learner):
-    common = dict(learner=learner, observation=3, trials=4, steps=600, log_interval=100, curve_bin=100,
-                  summary_window=100, progress=False, hist_interval=0)
+@pytest.mark.parametrize("fast", [True, False], ids=["fused", "general"])
+@pytest.mark.parametrize("learner, observation", [("sga", 3), ("q", 3), ("jsj", 3), ("sga", "continuous"),
+                                                  ("q", "continuous")])
+def test_resume_is_bit_identical_to_the_uninterrupted_run(tmp_path, learner, observation, fast):
+    common = dict(learner=learner, observation=observation, trials=4, steps=600, log_interval=100, curve_bin=100,
+                  summary_window=100, progress=False, hist_interval=0, fast=fast)
     full = run(Config(**common, logdir=str(tmp_path / "full"), run_name="a"))
+    assert full.runner.path == ("fused" if fast else "general")
 
     def stop_at_300(runner, rec):
         if runner.step == 300:
@@ -165,6 +168,12 @@ def _bad(tmp_path, args, pattern, capsys):
     (["--learner", "jsj", "--observation", "continuous"], r"'jsj' needs grid-cell observations"),
     (["--steps", "0"], r"Invalid steps value: 0"),
     (["--summary-window", "150"], r"Invalid summary_window value: 150 \(expected a multiple of curve_bin=100\)"),
+    (["--device", "gpu"], r"Invalid device value: 'gpu' \(expected cpu, cuda, cuda:N or auto\)"),
+    (["--device", "cuda:x"], r"Invalid device value: 'cuda:x' \(expected cpu, cuda, cuda:N or auto\)"),
+    pytest.param(["--device", "cuda"], r"Invalid device value: 'cuda' \(CUDA is not available on this machine",
+                 marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")),
+    pytest.param(["--device", "cuda:99"], r"Invalid device value: 'cuda:99' \(this machine has \d+ CUDA devices\)",
+                 marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")),
 ])
 def test_bad_flags_give_clear_errors_and_no_files(tmp_path, capsys, args, pattern):
     _bad(tmp_path, args, pattern, capsys)
@@ -230,3 +239,35 @@ def test_same_seed_same_numbers_other_seed_other_numbers():
     b = run(Config(trials=3, steps=200, seed=5, progress=False, summary_window=100), log=False)
     c = run(Config(trials=3, steps=200, seed=6, progress=False, summary_window=100), log=False)
     assert torch.equal(a.curve, b.curve) and not torch.equal(a.curve, c.curve)
+
+
+def test_a_failed_checkpoint_write_leaves_no_files(tmp_path):
+    from torchsga.experiment.checkpoint import save_checkpoint
+
+    target = tmp_path / "checkpoint.pt"
+    save_checkpoint(target, {"step": 1})
+    before = target.read_bytes()
+
+    class Unpicklable:
+        def __reduce__(self):
+            raise RuntimeError("cannot pickle this")
+
+    with pytest.raises(RuntimeError, match="cannot pickle this"):
+        save_checkpoint(target, {"step": 2, "bad": Unpicklable()})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]  # no .checkpoint.pt.tmp
+    assert target.read_bytes() == before and load_checkpoint(target)["step"] == 1
+
+
+@pytest.mark.parametrize("value, ok", [(1.0, True), (0.0, True), (1.01, False), (-0.1, False)])
+def test_jsj_gamma_range_is_the_learners(value, ok):
+    def make():
+        return Config(learner="jsj", jsj_gamma=value, steps=100, summary_window=100)
+
+    if ok:
+        from torchsga.learners import JSJLearner
+
+        make().validate()
+        JSJLearner(4, 2, gamma_t=value)
+    else:
+        with pytest.raises(ConfigError, match=rf"Invalid jsj_gamma value: {value!r} \(expected a number in \[0, 1\]\)"):
+            make()

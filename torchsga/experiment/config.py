@@ -138,10 +138,12 @@ class Config:
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0:
                 raise ConfigError(f"Invalid {name} value: {v!r} (expected a finite number >= 0)")
-        for name in ("gamma", "q_gamma", "jsj_gamma"):
+        for name in ("gamma", "q_gamma"):
             v = getattr(self, name)
             if not 0 <= v < 1:
                 raise ConfigError(f"Invalid {name} value: {v!r} (expected a number in [0, 1))")
+        if not 0 <= self.jsj_gamma <= 1:  # JSJLearner's range: 1 keeps undiscounted Monte-Carlo traces
+            raise ConfigError(f"Invalid jsj_gamma value: {self.jsj_gamma!r} (expected a number in [0, 1])")
         for name in ("q_temp_numerator", "q_temp_offset"):
             v = getattr(self, name)
             if not math.isfinite(v) or v <= 0:

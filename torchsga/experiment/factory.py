@@ -5,18 +5,25 @@ from __future__ import annotations
 import torch
 
 from envs import Crawler
-from torchsga.experiment.config import Config
+from torchsga.experiment.config import Config, ConfigError
 from torchsga.learners import Learner, SGALearner
 
 __all__ = ["resolve_device", "make_env", "make_learner"]
 
 
 def resolve_device(name: str) -> torch.device:
+    """The torch device of ``Config.device``; a device this machine lacks is a :class:`ConfigError`."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"Invalid device value: {name!r} (CUDA is not available on this machine; use cpu)")
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise ConfigError(f"Invalid device value: {name!r} (expected cpu, cuda, cuda:N or auto)") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"Invalid device value: {name!r} (CUDA is not available on this machine; use cpu or auto)")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ConfigError(f"Invalid device value: {name!r} (this machine has {torch.cuda.device_count()} CUDA devices)")
     return device
 
 

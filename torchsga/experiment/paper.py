@@ -206,7 +206,7 @@ def evaluate_claims(r: dict[str, RunCurves], stochasticity: tuple[Tensor, Tensor
     out.append(Verdict(
         "3. At 49 cells SGA's early performance is worse than at 16 cells.",
         f"Mean reward per step over the first {EARLY_STEPS:,} steps: holds if the Welch 95% CI of "
-        "early(16) - early(49) lies above 0.",
+        "early(16) - early(49) lies above 0; does not hold if it lies below 0; inconclusive otherwise.",
         f"early(16) - early(49): {s} (16: {_fmt(*mean_ci(r['sga_c16'].window(first=EARLY_STEPS)))}, "
         f"49: {_fmt(*mean_ci(r['sga_c49'].window(first=EARLY_STEPS)))})",
         _greater(d, h),
@@ -227,8 +227,8 @@ def evaluate_claims(r: dict[str, RunCurves], stochasticity: tuple[Tensor, Tensor
         "4. At 4 cells Q-learning fails, while SGA and JSJ converge to about the same positive reward.",
         "Final levels at 4 cells: holds if SGA's and JSJ's 95% CIs lie above 0, differ by at most 25% of their "
         "mean, and Q-learning's final is below half of the smaller of them with both Welch CIs "
-        "(SGA - Q, JSJ - Q) above 0; does not hold if Q is significantly better than either, or SGA and JSJ "
-        "differ by more than 50%.",
+        "(SGA - Q, JSJ - Q) above 0; does not hold if Q is significantly better than either, or SGA's and JSJ's "
+        "CIs lie above 0 and they differ by more than 50%; inconclusive otherwise.",
         f"SGA {_fmt(ms, hs)}, JSJ {_fmt(mj, hj)}, Q {_fmt(mq, hq)}; SGA - Q {sq_s}, JSJ - Q {sq_j}; "
         f"SGA and JSJ differ by {rel:.0%} of their mean",
         verdict4,
@@ -302,7 +302,9 @@ def evaluate_claims(r: dict[str, RunCurves], stochasticity: tuple[Tensor, Tensor
         "9. Continuous-input SGA needs about twice the steps of SGA with sufficient cells.",
         "Steps until the mean curve (5-bin moving average) first reaches 90% of the run's own final level, "
         "continuous input over 16 cells: holds if the bootstrap 95% interval of the ratio lies within [1.5, 3]; "
-        "does not hold if it lies entirely outside.",
+        "does not hold if it lies entirely outside; inconclusive otherwise. Each run is measured against its own "
+        "final level, and the continuous run is 30,000 steps long, the 16-cell run 10,000: a run that is still "
+        "improving late reaches 90% of its (higher) final level later, which raises the ratio.",
         f"continuous {t_c:,.0f} steps, 16 cells {t_16:,.0f} steps: ratio {p9:.2f} [{lo9:.2f}, {hi9:.2f}]",
         "holds" if 1.5 <= lo9 and hi9 <= 3 else "does not hold" if (hi9 < 1.5 or lo9 > 3) else "inconclusive",
     ))
