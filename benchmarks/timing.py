@@ -4,7 +4,8 @@
 - ``python train.py --experiment paper`` (every figure, 100 trials each);
 - memory on long runs: ``python train.py --steps 10000``, ``--steps 100000`` and ``--steps 1000000``;
   the peak resident memory of the long run should exceed a shorter one's by no more than the binned
-  curves of the extra steps (extra steps / curve_bin x trials x 8 bytes).
+  curves of the extra steps: extra steps / curve_bin x (trials + 4) x 8 bytes, the per-trial means
+  (kept all run) and, at the end, each bin's step, mean and 95% band (written to ``curve.csv``).
 
 Run:
 
@@ -80,7 +81,8 @@ def main() -> None:
             print()
             for lo in (10_000, 100_000):
                 grew = rss[1_000_000] - rss[lo]
-                curves = (1_000_000 - lo) / 100 * 100 * 8 / 2**20  # the extra bins x trials x float64
+                # the extra bins x (100 per-trial values + the step, mean and 95% band written to curve.csv) x 8 bytes
+                curves = (1_000_000 - lo) / 100 * (100 + 4) * 8 / 2**20
                 print(f"peak RSS, 1,000,000 steps minus {lo:,} steps: {grew:.2f} MiB; the binned curves of the "
                       f"{1_000_000 - lo:,} more steps: {curves:.2f} MiB ({'within' if grew <= curves else 'OVER'} "
                       f"that, by {abs(curves - grew):.2f} MiB)")

@@ -41,12 +41,19 @@ class _Params(ctypes.Structure):
 
 _P = ctypes.c_void_p
 _I = ctypes.c_int64
-# theta, body_x, env_steps, obs, rng, draws, curve_acc, curve_count, bin_size, bins_out, log_acc, rewards
-_COMMON = [_P, _P, _P, _P, _P, _P, _P, _I, _I, _P, _P, _P]
+
+
+class _Common(ctypes.Structure):
+    """The arguments every kernel shares (sga_crawler.c's ``Common``), passed by pointer."""
+
+    _fields_ = [(name, _P) for name in ("theta", "body_x", "env_steps", "obs", "rng", "draws", "curve_acc")] + [
+        ("curve_count", _I), ("bin_size", _I)] + [(name, _P) for name in ("bins_out", "log_acc", "rewards")]
+
+
 _ARGTYPES = {
-    "sga": [ctypes.POINTER(_Params), _I, _I, _I, _P, _P, _P, _I, *_COMMON],
-    "q": [ctypes.POINTER(_Params), _I, _I, _I, _P, _I, *_COMMON],
-    "jsj": [ctypes.POINTER(_Params), _I, _I, _I, _P, _P, _P, _P, _P, _P, _P, _P, _I, *_COMMON],
+    "sga": [ctypes.POINTER(_Params), _I, _I, _I, _P, _P, _P, _I, ctypes.POINTER(_Common)],
+    "q": [ctypes.POINTER(_Params), _I, _I, _I, _P, _I, ctypes.POINTER(_Common)],
+    "jsj": [ctypes.POINTER(_Params), _I, _I, _I, _P, _P, _P, _P, _P, _P, _P, _P, _I, ctypes.POINTER(_Common)],
 }
 
 
@@ -186,10 +193,12 @@ class _FusedCrawler:
         params = self._params()
         threads = self.threads or torch.get_num_threads()
         ptr = lambda t: None if t is None else t.data_ptr()  # noqa: E731
+        common = _Common(theta=ptr(st.theta), body_x=ptr(st.body_x), env_steps=ptr(st.steps), obs=ptr(obs),
+                         rng=ptr(self.rng), draws=ptr(draws), curve_acc=ptr(curve._acc), curve_count=curve._count,
+                         bin_size=curve.bin_size, bins_out=ptr(bins), log_acc=ptr(log_acc), rewards=ptr(rewards))
         with torch.no_grad():
             self._fn(ctypes.byref(params), K, n, threads, *[ptr(a) if isinstance(a, Tensor) else a for a in head],
-                     ptr(st.theta), ptr(st.body_x), ptr(st.steps), ptr(obs), ptr(self.rng), ptr(draws),
-                     ptr(curve._acc), curve._count, curve.bin_size, ptr(bins), ptr(log_acc), ptr(rewards))
+                     ctypes.byref(common))
         self._after(n)
         if self.window is not None:  # the kernel wrote the window; the caller's tensor (which may be the
             caller_obs.copy_(obs.view(K, -1))  # window's own view, a harmless self-copy) gets the new observation

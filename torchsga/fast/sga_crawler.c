@@ -204,7 +204,8 @@ static inline void acc_add(Acc *a, real r, int64_t bin_size, double *bins_out, i
 #define FTZ_LEAVE()
 #endif
 
-/* The arguments every kernel shares (all per-trial arrays have the trial dimension K first):
+/* The arguments every kernel shares, in one struct passed by pointer (all per-trial arrays have the
+ * trial dimension K first; the layout is the same for both precisions: pointers and int64s):
  *   theta       [K, 2] degrees; body_x [K]; env_steps [K] (in place)
  *   obs         [K, obs_dim]  the current observation in, the last one out
  *   rng         [K, 4] xoshiro256++ states (in place); ignored where draws are given
@@ -216,8 +217,26 @@ static inline void acc_add(Acc *a, real r, int64_t bin_size, double *bins_out, i
  * Rewards are added to the float64 sums one step at a time, in step order, exactly as
  * torchsga.experiment.BinnedCurve.add does. Each kernel runs n steps of K trials on nthreads threads.
  */
-#define COMMON_ARGS real *theta, real *body_x, int64_t *env_steps, real *obs, uint64_t *rng, const real *draws, \
-    double *curve_acc, int64_t curve_count, int64_t bin_size, double *bins_out, double *log_acc, real *rewards
+typedef struct {
+    real *theta, *body_x;
+    int64_t *env_steps;
+    real *obs;
+    uint64_t *rng;
+    const real *draws;
+    double *curve_acc;
+    int64_t curve_count, bin_size;
+    double *bins_out, *log_acc;
+    real *rewards;
+} Common;
+#define COMMON_ARGS const Common *common
+/* the shared arguments as locals, under the names the macros below use */
+#define COMMON_UNPACK                                                                              \
+    real *theta = common->theta, *body_x = common->body_x, *obs = common->obs, *rewards = common->rewards; \
+    int64_t *env_steps = common->env_steps;                                                          \
+    uint64_t *rng = common->rng;                                                                     \
+    const real *draws = common->draws;                                                               \
+    double *curve_acc = common->curve_acc, *bins_out = common->bins_out, *log_acc = common->log_acc;  \
+    const int64_t curve_count = common->curve_count, bin_size = common->bin_size;
 
 #define TRIAL_BEGIN                                                                         \
     real t1 = theta[2 * i], t2 = theta[2 * i + 1], bx = body_x[i];                          \
@@ -254,6 +273,7 @@ static inline void acc_add(Acc *a, real r, int64_t bin_size, double *bins_out, i
  * window, envs.history.HistoryWindow); the logits add one weight row per block. */
 void FN(sga_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *W, real *D,
                          real *reward_mean, int64_t reward_count, COMMON_ARGS) {
+    COMMON_UNPACK
     const int64_t X = p->obs_dim, k = p->k, m = p->hist > 0 ? p->hist : 1, X0 = X / m;
     const real gamma = (real)p->gamma, scale = (real)(p->lr * (1.0 - p->gamma)), b = (real)p->baseline;
 #pragma omp parallel num_threads(nthreads) if (nthreads > 1 && K >= 32)
@@ -342,6 +362,7 @@ static inline real q_values(const real *tab, int64_t k, int64_t cell, real x0, r
  * linear (continuous: table [K, 3, A], Q(a, X) = sum_i x_i w_ia); step0 = learn calls so far. */
 void FN(q_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *table, int64_t step0,
                        COMMON_ARGS) {
+    COMMON_UNPACK
     const int64_t X = p->obs_dim, A = p->n_actions, k = p->k;
     const real alpha = (real)p->q_alpha, qg = (real)p->q_gamma;
 #pragma omp parallel num_threads(nthreads) if (nthreads > 1 && K >= 32)
@@ -392,6 +413,7 @@ static inline void jsj_evaluate(int64_t *kc, real *beta, real *est, int64_t N, i
 void FN(jsj_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, int64_t *k_xa, int64_t *k_x,
                          real *beta_xa, real *beta_x, real *q, real *v, real *weights, real *reward_mean,
                          int64_t step0, COMMON_ARGS) {
+    COMMON_UNPACK
     const int64_t X = p->obs_dim, A = p->n_actions;
     const real g = (real)p->gamma_t, inc = (real)p->increment;
 #pragma omp parallel num_threads(nthreads) if (nthreads > 1 && K >= 32)
