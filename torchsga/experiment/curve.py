@@ -158,8 +158,12 @@ class ScalarHistory:
         return self._store[: self._n, self.tags.index(tag)].clone()
 
     def state_dict(self) -> dict[str, Any]:
-        return {"tags": list(self.tags), "values": self._store[: self._n].clone(), "stride": self.stride,
-                "offered": self._offered}
+        """Bounded, the records are a view of the fixed buffer (as in :meth:`BinnedCurve.state_dict`:
+        a checkpoint copies nothing; clone ``values`` to keep it past further appends); unbounded, a
+        copy (the growing buffer's unused rows are not saved)."""
+        values = self._store[: self._n]
+        return {"tags": list(self.tags), "values": values if self.max_records is not None else values.clone(),
+                "stride": self.stride, "offered": self._offered}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         values = state["values"]

@@ -55,13 +55,15 @@ def plot_learning_curves(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    def band(steps: Tensor, curve: Tensor) -> tuple[Any, Any, Any, Any]:  # the coarse per-trial values end here
+        steps, curve = _coarsen(steps, curve, max_points)
+        return steps.cpu().numpy(), *(v.cpu().numpy() for v in curve_band(curve))
+
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
     for label, (steps, curve) in curves.items():
-        steps, curve = _coarsen(steps, curve, max_points)
-        mean, lo, hi = curve_band(curve)
-        x = steps.cpu().numpy()
-        line = ax.plot(x, mean.cpu().numpy(), label=f"{label} ({curve.shape[1]} trials)", lw=1.6)[0]
-        ax.fill_between(x, lo.cpu().numpy(), hi.cpu().numpy(), color=line.get_color(), alpha=0.25, lw=0)
+        x, mean, lo, hi = band(steps, curve)
+        line = ax.plot(x, mean, label=f"{label} ({curve.shape[1]} trials)", lw=1.6)[0]
+        ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.25, lw=0)
     ax.axhline(0.0, color="0.5", lw=0.8, ls=":")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
