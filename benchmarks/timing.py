@@ -4,8 +4,7 @@
 - ``python train.py --experiment paper`` (every figure, 100 trials each);
 - memory on long runs: ``python train.py --steps 10000``, ``--steps 100000`` and ``--steps 1000000``;
   the peak resident memory of the long run should exceed a shorter one's by no more than the binned
-  curves of the extra steps: extra steps / curve_bin x (trials + 4) x 8 bytes, the per-trial means
-  (kept all run) and, at the end, each bin's step, mean and 95% band (written to ``curve.csv``).
+  curves of the extra steps (extra steps / curve_bin x trials x 8 bytes).
 
 Run:
 
@@ -23,7 +22,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from torchsga.experiment import Config
 from torchsga.experiment.runner import HISTORY_RECORDS
+
+TRIALS, CURVE_BIN = Config.trials, Config.curve_bin  # train.py's defaults, which the memory runs use
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -54,7 +56,7 @@ def measure(args: list[str], cwd: Path) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="skip the 1,000,000-step memory run")
+    p.add_argument("--quick", action="store_true", help="skip the 100,000- and 1,000,000-step memory runs")
     a = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -81,12 +83,12 @@ def main() -> None:
             print()
             for lo in (10_000, 100_000):
                 grew = rss[1_000_000] - rss[lo]
-                # the extra bins x (100 per-trial values + the step, mean and 95% band written to curve.csv) x 8 bytes
-                curves = (1_000_000 - lo) / 100 * (100 + 4) * 8 / 2**20
+                curves = (1_000_000 - lo) / CURVE_BIN * TRIALS * 8 / 2**20  # the extra bins x trials x float64
                 print(f"peak RSS, 1,000,000 steps minus {lo:,} steps: {grew:.2f} MiB; the binned curves of the "
                       f"{1_000_000 - lo:,} more steps: {curves:.2f} MiB ({'within' if grew <= curves else 'OVER'} "
                       f"that, by {abs(curves - grew):.2f} MiB)")
             print(f"(the logged-scalar history is bounded, {HISTORY_RECORDS:,} records, so it adds nothing)")
+
 
 if __name__ == "__main__":
     main()

@@ -309,5 +309,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         plot_state(env.params, args.theta, args.body_x, path=args.state_out)
         print(f"wrote {args.state_out}")
 
+
 if __name__ == "__main__":
     main()

@@ -49,10 +49,28 @@ def test_bounded_history_state_dict_continues_exactly():
     resumed.load_state_dict(first.state_dict())
     _offer(resumed, 300, 777)
     assert resumed.stride == full.stride and list(resumed) == list(full)
-    with pytest.raises(ValueError, match="holds 20 records, more than max_records=8"):
-        small = ScalarHistory(max_records=40)
-        _offer(small, 0, 20)
-        ScalarHistory(max_records=8).load_state_dict(small.state_dict())
+    saved = first.state_dict()
+    _offer(first, 300, 400)  # the saved state is a copy: later appends (and thinning) leave it alone
+    again = ScalarHistory(max_records=32)
+    again.load_state_dict(saved)
+    _offer(again, 300, 777)
+    assert list(again) == list(full)
+
+
+@pytest.mark.parametrize("n", [20, 33, 1100])
+def test_a_larger_history_loads_into_a_bounded_one_as_if_it_had_been_offered_there(n):
+    everything = ScalarHistory()  # unbounded, as checkpoints before the bound kept them
+    _offer(everything, 0, n)
+    state = everything.state_dict()
+    del state["stride"], state["offered"]  # an old checkpoint has neither
+    loaded = ScalarHistory(max_records=8)
+    loaded.load_state_dict(state)
+    direct = ScalarHistory(max_records=8)
+    _offer(direct, 0, n)
+    assert (loaded.stride, list(loaded)) == (direct.stride, list(direct))
+    _offer(loaded, n, n + 50)
+    _offer(direct, n, n + 50)
+    assert (loaded.stride, list(loaded)) == (direct.stride, list(direct))
 
 
 @pytest.mark.parametrize("bad", [0, 1, 3, -2, 2.0, True, "8"])
@@ -91,9 +109,34 @@ def test_long_curves_are_plotted_from_means_of_adjacent_bins():
     steps = torch.arange(1, n + 1) * 100
     curve = torch.arange(n * K, dtype=torch.float64).view(n, K)
     xs, coarse = _coarsen(steps, curve, 500)
-    g = 21  # ceil(10,001 / 500): 476 whole groups; the last 5 bins, a partial group, are dropped
-    assert coarse.shape == (476, K) and xs.tolist() == (torch.arange(1, 477) * g * 100).tolist()
+    g = 21  # ceil(10,001 / 500): 476 whole groups, then the last 5 bins as a partial group
+    assert coarse.shape == (477, K)
+    assert xs.tolist() == (torch.arange(1, 477) * g * 100).tolist() + [10_001 * 100]  # to the run's end
     assert torch.equal(coarse[7], curve[7 * g : 8 * g].mean(0))
+    assert torch.equal(coarse[-1], curve[476 * g :].mean(0))
     fig = plot_learning_curves({"run": (steps, curve)})
-    assert len(fig.axes[0].lines[0].get_xdata()) == 476
+    assert len(fig.axes[0].lines[0].get_xdata()) == 477
     plt.close(fig)
+
+
+def test_resume_across_a_thinning_gives_the_uninterrupted_history(tmp_path, monkeypatch):
+    from torchsga.experiment import RunInterrupted
+
+    monkeypatch.setattr(runner_module, "HISTORY_RECORDS", 4)
+    common = dict(trials=4, steps=600, log_interval=50, summary_window=100, progress=False, hist_interval=0)
+    full = run(Config(**common, logdir=str(tmp_path / "full"), run_name="a"))
+
+    def stop_at_350(runner, rec):
+        if runner.step == 350:
+            raise KeyboardInterrupt
+
+    with pytest.raises(RunInterrupted) as info:
+        run(Config(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_350)
+    resumed = run(Config(**common, logdir=str(tmp_path / "part"), resume=str(info.value.checkpoint)))
+    # 12 records offered to 4 rows: thinned at the 5th and the 9th, stride 4 (steps 50, 250, 450)
+    assert full.history.stride == resumed.history.stride == 4
+    def learned(history):  # everything but the wall-clock rates
+        return [{k: v for k, v in rec.items() if not k.endswith("per_second")} for rec in history]
+
+    assert learned(resumed.history) == learned(full.history)
+    assert [r["step"] for r in full.history] == [50, 250, 450]

@@ -120,9 +120,10 @@ def test_resume_is_bit_identical_to_the_uninterrupted_run(tmp_path, learner, obs
     resumed = run(Config(**common, logdir=str(tmp_path / "part"), resume=str(info.value.checkpoint)))
     assert resumed.run_dir == (tmp_path / "part" / "b").resolve()
     assert torch.equal(full.curve, resumed.curve)
-    for (k, a), (_, b) in zip(full.runner.learner.parameters_per_trial().items(),
-                              resumed.runner.learner.parameters_per_trial().items()):
-        assert torch.equal(a, b), k
+    params_full, params_resumed = full.runner.learner.parameters_per_trial(), resumed.runner.learner.parameters_per_trial()
+    assert params_full.keys() == params_resumed.keys()
+    for k, a in params_full.items():
+        assert torch.equal(a, params_resumed[k]), k
     assert torch.equal(full.runner.env.body_x, resumed.runner.env.body_x)
     assert full.final_mean == resumed.final_mean
     assert [h["charts/mean_reward"] for h in full.history] == [h["charts/mean_reward"] for h in resumed.history]
@@ -172,7 +173,7 @@ def _bad(tmp_path, args, pattern, capsys):
     (["--device", "cuda:x"], r"Invalid device value: 'cuda:x' \(expected cpu, cuda, cuda:N or auto\)"),
     pytest.param(["--device", "cuda"], r"Invalid device value: 'cuda' \(CUDA is not available on this machine",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")),
-    pytest.param(["--device", "cuda:99"], r"Invalid device value: 'cuda:99' \(this machine has \d+ CUDA devices\)",
+    pytest.param(["--device", "cuda:99"], r"Invalid device value: 'cuda:99' \(expected cuda:0 to cuda:\d+, cpu or auto\)",
                  marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")),
 ])
 def test_bad_flags_give_clear_errors_and_no_files(tmp_path, capsys, args, pattern):

@@ -158,22 +158,23 @@ class ScalarHistory:
         return self._store[: self._n, self.tags.index(tag)].clone()
 
     def state_dict(self) -> dict[str, Any]:
-        """Bounded, the records are a view of the fixed buffer (as in :meth:`BinnedCurve.state_dict`:
-        a checkpoint copies nothing; clone ``values`` to keep it past further appends); unbounded, a
-        copy (the growing buffer's unused rows are not saved)."""
-        values = self._store[: self._n]
-        return {"tags": list(self.tags), "values": values if self.max_records is not None else values.clone(),
-                "stride": self.stride, "offered": self._offered}
+        return {"tags": list(self.tags), "values": self._store[: self._n].clone(), "stride": self.stride,
+                "offered": self._offered}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`'s output. A bounded history given more than ``max_records``
+        records (a checkpoint of an unbounded or larger one) keeps every other one, doubling the
+        stride, until they fit: what it would have kept had it seen them."""
         values = state["values"]
+        offered = int(state.get("offered", values.shape[0]))
+        stride = int(state.get("stride", 1))
+        while self.max_records is not None and values.shape[0] > self.max_records:
+            values, stride = values[::2], 2 * stride
         n = values.shape[0]
-        if self.max_records is not None and n > self.max_records:
-            raise ValueError(f"the history holds {n} records, more than max_records={self.max_records}")
         self.tags = list(state["tags"])
         rows = self.max_records if self.max_records is not None else max(64, n)
         self._store = torch.zeros(rows, len(self.tags), dtype=torch.float64)
         self._store[:n] = values
         self._n = n
-        self.stride = int(state.get("stride", 1))
-        self._offered = int(state.get("offered", n))
+        self.stride = stride
+        self._offered = offered

@@ -23,7 +23,8 @@ def resolve_device(name: str) -> torch.device:
         if not torch.cuda.is_available():
             raise ConfigError(f"Invalid device value: {name!r} (CUDA is not available on this machine; use cpu or auto)")
         if device.index is not None and device.index >= torch.cuda.device_count():
-            raise ConfigError(f"Invalid device value: {name!r} (this machine has {torch.cuda.device_count()} CUDA devices)")
+            last = torch.cuda.device_count() - 1
+            raise ConfigError(f"Invalid device value: {name!r} (expected cuda:0 to cuda:{last}, cpu or auto)")
     return device
 
 

@@ -190,14 +190,13 @@ def run(
             run_dir = Path(config.resume).resolve().parent
         else:
             run_dir = _new_run_dir(config)
+    history = ScalarHistory(max_records=HISTORY_RECORDS)
     if ckpt is not None:
         try:
             runner.load_state_dict(ckpt)
+            history.load_state_dict(ckpt["history"])
         except (KeyError, TypeError, ValueError, RuntimeError) as e:
             raise CheckpointError(f"Checkpoint {config.resume} does not fit this run ({type(e).__name__}: {e})") from None
-    history = ScalarHistory(max_records=HISTORY_RECORDS)
-    if ckpt is not None:
-        history.load_state_dict(ckpt["history"])
 
     logger = None
     if run_dir is not None:
@@ -344,13 +343,13 @@ def _progress_bar(show: bool, total: int, initial: int) -> Any:
 def _write_curve_csv(path: Path, steps: Tensor, curve: Tensor) -> Path:
     from torchsga.plots.curves import curve_band
 
-    mean, lo, hi = curve_band(curve)
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["step", "mean_reward", "ci95_low", "ci95_high"])
-        for start in range(0, steps.numel(), 512):  # in chunks: no list of every row at once
+        for start in range(0, steps.numel(), 512):  # in chunks: no column of every bin at once
             part = slice(start, start + 512)
-            for row in zip(steps[part].tolist(), mean[part].tolist(), lo[part].tolist(), hi[part].tolist()):
+            mean, lo, hi = curve_band(curve[part])
+            for row in zip(steps[part].tolist(), mean.tolist(), lo.tolist(), hi.tolist()):
                 w.writerow([row[0], *(f"{v:.6g}" for v in row[1:])])
     return path
 

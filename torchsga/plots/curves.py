@@ -28,14 +28,18 @@ def curve_band(curve: Tensor, level: float = 0.95) -> tuple[Tensor, Tensor, Tens
 
 
 def _coarsen(steps: Tensor, curve: Tensor, max_points: int) -> tuple[Tensor, Tensor]:
-    """Average groups of adjacent bins so that at most ``max_points`` remain (equal-width groups;
-    a trailing partial group is dropped). Each trial's coarse value is its mean over the group."""
+    """Average groups of ``g`` adjacent bins so that at most ``max_points`` remain; each point sits
+    at its group's last step, and a trailing partial group becomes a last point of its own, so the
+    curve reaches the run's end. Each trial's coarse value is its mean over the group."""
     n = curve.shape[0]
     if n <= max_points:
         return steps, curve
     g = -(-n // max_points)
     m = n // g
-    return steps[: m * g].view(m, g)[:, -1], curve[: m * g].reshape(m, g, -1).mean(1)
+    xs, ys = steps[: m * g].view(m, g)[:, -1], curve[: m * g].reshape(m, g, -1).mean(1)
+    if m * g < n:
+        xs, ys = torch.cat([xs, steps[-1:]]), torch.cat([ys, curve[m * g :].mean(0, keepdim=True)])
+    return xs, ys
 
 
 def plot_learning_curves(
