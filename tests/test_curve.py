@@ -25,13 +25,18 @@ def test_bounded_history_keeps_every_stride_th_record(offered):
     assert stride & (stride - 1) == 0  # a power of two
 
 
-def test_bounded_history_allocates_once():
+def test_bounded_history_holds_a_fixed_buffer_and_its_saved_views_never_change():
     h = ScalarHistory(max_records=16)
-    _offer(h, 0, 1)
-    ptr, rows = h._store.data_ptr(), h._store.shape[0]
-    _offer(h, 1, 10_000)
-    assert (h._store.data_ptr(), h._store.shape[0]) == (ptr, rows) == (ptr, 16)
+    saved = []
+    for i in range(10_000):
+        h.append({"step": i, "value": 0.5 * i})
+        assert h._store.shape == (16, 2)  # never grows
+        if i % 997 == 0:
+            state = h.state_dict()
+            saved.append((state, state["values"].clone()))
     assert h.stride == 1024 and len(h) == 10  # records 0, 1024, ..., 9216
+    for state, copy in saved:  # later appends and thinnings left every saved state as it was
+        assert torch.equal(state["values"], copy)
 
 
 def test_unbounded_history_keeps_everything():

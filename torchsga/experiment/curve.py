@@ -62,7 +62,7 @@ class BinnedCurve:
         """``(bin_end_steps [n_bins], per-trial means [n_bins, K])``; the last bin may be partial.
         Without a partial bin, the means are a view of the curve's buffer (do not modify it)."""
         values = self._store[: self._n]
-        ends = torch.arange(1, self._n + 1) * self.bin_size
+        ends = torch.arange(self.bin_size, (self._n + 1) * self.bin_size, self.bin_size)
         if include_partial and self._count:
             values = torch.cat([values, (self._acc / self._count).cpu()[None]])
             ends = torch.cat([ends, torch.tensor([self.steps])])
@@ -131,8 +131,9 @@ class ScalarHistory:
         if self._n == self._store.shape[0]:
             if self.max_records is not None:  # thin: keep records 0, 2 stride, 4 stride, ... (index is one of them)
                 half = self._n // 2
-                self._store[:half] = self._store[0 : self._n : 2].clone()
-                self._n, self.stride = half, 2 * self.stride
+                thinned = torch.zeros_like(self._store)  # a new buffer: views handed out stay as they were
+                thinned[:half] = self._store[0 : self._n : 2]
+                self._store, self._n, self.stride = thinned, half, 2 * self.stride
             else:
                 grown = torch.empty(2 * self._n, len(self.tags), dtype=torch.float64)
                 grown[: self._n] = self._store
@@ -158,8 +159,12 @@ class ScalarHistory:
         return self._store[: self._n, self.tags.index(tag)].clone()
 
     def state_dict(self) -> dict[str, Any]:
-        return {"tags": list(self.tags), "values": self._store[: self._n].clone(), "stride": self.stride,
-                "offered": self._offered}
+        """Bounded, ``values`` is a view of the buffer's first rows, which nothing writes again
+        (appends go past them; thinning moves to a new buffer), so a checkpoint copies nothing;
+        unbounded, a copy (the growing buffer's unused rows are not saved)."""
+        values = self._store[: self._n]
+        return {"tags": list(self.tags), "values": values if self.max_records is not None else values.clone(),
+                "stride": self.stride, "offered": self._offered}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`'s output. A bounded history given more than ``max_records``
