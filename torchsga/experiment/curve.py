@@ -98,8 +98,9 @@ class ScalarHistory:
     With ``max_records`` (even, >= 2) the history is bounded: it keeps every ``stride``-th record
     offered, ``stride`` starting at 1, and when ``max_records`` are stored it drops every other
     one and doubles ``stride``. What it keeps is then always the records ``0, stride, 2 stride,
-    ...`` of everything offered, in a buffer of ``max_records`` rows allocated once, so its memory
-    does not grow with the run. Without it, every record is kept (the buffer grows by doubling).
+    ...`` of everything offered, in a buffer of ``max_records`` rows (a thinning replaces it by
+    another of the same size), so its memory does not grow with the run. Without it, every record
+    is kept (the buffer grows by doubling).
 
     Behaves as a sequence of dicts: ``len(h)``, ``h[i]``, ``for rec in h``.
     """
@@ -119,7 +120,7 @@ class ScalarHistory:
     def append(self, record: dict[str, float]) -> None:
         if not self.tags:
             self.tags = list(record)
-            # bounded: allocated (and touched) once, whatever the run's length
+            # bounded: the full size at once (and touched), whatever the run's length
             alloc = torch.zeros if self.max_records is not None else torch.empty
             self._store = alloc(self._capacity, len(self.tags), dtype=torch.float64)
         if list(record) != self.tags:
