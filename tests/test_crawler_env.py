@@ -58,15 +58,24 @@ def test_output_shapes_and_dtypes(dtype):
 
 
 def test_start_state_uniform_within_limits_body_at_zero():
-    env = Crawler(20000, seed=0, dtype=F64)
+    env = Crawler(100_000, seed=0, dtype=F64)
     env.reset()
     p = env.params
     lo, hi = torch.tensor(p.theta_min, dtype=F64), torch.tensor(p.theta_max, dtype=F64)
     u = (env.theta - lo) / (hi - lo)
-    assert ((u >= 0) & (u <= 1)).all() and torch.equal(env.body_x, torch.zeros(20000, dtype=F64))
-    se = (1 / 12) ** 0.5 / 20000**0.5
-    assert ((u.mean(0) - 0.5).abs() < 4 * se).all()
-    assert ((u.var(0) - 1 / 12).abs() < 0.01).all()
+    assert ((u >= 0) & (u <= 1)).all() and torch.equal(env.body_x, torch.zeros(100_000, dtype=F64))
+    n = u.shape[0]
+    crit = 1.95 / n**0.5  # Kolmogorov-Smirnov at the 0.1% level
+
+    def ks(sample):  # the largest distance between the empirical CDF and U(0, 1)'s
+        x = sample.sort().values
+        i = torch.arange(1, n + 1, dtype=F64)
+        return max(float((i / n - x).max()), float((x - (i - 1) / n).max()))
+
+    assert all(ks(u[:, j]) < crit for j in range(2))
+    # the same test rejects a start range 2 degrees narrower at each end
+    wide = (env.theta - (lo - 2)) / (hi - lo + 4)
+    assert all(ks(wide[:, j]) > crit for j in range(2))
 
 
 def test_action_forms_agree():

@@ -60,6 +60,37 @@ def test_aliased_cycle_optimum_is_stochastic():
     assert torch.equal(m.O[0], m.O[1]) and not torch.equal(m.O[0], m.O[2])
 
 
+def test_aliased_cycle_every_deterministic_memoryless_policy_gets_stuck():
+    """The docstring's claim: from every start state, each of the four deterministic policies
+    (an action per observation) ends in a loop earning at most 0 per step. (Their chains are not
+    ergodic, so the exact average_reward does not apply; the dynamics are deterministic, so a
+    simulation is exact.)"""
+    m = aliased_cycle()
+    for a_obs0, a_obs1 in [(0, 0), (0, 1), (1, 0), (1, 1)]:
+        env = POMDPEnv(m, 3, seed=0, dtype=F64)
+        obs, _ = env.reset(state=torch.arange(3))
+        late = torch.zeros(3, dtype=F64)
+        for t in range(60):
+            action = torch.where(obs[:, 0] > 0.5, a_obs0, a_obs1)
+            obs, r, *_ = env.step(action)
+            if t >= 30:
+                late += r
+        assert (late <= 0).all(), (a_obs0, a_obs1, late)
+    # the stochastic policy of the test above earns 0.6 from the same starts
+    env = POMDPEnv(m, 3000, seed=1, dtype=F64)
+    obs, _ = env.reset(state=torch.arange(3000) % 3)
+    g = torch.Generator().manual_seed(2)
+    total = torch.zeros(3000, dtype=F64)
+    for t in range(400):
+        coin = torch.rand(3000, generator=g, dtype=F64) < 0.5
+        action = torch.where(obs[:, 0] > 0.5, coin.long(), torch.zeros(3000, dtype=torch.long))
+        obs, r, *_ = env.step(action)
+        if t >= 200:
+            total += r
+    per_step = total / 200
+    assert abs(per_step.mean().item() - 0.6) < 4 * per_step.std().item() / 3000**0.5
+
+
 def test_simulator_transition_and_reward_frequencies_match_the_model():
     g = torch.Generator().manual_seed(2)
     m = random_pomdp(3, 2, 2, generator=g)
