@@ -260,11 +260,12 @@ typedef struct {
     if (rewards) rewards[t * K + i] = (r);                                                  \
     acc_add(&acc, (r), bin_size, bins_out, K, i);
 
-#define TRIAL_END                                                                           \
+/* the trial's state back to the arrays; TRIAL_END also writes its last observation */
+#define TRIAL_STATE_END                                                                     \
     theta[2 * i] = t1; theta[2 * i + 1] = t2; body_x[i] = bx;                               \
     env_steps[i] += n;                                                                      \
-    curve_acc[i] = acc.cacc; log_acc[i] = acc.lacc;                                         \
-    obs_write(p, o, cell, x0, x1);
+    curve_acc[i] = acc.cacc; log_acc[i] = acc.lacc;
+#define TRIAL_END TRIAL_STATE_END obs_write(p, o, cell, x0, x1);
 
 /* SGA (Figure 8) with the paper's Bernoulli policy.
  *   W, D        [K, obs_dim, 2]  weights and traces (in place)
@@ -330,9 +331,7 @@ void FN(sga_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
                 }
             }
             reward_mean[i] = mean;
-            theta[2 * i] = t1; theta[2 * i + 1] = t2; body_x[i] = bx;
-            env_steps[i] += n;
-            curve_acc[i] = acc.cacc; log_acc[i] = acc.lacc;
+            TRIAL_STATE_END
             if (k > 0) { memset(o, 0, sizeof(real) * X); for (int64_t h = 0; h < m; ++h) o[row[h]] = 1; }
             else obs_write(p, o, cell, x0, x1);
         }
