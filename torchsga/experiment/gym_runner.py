@@ -303,7 +303,8 @@ def first_step_reaching(episodes: ScalarHistory, target: float, window: int = 10
 def run_gym(config: Config, *, log: bool = True, progress: bool | None = None,
             on_interval: Callable[[GymRunner, dict[str, float]], None] | None = None) -> GymResult:
     """Train on a Gymnasium task (``config.env``) to ``config.steps`` environment steps."""
-    from torchsga.experiment.runner import _DeferredSigint, _interrupted, _new_run_dir, _progress_bar
+    from torchsga.experiment.runner import (_DeferredSigint, _interrupted, _log_learning_curve, _new_run_dir,
+                                            _progress_bar)
 
     config.validate()
     ckpt = load_checkpoint(config.resume, config) if config.resume else None
@@ -375,13 +376,8 @@ def run_gym(config: Config, *, log: bool = True, progress: bool | None = None,
         checkpoint()
         files["checkpoint"] = ckpt_path
         files["episodes_csv"] = _write_episodes(run_dir / "episodes.csv", runner.episodes)
-        fig = _plot_returns(result, run_dir / "learning_curve.png")
-        if fig is not None:
-            files["learning_curve"] = run_dir / "learning_curve.png"
-            logger.figure("charts/learning_curve", fig, runner.env_steps)
-            import matplotlib.pyplot as plt
-
-            plt.close(fig)
+        _log_learning_curve(_plot_returns(result, run_dir / "learning_curve.png"), run_dir, runner.env_steps, logger,
+                            files)
         logger.close()
     runner.envs.close()
     return result

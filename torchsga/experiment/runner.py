@@ -262,13 +262,7 @@ def run(
         checkpoint()
         result.files["checkpoint"] = ckpt_path
         result.files["curve_csv"] = _write_curve_csv(run_dir / "curve.csv", steps, curve)
-        fig = _plot(result, run_dir / "learning_curve.png")
-        if fig is not None:
-            result.files["learning_curve"] = run_dir / "learning_curve.png"
-            logger.figure("charts/learning_curve", fig, runner.step)
-            import matplotlib.pyplot as plt
-
-            plt.close(fig)
+        _log_learning_curve(_plot(result, run_dir / "learning_curve.png"), run_dir, runner.step, logger, result.files)
         logger.close()
     return result
 
@@ -311,6 +305,18 @@ def _interrupted(step: int, ckpt_path: Path | None, sigint: _DeferredSigint, che
     if logger is not None:
         logger.close()
     raise RunInterrupted(step, ckpt_path) from None
+
+
+def _log_learning_curve(fig: Any, run_dir: Path, step: int, logger: Any, files: dict[str, Path]) -> None:
+    """The learning-curve figure saved as ``run_dir/learning_curve.png`` (None: matplotlib is
+    missing): list the file, log the figure to TensorBoard, close it."""
+    if fig is None:
+        return
+    files["learning_curve"] = run_dir / "learning_curve.png"
+    logger.figure("charts/learning_curve", fig, step)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
 
 
 def _next_multiple(step: int, k: int) -> int:
