@@ -1,5 +1,6 @@
 """The fused fast path for crawler training (a C kernel compiled on first use)."""
 
-from torchsga.fast.engine import FusedJSJCrawler, FusedQCrawler, FusedSGACrawler, NotApplicable, fused_engine
+from torchsga.fast.engine import (FusedJSJCrawler, FusedQCrawler, FusedSGACrawler, NotApplicable, StructLayoutError,
+                                  fused_engine)
 
-__all__ = ["FusedJSJCrawler", "FusedQCrawler", "FusedSGACrawler", "NotApplicable", "fused_engine"]
+__all__ = ["FusedJSJCrawler", "FusedQCrawler", "FusedSGACrawler", "NotApplicable", "StructLayoutError", "fused_engine"]

@@ -2,7 +2,8 @@
 
 The shared library is cached under ``$TORCHSGA_CACHE`` (default ``~/.cache/torchsga``), keyed by a
 hash of the source, the flags and the platform; a compile takes about a second. Where no compiler
-works, :func:`load` returns ``None`` and the runner falls back to the general path.
+works, :func:`load` returns ``None`` and the runner falls back to the general path. The engine
+checks its ctypes structs against the layout the library exports (``torchsga_struct_layout_f32/_f64``).
 """
 
 from __future__ import annotations

@@ -8,6 +8,12 @@ state), so checkpoints, metrics and TensorBoard work unchanged. It computes what
 path computes (tested on identical draws), but draws its random numbers from per-trial
 xoshiro256++ streams seeded from the learner's generator, so its runs are reproducible and
 resumable for a seed without being bit-identical to the general path's.
+
+The kernel's argument structs are mirrored here in ctypes (:class:`_Params`, :class:`_Common`);
+on first use of each kernel variant the mirrors are compared with the layout the compiled kernel
+exports (:func:`check_struct_layout`), and a difference is a :class:`StructLayoutError` (a
+:class:`NotApplicable`: the runner then takes the general path and says why), never a call with
+a wrong layout.
 """
 
 from __future__ import annotations
@@ -22,7 +28,8 @@ from torch import Tensor
 
 from torchsga.fast import _build
 
-__all__ = ["FusedSGACrawler", "FusedQCrawler", "FusedJSJCrawler", "NotApplicable", "fused_engine"]
+__all__ = ["FusedSGACrawler", "FusedQCrawler", "FusedJSJCrawler", "NotApplicable", "StructLayoutError", "fused_engine",
+           "check_struct_layout"]
 
 
 class NotApplicable(RuntimeError):
@@ -48,6 +55,59 @@ class _Common(ctypes.Structure):
 
     _fields_ = [(name, _P) for name in ("theta", "body_x", "env_steps", "obs", "rng", "draws", "curve_acc")] + [
         ("curve_count", _I), ("bin_size", _I)] + [(name, _P) for name in ("bins_out", "log_acc", "rewards")]
+
+
+class StructLayoutError(NotApplicable):
+    """A ctypes mirror (:class:`_Params`, :class:`_Common`) disagrees with the compiled kernel's struct."""
+
+
+def check_struct_layout(lib: Any, suffix: str, c_name: str, mirror: type[ctypes.Structure]) -> None:
+    """Compare ``mirror`` with the layout of struct ``c_name`` that the kernel variant ``suffix``
+    (``"_f32"``, ``"_f64"``) exports (``torchsga_struct_layout``): the same field names in the
+    same order, each at the same offset with the same size, and the same total size. Raises
+    :class:`StructLayoutError` naming the struct, the field and both offsets."""
+    where = f"struct {c_name} (sga_crawler.c, {suffix[1:]} kernel) vs ctypes {mirror.__name__}"
+    try:
+        fn = getattr(lib, f"torchsga_struct_layout{suffix}")
+    except AttributeError:
+        raise StructLayoutError(f"{where}: the kernel library exports no torchsga_struct_layout{suffix}") from None
+    fn.argtypes = [ctypes.c_char_p, ctypes.POINTER(_I), ctypes.POINTER(ctypes.c_char_p), ctypes.POINTER(_I),
+                   ctypes.POINTER(_I), _I]
+    fn.restype = _I
+    cap = 64
+    size, names, offsets, sizes = _I(), (ctypes.c_char_p * cap)(), (_I * cap)(), (_I * cap)()
+    n = fn(c_name.encode(), ctypes.byref(size), names, offsets, sizes, cap)
+    if n < 0:
+        raise StructLayoutError(f"{where}: the kernel exports no layout of a struct {c_name} (it has Params, Common)")
+    if n > cap:
+        raise StructLayoutError(f"{where}: the kernel reports {n} fields (expected at most {cap})")
+    c_fields = [(names[j].decode(), offsets[j], sizes[j]) for j in range(n)]
+    ours = [f[0] for cls in reversed(mirror.__mro__) for f in cls.__dict__.get("_fields_", ())]
+    for j, (name, offset, nbytes) in enumerate(c_fields):
+        if name not in ours:
+            raise StructLayoutError(f"{where}: field {name} (C offset {offset}) is missing from the ctypes struct")
+        field = getattr(mirror, name)
+        if field.offset != offset or field.size != nbytes:
+            raise StructLayoutError(
+                f"{where}: field {name} is at offset {offset} ({nbytes} bytes) in C but at offset "
+                f"{field.offset} ({field.size} bytes) in ctypes")
+        if ours[j] != name:
+            raise StructLayoutError(f"{where}: field {j} is {name} in C but {ours[j]} in ctypes")
+    if len(ours) != n:
+        raise StructLayoutError(f"{where}: ctypes has fields the C struct lacks: {', '.join(ours[n:])}")
+    if ctypes.sizeof(mirror) != size.value:
+        raise StructLayoutError(f"{where}: sizeof is {size.value} in C but {ctypes.sizeof(mirror)} in ctypes")
+
+
+_LAYOUTS_CHECKED: set[tuple[str, str]] = set()  # (library path, variant suffix)
+
+
+def _check_struct_layouts(lib: Any, suffix: str) -> None:
+    """The check of :func:`check_struct_layout` for both structs, once per loaded kernel variant."""
+    if (lib._name, suffix) not in _LAYOUTS_CHECKED:
+        check_struct_layout(lib, suffix, "Params", _Params)
+        check_struct_layout(lib, suffix, "Common", _Common)
+        _LAYOUTS_CHECKED.add((lib._name, suffix))
 
 
 _ARGTYPES = {
@@ -131,7 +191,9 @@ class _FusedCrawler:
         lib = _build.load()
         if lib is None:
             raise NotApplicable(_build.load_error or "the fused kernel could not be built")
-        self._fn = getattr(lib, f"{self.kind}_crawler_run_{'f32' if env.dtype == torch.float32 else 'f64'}")
+        suffix = "_f32" if env.dtype == torch.float32 else "_f64"
+        _check_struct_layouts(lib, suffix)
+        self._fn = getattr(lib, f"{self.kind}_crawler_run{suffix}")
         self._fn.argtypes = _ARGTYPES[self.kind]
         self._fn.restype = None
         self.openmp = bool(getattr(lib, "torchsga_openmp", False))

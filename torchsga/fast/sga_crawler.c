@@ -453,3 +453,51 @@ void FN(jsj_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
         FTZ_LEAVE()
     }
 }
+
+/* The layouts of Params and Common, exported so that torchsga/fast/engine.py checks its ctypes
+ * mirrors (_Params, _Common) against the compiled kernel when it loads it: each field's name, offset
+ * and size, in declaration order. A field added to a struct but not to its list below stops the
+ * compile (the listed sizes must add up to the struct's size: these structs hold only 8-byte
+ * members, so they have no padding). */
+#include <stddef.h>
+
+#define PARAMS_FIELDS(F)                                                                    \
+    F(Params, joint_x) F(Params, joint_y) F(Params, upper_arm) F(Params, forearm)           \
+    F(Params, lo1) F(Params, hi1) F(Params, lo2) F(Params, hi2)                             \
+    F(Params, motor_low) F(Params, motor_high) F(Params, noise_std)                         \
+    F(Params, contact_theta1) F(Params, contact_theta12) F(Params, lr) F(Params, gamma)     \
+    F(Params, baseline) F(Params, substeps) F(Params, k) F(Params, obs_dim)                 \
+    F(Params, running_baseline) F(Params, flush_denormals) F(Params, q_alpha)               \
+    F(Params, q_gamma) F(Params, temp_numerator) F(Params, temp_offset) F(Params, gamma_t)  \
+    F(Params, increment) F(Params, n_actions) F(Params, hist)
+#define COMMON_FIELDS(F)                                                                    \
+    F(Common, theta) F(Common, body_x) F(Common, env_steps) F(Common, obs) F(Common, rng)   \
+    F(Common, draws) F(Common, curve_acc) F(Common, curve_count) F(Common, bin_size)        \
+    F(Common, bins_out) F(Common, log_acc) F(Common, rewards)
+
+typedef struct { const char *name; int64_t offset, size; } FieldLayout;
+#define FIELD_SIZE(S, f) + sizeof(((S *)0)->f)
+#define FIELD_LAYOUT(S, f) {#f, (int64_t)offsetof(S, f), (int64_t)sizeof(((S *)0)->f)},
+typedef char params_fields_cover_params[(0 PARAMS_FIELDS(FIELD_SIZE)) == sizeof(Params) ? 1 : -1];
+typedef char common_fields_cover_common[(0 COMMON_FIELDS(FIELD_SIZE)) == sizeof(Common) ? 1 : -1];
+static const FieldLayout params_layout[] = {PARAMS_FIELDS(FIELD_LAYOUT)};
+static const FieldLayout common_layout[] = {COMMON_FIELDS(FIELD_LAYOUT)};
+
+/* struct_name "Params" or "Common": writes its sizeof to *size and the first cap fields' names,
+ * offsets and sizes; returns the number of fields (-1 for another name). */
+int64_t FN(torchsga_struct_layout)(const char *struct_name, int64_t *size, const char **names, int64_t *offsets,
+                                   int64_t *sizes, int64_t cap) {
+    const FieldLayout *fields;
+    int64_t n;
+    if (strcmp(struct_name, "Params") == 0) {
+        fields = params_layout; n = (int64_t)(sizeof params_layout / sizeof *params_layout); *size = sizeof(Params);
+    } else if (strcmp(struct_name, "Common") == 0) {
+        fields = common_layout; n = (int64_t)(sizeof common_layout / sizeof *common_layout); *size = sizeof(Common);
+    } else {
+        return -1;
+    }
+    for (int64_t j = 0; j < n && j < cap; ++j) {
+        names[j] = fields[j].name; offsets[j] = fields[j].offset; sizes[j] = fields[j].size;
+    }
+    return n;
+}
