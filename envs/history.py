@@ -111,6 +111,13 @@ class HistoryWindow:
         if self.include_action:
             self._last_action = state["last_action"].clone()
 
+    @property
+    def window(self) -> Tensor | None:
+        """The window ``[N, m, obs_dim]``, newest first (``None`` before ``reset``); viewed as
+        ``[N, m * obs_dim]`` it is the observation without the action part. Code that steps the
+        wrapped env itself (the fused fast path) writes it in place."""
+        return self._window
+
 
 def HistoryWindowGym(env: Any, m: int, *, include_action: bool = False) -> Any:  # noqa: N802 (a wrapper factory)
     """A ``gymnasium.Wrapper`` whose observation is the last ``m`` (flattened) observations,

@@ -55,6 +55,18 @@ class BinnedCurve:
         self._count = count
 
     @property
+    def accumulator(self) -> Tensor:
+        """The float64 ``[K]`` reward sums of the bin in progress, which holds :attr:`pending_count`
+        steps. Code that adds rewards itself (the fused fast path) adds to it in place, then
+        reports the bins it completed with :meth:`extend_from_sums`."""
+        return self._acc
+
+    @property
+    def pending_count(self) -> int:
+        """How many steps the bin in progress holds (0 to ``bin_size - 1``)."""
+        return self._count
+
+    @property
     def steps(self) -> int:
         return self._n * self.bin_size + self._count
 

@@ -99,15 +99,15 @@ def check_struct_layout(lib: Any, suffix: str, c_name: str, mirror: type[ctypes.
         raise StructLayoutError(f"{where}: sizeof is {size.value} in C but {ctypes.sizeof(mirror)} in ctypes")
 
 
-_LAYOUTS_CHECKED: set[tuple[str, str]] = set()  # (library path, variant suffix)
+_LAYOUTS_CHECKED: set[tuple[int, str]] = set()  # (id of the library, which _build.load keeps alive; variant)
 
 
 def _check_struct_layouts(lib: Any, suffix: str) -> None:
     """The check of :func:`check_struct_layout` for both structs, once per loaded kernel variant."""
-    if (lib._name, suffix) not in _LAYOUTS_CHECKED:
+    if (id(lib), suffix) not in _LAYOUTS_CHECKED:
         check_struct_layout(lib, suffix, "Params", _Params)
         check_struct_layout(lib, suffix, "Common", _Common)
-        _LAYOUTS_CHECKED.add((lib._name, suffix))
+        _LAYOUTS_CHECKED.add((id(lib), suffix))
 
 
 _ARGTYPES = {
@@ -211,9 +211,6 @@ class _FusedCrawler:
         """The kernel arguments before the common ones, and the tensors among them."""
         raise NotImplementedError
 
-    def _after(self, n: int) -> None:
-        """Bookkeeping of the learner's Python-side counters after n steps."""
-
     def _params(self) -> _Params:
         ep = self.env.params
         b1, b12 = _contact_bounds(ep)
@@ -241,30 +238,31 @@ class _FusedCrawler:
         st = env.state
         caller_obs = obs
         if self.window is not None:  # the window's own buffer [K, m, X0] is the observation [K, m * X0]
-            obs = self.window._window
-        tensors = [*learner_tensors, st.theta, st.body_x, st.steps, obs, self.rng, log_acc, curve._acc]
+            obs = self.window.window
+        tensors = [*learner_tensors, st.theta, st.body_x, st.steps, obs, self.rng, log_acc, curve.accumulator]
         if any(not t.is_contiguous() or t.device.type != "cpu" for t in tensors):
             raise NotApplicable("the fast path needs contiguous CPU tensors")
         if draws is not None:
             if draws.shape != (n, K, 6) or draws.dtype != dtype:
                 raise ValueError(f"Invalid draws: expected [{n}, {K}, 6] {dtype}, got {tuple(draws.shape)} {draws.dtype}")
             draws = draws.contiguous()
-        nbins = (curve._count + n) // curve.bin_size
+        nbins = (curve.pending_count + n) // curve.bin_size
         bins = torch.empty(max(nbins, 1), K, dtype=torch.float64)
         rewards = torch.empty(n, K, dtype=dtype) if return_rewards else None
         params = self._params()
         threads = self.threads or torch.get_num_threads()
         ptr = lambda t: None if t is None else t.data_ptr()  # noqa: E731
         common = _Common(theta=ptr(st.theta), body_x=ptr(st.body_x), env_steps=ptr(st.steps), obs=ptr(obs),
-                         rng=ptr(self.rng), draws=ptr(draws), curve_acc=ptr(curve._acc), curve_count=curve._count,
+                         rng=ptr(self.rng), draws=ptr(draws), curve_acc=ptr(curve.accumulator),
+                         curve_count=curve.pending_count,
                          bin_size=curve.bin_size, bins_out=ptr(bins), log_acc=ptr(log_acc), rewards=ptr(rewards))
         with torch.no_grad():
             self._fn(ctypes.byref(params), K, n, threads, *[ptr(a) if isinstance(a, Tensor) else a for a in head],
                      ctypes.byref(common))
-        self._after(n)
+        self.learner.after_external_steps(n)
         if self.window is not None:  # the kernel wrote the window; the caller's tensor (which may be the
             caller_obs.copy_(obs.view(K, -1))  # window's own view, a harmless self-copy) gets the new observation
-        curve.extend_from_sums(bins[:nbins], (curve._count + n) % curve.bin_size)
+        curve.extend_from_sums(bins[:nbins], (curve.pending_count + n) % curve.bin_size)
         return rewards
 
     def state_dict(self) -> dict[str, Any]:
@@ -316,23 +314,11 @@ class FusedSGACrawler(_FusedCrawler):
                     running_baseline=int(running))
 
     def _learner_args(self, n: int) -> tuple[list[Any], list[Tensor]]:
-        learner, K = self.learner, self.learner.n_trials
-        weight = learner.policy.weight
-        state = learner.optimizer.state[weight]
-        if "trace" not in state:
-            state["trace"] = torch.zeros_like(weight)
-        running = learner.optimizer.param_groups[0]["baseline"] == "running"
-        if running and "reward_mean" not in state:
-            state["reward_mean"] = torch.zeros(K, dtype=weight.dtype)
-            state["reward_count"] = 0
-        mean = state["reward_mean"] if running else torch.zeros(K, dtype=weight.dtype)
-        count = state["reward_count"] if running else 0
-        self._running = running
-        return [weight.data, state["trace"], mean, count], [weight.data, state["trace"], mean]
-
-    def _after(self, n: int) -> None:
-        if self._running:
-            self.learner.optimizer.state[self.learner.policy.weight]["reward_count"] += n
+        weight = self.learner.policy.weight
+        trace, mean, count = self.learner.external_step_buffers(weight)
+        if mean is None:  # a constant baseline: the kernel reads no mean
+            mean = torch.zeros(self.learner.n_trials, dtype=weight.dtype)
+        return [weight.data, trace, mean, count], [weight.data, trace, mean]
 
 
 class FusedQCrawler(_FusedCrawler):
@@ -360,10 +346,6 @@ class FusedQCrawler(_FusedCrawler):
     def _learner_args(self, n: int) -> tuple[list[Any], list[Tensor]]:
         return [self.learner.table, self.learner.step], [self.learner.table]
 
-    def _after(self, n: int) -> None:
-        self.learner.step += n
-        self.learner._last = self.learner._next = None
-
 
 class FusedJSJCrawler(_FusedCrawler):
     """The JSJ method on the crawler's cells through the C kernel."""
@@ -385,10 +367,6 @@ class FusedJSJCrawler(_FusedCrawler):
         L = self.learner
         tensors = [L.k_xa, L.k_x, L.beta_xa, L.beta_x, L.q, L.v, L.weights, L.reward_mean]
         return [*tensors, L.step], tensors
-
-    def _after(self, n: int) -> None:
-        self.learner.step += n
-        self.learner._last = None
 
 
 def fused_engine(env: Any, learner: Any, **kwargs: Any) -> _FusedCrawler:

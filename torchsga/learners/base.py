@@ -75,6 +75,12 @@ class Learner(ABC):
     def parameters_per_trial(self) -> dict[str, Tensor]:
         """The learned quantities, each ``[K, ...]`` (policy weights, Q table, ...)."""
 
+    def after_external_steps(self, n: int) -> None:
+        """Told that code outside :meth:`act` / :meth:`learn` (the fused fast path) advanced this
+        learner ``n`` steps by writing its tensors in place: bring the Python-side counters up to
+        date and drop what ``act`` left for ``learn`` and any cache of the last observation."""
+        raise NotImplementedError(f"{type(self).__name__} cannot be advanced outside act() and learn()")
+
 
 def make_generator(seed: int | None, device: torch.device | str | None = None) -> torch.Generator:
     """A generator on ``device``, seeded with ``seed`` (fresh entropy when ``None``)."""

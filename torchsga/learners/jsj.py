@@ -237,6 +237,10 @@ class JSJLearner(Learner):
         if "last_action" in state:
             self._last = (state["last_obs_index"].to(self.q.device), state["last_action"].to(self.q.device))
 
+    def after_external_steps(self, n: int) -> None:
+        self.step += n
+        self._last = None
+
 
 def _done(terminated: Tensor | None, truncated: Tensor | None, n_trials: int) -> Tensor | None:
     flags = [

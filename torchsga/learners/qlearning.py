@@ -202,6 +202,10 @@ class _BoltzmannQLearner(Learner):
         if "last_action" in state:
             self._last = (state["last_features"].to(self.table.device), state["last_action"].to(self.table.device))
 
+    def after_external_steps(self, n: int) -> None:
+        self.step += n
+        self._last = self._next = None
+
 
 class TabularQLearner(_BoltzmannQLearner):
     r"""Tabular one-step Q-learning (Watkins) with Boltzmann exploration, ``K`` trials at once.

@@ -111,6 +111,32 @@ class SGALearner(Learner):
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["generator"])
 
+    def external_step_buffers(self, p: Tensor) -> tuple[Tensor, Tensor | None, int]:
+        """For code that runs SGA steps itself (the fused fast path): the optimizer's buffers of
+        parameter ``p``, created as the optimizer would create them: its trace, and with
+        ``baseline="running"`` the per-trial reward mean ``[K]`` and the number of rewards in it
+        (``None, 0`` with a constant baseline). Write them in place, then call
+        :meth:`after_external_steps`."""
+        group = next((g for g in self.optimizer.param_groups if any(q is p for q in g["params"])), None)
+        if group is None:
+            raise ValueError(f"Invalid p: a tensor of shape {tuple(p.shape)} that the optimizer does not hold")
+        state = self.optimizer.state[p]
+        if "trace" not in state:
+            state["trace"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+        if group["baseline"] != "running":
+            return state["trace"], None, 0
+        if "reward_mean" not in state:
+            state["reward_mean"] = torch.zeros(self.n_trials, dtype=p.dtype, device=p.device)
+            state["reward_count"] = 0
+        return state["trace"], state["reward_mean"], state["reward_count"]
+
+    def after_external_steps(self, n: int) -> None:
+        for group in self.optimizer.param_groups:
+            if group["baseline"] == "running":
+                for p in group["params"]:
+                    if "reward_count" in self.optimizer.state[p]:
+                        self.optimizer.state[p]["reward_count"] += n
+
 
 def _done(terminated: Tensor | None, truncated: Tensor | None) -> Tensor | None:
     if terminated is None and truncated is None:
