@@ -105,8 +105,6 @@ def test_run_history_is_thinned_past_the_bound_and_tensorboard_is_not(tmp_path, 
 
 def test_long_curves_are_plotted_from_means_of_adjacent_bins():
     pytest.importorskip("matplotlib")
-    import matplotlib.pyplot as plt
-
     from torchsga.plots import plot_learning_curves
     from torchsga.plots.curves import _coarsen
 
@@ -121,7 +119,6 @@ def test_long_curves_are_plotted_from_means_of_adjacent_bins():
     assert torch.equal(coarse[-1], curve[476 * g :].mean(0))
     fig = plot_learning_curves({"run": (steps, curve)})
     assert len(fig.axes[0].lines[0].get_xdata()) == 477
-    plt.close(fig)
 
 
 def test_resume_across_a_thinning_gives_the_uninterrupted_history(tmp_path, monkeypatch):

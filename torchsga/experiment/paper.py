@@ -425,10 +425,7 @@ def _has_all(results: dict[str, RunCurves]) -> bool:
 def _plot(path: Path, title: str, rcs: list[RunCurves]) -> Path:
     from torchsga.plots import plot_learning_curves
 
-    import matplotlib.pyplot as plt
-
-    fig = plot_learning_curves({rc.run.label: (rc.steps, rc.curve) for rc in rcs}, path, title=title)
-    plt.close(fig)
+    plot_learning_curves({rc.run.label: (rc.steps, rc.curve) for rc in rcs}, path, title=title)
     return path
 
 

@@ -309,14 +309,11 @@ def _interrupted(step: int, ckpt_path: Path | None, sigint: _DeferredSigint, che
 
 def _log_learning_curve(fig: Any, run_dir: Path, step: int, logger: Any, files: dict[str, Path]) -> None:
     """The learning-curve figure saved as ``run_dir/learning_curve.png`` (None: matplotlib is
-    missing): list the file, log the figure to TensorBoard, close it."""
+    missing): list the file, log the figure to TensorBoard."""
     if fig is None:
         return
     files["learning_curve"] = run_dir / "learning_curve.png"
     logger.figure("charts/learning_curve", fig, step)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
 
 
 def _next_multiple(step: int, k: int) -> int:

@@ -37,7 +37,11 @@ class TensorBoardLogger:
             self.writer.add_histogram(tag, t.detach().float().cpu(), step)
 
     def figure(self, tag: str, figure: Any, step: int) -> None:
-        self.writer.add_figure(tag, figure, step, close=False)
+        """``figure`` (a matplotlib ``Figure``, whether pyplot knows it or not) as an image, rendered
+        by Agg; the figure is neither closed nor given to pyplot."""
+        from torchsga.plots.figures import figure_rgb
+
+        self.writer.add_image(tag, figure_rgb(figure), step, dataformats="HWC")
 
     def close(self) -> None:
         self.writer.flush()

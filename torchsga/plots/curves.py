@@ -9,6 +9,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchsga.plots.figures import agg_figure
 from torchsga.stats import t_quantile
 
 __all__ = ["curve_band", "plot_learning_curves"]
@@ -52,18 +53,15 @@ def plot_learning_curves(
     max_points: int = 500,
 ) -> Any:
     """Plot ``{label: (bin_end_steps [n_bins], per-trial curve [n_bins, K])}`` as mean lines with
-    95% bands; save a PNG to ``path`` if given. Returns the matplotlib figure. Curves longer than
-    ``max_points`` bins are drawn from averages of adjacent bins (the picture cannot show more)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    95% bands; save a PNG to ``path`` if given. Returns the figure (a ``Figure`` on its own Agg
+    canvas, unknown to pyplot: nothing to close). Curves longer than ``max_points`` bins are drawn
+    from averages of adjacent bins (the picture cannot show more)."""
     def band(steps: Tensor, curve: Tensor) -> tuple[Any, Any, Any, Any]:  # the coarse per-trial values end here
         steps, curve = _coarsen(steps, curve, max_points)
         return steps.cpu().numpy(), *(v.cpu().numpy() for v in curve_band(curve))
 
-    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+    fig = agg_figure((7, 4.2), dpi=110)
+    ax = fig.subplots()
     for label, (steps, curve) in curves.items():
         x, mean, lo, hi = band(steps, curve)
         line = ax.plot(x, mean, label=f"{label} ({curve.shape[1]} trials)", lw=1.6)[0]
