@@ -118,6 +118,11 @@ class HistoryWindow:
         wrapped env itself (the fused fast path) writes it in place."""
         return self._window
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # found on the class, so unpickling and copy never reach __getattr__ (which would look for
+        # self.env before it exists, without end)
+        self.__dict__.update(state)
+
 
 def HistoryWindowGym(env: Any, m: int, *, include_action: bool = False) -> Any:  # noqa: N802 (a wrapper factory)
     """A ``gymnasium.Wrapper`` whose observation is the last ``m`` (flattened) observations,
