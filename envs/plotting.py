@@ -42,9 +42,13 @@ BODY_SIZE = (32.0, 24.0)
 
 
 def _figure(figsize: tuple[float, float]) -> Any:
+    """A ``Figure`` on its own Agg canvas: never pyplot's (nothing to close), never a backend switch."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    return Figure(figsize=figsize, layout="constrained")
+    fig = Figure(figsize=figsize, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
 
 
 def _points(params: CrawlerParams, theta: Tensor | Sequence[float], body_x: float) -> np.ndarray:
@@ -252,16 +256,13 @@ def plot_contact_map(params: CrawlerParams, k: int | None = 4, *, ax: Any = None
 
 def render_rgb(params: CrawlerParams, theta: Tensor | Sequence[float], body_x: float = 0.0) -> np.ndarray:
     """One robot as a ``uint8 [H, W, 3]`` image, the view following the body."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
     fig = _figure((4, 2.4))
-    canvas = FigureCanvasAgg(fig)
     ax = fig.subplots()
     draw_crawler(ax, params, theta, body_x)
     _ground(ax, body_x - 4, body_x + params.joint_x + params.upper_arm + params.forearm + 4)
     ax.set_ylim(-6, params.joint_y + params.upper_arm + 4)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    fig.canvas.draw()
+    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
 
 
 def main(argv: Sequence[str] | None = None) -> None:
