@@ -8,8 +8,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from torchsga.experiment import Config
-from torchsga.experiment.gym_runner import GymResult, parse_kwargs, run_gym
+from torchsga.experiment import Config, RunResult, run
+from torchsga.experiment.factory import parse_kwargs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,22 +31,20 @@ def parse_args(description: str, seeds: list[int], figure: str, **extra: dict[st
     return a
 
 
-def train(env: str, seed: int, overrides: dict[str, Any]) -> tuple[GymResult, float]:
+def train(env: str, seed: int, overrides: dict[str, Any]) -> tuple[RunResult, float]:
     """One run with ``train.py --env ENV``'s defaults (and ``overrides``), no files; its wall time."""
     cfg = Config.for_env(env, seed=seed, progress=False, **overrides)
     t0 = time.perf_counter()
-    result = run_gym(cfg, log=False)
+    result = run(cfg, log=False)
     return result, time.perf_counter() - t0
 
 
 def figure() -> tuple[Any, Any]:
-    """A headless figure and its axes, sized for the README."""
-    import matplotlib
+    """A figure on its own Agg canvas and its axes, sized for the README."""
+    from torchsga.plots.figures import agg_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt.subplots(figsize=(7, 4.2), dpi=110)
+    fig = agg_figure((7, 4.2), dpi=110)
+    return fig, fig.add_subplot()
 
 
 def save(fig: Any, ax: Any, out: str, title: str) -> None:

@@ -2,7 +2,7 @@
 
 Prints, per seed, the environment step at which the mean standard return of the last 100 episodes
 first reaches 475 and its final value after 300,000 steps, and draws the 5 learning curves
-(docs/img/cartpole_seeds.png, shown in the README). The defaults (``ENV_PRESETS["CartPole-v1"]`` in
+(docs/img/cartpole_seeds.png, shown in the README). The defaults (``PRESETS[("CartPole-v1", "shared")]`` in
 torchsga/experiment/config.py): 32 environments sharing a 4-32-2 tanh MLP categorical policy,
 per-environment traces with gamma = 0.99 and baseline 0, the SGA direction through Adam (lr 0.01,
 betas (0.9, 0.99)), and Gymnasium's ``sutton_barto_reward=True`` (0 per step, -1 when the pole falls). CartPole's
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from _gym_seeds import figure, parse_args, save, train
 
-from torchsga.experiment.gym_runner import first_step_reaching, moving_mean
+from torchsga.experiment.episodes import first_step_reaching, moving_mean
 
 
 def main() -> None:
@@ -24,7 +24,7 @@ def main() -> None:
     print(f"{'seed':>4} {'env steps to 475':>17} {'final mean of 100':>18} {'episodes':>9} {'wall (s)':>9}")
     for seed in a.seeds:
         result, wall = train("CartPole-v1", seed, a.overrides)
-        eps = result.runner.episodes
+        eps = result.runner.episodes.episodes
         hit = first_step_reaching(eps, 475.0, column="length")
         hits[seed] = hit
         curves[seed] = [t.numpy() for t in moving_mean(eps, "length")]

@@ -5,7 +5,7 @@ Prints, per seed, the mean return of the first and of the last 100 episodes (95%
 that of a uniform random policy (actions uniform in [-2, 2], 400 episodes) with the difference's 95%
 Welch interval, and draws the learning
 curves against the random policy's band (docs/img/pendulum_seeds.png, shown in the README). The
-defaults are ``ENV_PRESETS["Pendulum-v1"]`` in torchsga/experiment/config.py.
+defaults are ``PRESETS[("Pendulum-v1", "shared")]`` in torchsga/experiment/config.py.
 
     python benchmarks/pendulum.py               # a few minutes on 2 cores
 """
@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from _gym_seeds import figure, parse_args, save, train
 
-from torchsga.experiment.gym_runner import moving_mean
+from torchsga.experiment.episodes import moving_mean
 from torchsga.stats import mean_ci, welch_ci
 
 
@@ -48,7 +48,7 @@ def main() -> None:
     curves = {}
     for seed in a.seeds:
         result, wall = train("Pendulum-v1", seed, a.overrides)
-        eps = result.runner.episodes
+        eps = result.runner.episodes.episodes
         rets = eps.column("return")
         fm, fh = mean_ci(rets[:100])
         lm, lh = mean_ci(rets[-100:])

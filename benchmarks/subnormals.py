@@ -39,7 +39,7 @@ def fused(K: int, flush: bool) -> tuple[float, float]:
 
 
 def general(K: int, flush: bool) -> tuple[float, float, float]:
-    runner = Runner(Config(trials=K, observation=8, steps=10_000, fast=False, progress=False))
+    runner = Runner(Config.from_flat(trials=K, observation=8, steps=10_000, fast=False, progress=False))
     runner.learner.optimizer.param_groups[0]["flush_subnormals"] = flush  # hyperparameters live in param_groups
     runner.advance(100)
     t0 = time.perf_counter()

@@ -68,7 +68,7 @@ def make_cases(K: int):
 
     runners = {}
     for name, fast in (("general", False), ("fast", True)):
-        runner = Runner(Config(trials=K, observation=4, steps=10**7, fast=fast, progress=False))
+        runner = Runner(Config.from_flat(trials=K, observation=4, steps=10**7, fast=fast, progress=False))
         assert runner.path == ("fused" if fast else "general"), runner.path_note
         runners[name] = runner
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from torchsga.experiment import Config
 from torchsga.experiment.runner import HISTORY_RECORDS
 
-TRIALS, CURVE_BIN = Config.trials, Config.curve_bin  # train.py's defaults, which the memory runs use
+TRIALS, CURVE_BIN = Config().run.trials, Config().log.curve_bin  # train.py's defaults, which the memory runs use
 
 ROOT = Path(__file__).resolve().parents[1]
 

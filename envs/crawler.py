@@ -13,6 +13,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from envs.protocol import TensorEnv
 from envs._crawler_core import (
     CrawlerParams,
     CrawlerState,
@@ -27,7 +28,7 @@ __all__ = ["Crawler", "scripted_gait"]
 _MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(CrawlerParams))
 
 
-class Crawler:
+class Crawler(TensorEnv):
     r"""``num_envs`` independent crawling robots, stepped together as tensors with the batch first.
 
     ## Description
@@ -172,6 +173,7 @@ class Crawler:
 
     def reset(self, seed: int | None = None) -> tuple[Tensor, dict[str, Any]]:
         """Start every env anew; ``seed`` reseeds the generator first. Returns ``(obs, {})``."""
+        self._check_open("reset")
         _check_seed(seed)
         if seed is not None:
             self.generator.manual_seed(seed)
@@ -181,6 +183,7 @@ class Crawler:
 
     def step(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict[str, Tensor]]:
         """Apply one action per env. Returns ``(obs, reward, terminated, truncated, info)``."""
+        self._check_open("step")
         if self._state is None:
             raise RuntimeError("Crawler.step() called before reset(): call env.reset() first")
         bits = self._action_bits(action)
@@ -202,6 +205,11 @@ class Crawler:
     def num_cells(self) -> int | None:
         """``k * k`` grid cells, ``None`` for continuous observations."""
         return self.params.num_cells
+
+    @property
+    def one_hot_obs(self) -> bool:
+        """Grid cells are one-hot; continuous readings are not."""
+        return self.params.num_cells is not None
 
     # ---- the true state, for tests and pictures -------------------------------------------------
 

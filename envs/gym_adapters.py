@@ -4,6 +4,8 @@
   it passes ``gymnasium.utils.env_checker.check_env``.
 - :class:`CrawlerVectorEnv`: the batched env as a ``gymnasium.vector.VectorEnv`` (same-step
   autoreset, as :class:`envs.Crawler` does it).
+- :class:`HistoryWindowGym`: a ``gymnasium.Wrapper`` whose observation is a finite history
+  window (the Gymnasium twin of :class:`envs.history.HistoryWindow`).
 
 ``import envs`` registers both under ``torchsga/Crawler-v1`` when gymnasium is installed::
 
@@ -26,8 +28,9 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from envs.crawler import Crawler
+from envs.history import check_m
 
-__all__ = ["CrawlerGymEnv", "CrawlerVectorEnv", "ENV_ID", "register"]
+__all__ = ["CrawlerGymEnv", "CrawlerVectorEnv", "HistoryWindowGym", "ENV_ID", "register"]
 
 ENV_ID = "torchsga/Crawler-v1"
 
@@ -143,6 +146,62 @@ class CrawlerVectorEnv(gymnasium.vector.VectorEnv):
                 final_obs[i], final_info[i] = info["final_obs"][i].numpy().copy(), {}
             infos = {"final_obs": final_obs, "_final_obs": done.copy(), "final_info": final_info, "_final_info": done.copy()}
         return obs.numpy().copy(), reward.numpy().astype(np.float64), terminated.numpy().copy(), done.copy(), infos
+
+
+class HistoryWindowGym(gymnasium.Wrapper):
+    """A ``gymnasium.Wrapper`` whose observation is the last ``m`` (flattened) observations,
+    newest first, then optionally the previous action (one-hot for ``Discrete``, the values for
+    ``Box``). The observation space is a ``Box`` with the bounds repeated. At an episode's start
+    the window holds copies of its first observation (see :mod:`envs.history`)."""
+
+    def __init__(self, env: gymnasium.Env, m: int, *, include_action: bool = False) -> None:
+        super().__init__(env)
+        self.m, self.include_action = check_m(m), bool(include_action)
+        space = env.observation_space
+        if not isinstance(space, spaces.Box):
+            raise ValueError(f"Invalid env: HistoryWindowGym needs a Box observation space, got {space}")
+        low, high = [np.tile(b.astype(np.float32).ravel(), self.m) for b in (space.low, space.high)]
+        act = env.action_space
+        if include_action:
+            if isinstance(act, spaces.Discrete):
+                self._act_dim = int(act.n)
+                alow, ahigh = np.zeros(self._act_dim, np.float32), np.ones(self._act_dim, np.float32)
+            elif isinstance(act, spaces.Box):
+                self._act_dim = int(np.prod(act.shape))
+                alow, ahigh = act.low.astype(np.float32).ravel(), act.high.astype(np.float32).ravel()
+            else:
+                raise ValueError(f"Invalid env: include_action needs a Discrete or Box action space, got {act}")
+            low, high = np.concatenate([low, alow]), np.concatenate([high, ahigh])
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
+        self._window: np.ndarray | None = None
+        self._last: np.ndarray | None = None
+
+    def _obs(self) -> np.ndarray:
+        parts = [self._window.ravel()]
+        if self.include_action:
+            parts.append(self._last)
+        return np.concatenate(parts).astype(np.float32)
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        flat = np.asarray(obs, dtype=np.float32).ravel()
+        self._window = np.tile(flat, (self.m, 1))
+        if self.include_action:
+            self._last = np.zeros(self._act_dim, np.float32)
+        return self._obs(), info
+
+    def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
+        if self._window is None:
+            raise RuntimeError("HistoryWindowGym.step() called before reset(): call env.reset() first")
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._window = np.concatenate([np.asarray(obs, dtype=np.float32).ravel()[None], self._window[:-1]])
+        if self.include_action:
+            if isinstance(self.env.action_space, spaces.Discrete):
+                self._last = np.zeros(self._act_dim, np.float32)
+                self._last[int(action) - int(self.env.action_space.start)] = 1.0
+            else:
+                self._last = np.asarray(action, dtype=np.float32).ravel()
+        return self._obs(), reward, terminated, truncated, info
 
 
 def register() -> None:

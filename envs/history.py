@@ -21,35 +21,61 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor
+
+from envs.protocol import TensorEnv
 
 __all__ = ["HistoryWindow", "HistoryWindowGym"]
 
 
-def _check_m(m: Any) -> int:
+def __getattr__(name: str) -> Any:  # HistoryWindowGym lives with the other Gymnasium code
+    if name == "HistoryWindowGym":
+        from envs.gym_adapters import HistoryWindowGym
+
+        return HistoryWindowGym
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def check_m(m: Any) -> int:
     if not isinstance(m, int) or isinstance(m, bool) or m < 1:
         raise ValueError(f"Invalid m value: {m!r} (expected an integer >= 1)")
     return m
 
 
-class HistoryWindow:
+class HistoryWindow(TensorEnv):
     """A batched tensor env whose observation is the last ``m`` observations (and the previous
     action). Everything else (``num_envs``, ``params``, ``theta``, ``body_x``, ...) is the wrapped
     env's. Same-step autoreset (truncation) restarts the window of the envs that restarted;
     ``info["final_obs"]`` is then the window of the ended episode."""
 
     def __init__(self, env: Any, m: int, *, include_action: bool = False) -> None:
-        self.env, self.m, self.include_action = env, _check_m(m), bool(include_action)
-        self.n_actions = int(getattr(env, "num_actions", getattr(env, "n_actions", 0)))
+        self.env, self.m, self.include_action = env, check_m(m), bool(include_action)
+        self.n_actions = int(getattr(env, "num_actions", None) or 0)
         if include_action and not self.n_actions:
             raise ValueError(f"Invalid include_action value: True, but {type(env).__name__} declares no action count")
         self._window: Tensor | None = None  # [N, m, obs_dim], newest first
         self._last_action: Tensor | None = None  # [N, n_actions]
 
     def __getattr__(self, name: str) -> Any:
+        if name == "env":  # not set yet (unpickling): no recursion through self.env
+            raise AttributeError(name)
         return getattr(self.env, name)
+
+    # the protocol's members are the wrapped env's (the base class's defaults would shadow __getattr__)
+    num_envs = property(lambda self: self.env.num_envs)
+    num_actions = property(lambda self: self.env.num_actions)
+    action_dim = property(lambda self: self.env.action_dim)
+    action_low = property(lambda self: self.env.action_low)
+    action_high = property(lambda self: self.env.action_high)
+    device = property(lambda self: self.env.device)
+    dtype = property(lambda self: self.env.dtype)
+    restores_state = property(lambda self: self.env.restores_state)
+    one_hot_obs = False  # a window of one-hot observations is multi-hot
+
+    def close(self) -> None:
+        self.env.close()
+        super().close()
 
     @property
     def obs_dim(self) -> int:
@@ -66,6 +92,7 @@ class HistoryWindow:
         return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
 
     def reset(self, seed: int | None = None) -> tuple[Tensor, dict[str, Any]]:
+        self._check_open("reset")
         obs, info = self.env.reset(seed=seed)
         self._window = obs.unsqueeze(1).repeat(1, self.m, 1)
         self._last_action = torch.zeros(obs.shape[0], self.n_actions, dtype=obs.dtype, device=obs.device)
@@ -78,6 +105,7 @@ class HistoryWindow:
         return torch.nn.functional.one_hot(action.long(), self.n_actions).to(self._window.dtype)
 
     def step(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict[str, Any]]:
+        self._check_open("step")
         if self._window is None:
             raise RuntimeError("HistoryWindow.step() called before reset(): call env.reset() first")
         obs, reward, terminated, truncated, info = self.env.step(action)
@@ -124,60 +152,3 @@ class HistoryWindow:
         self.__dict__.update(state)
 
 
-def HistoryWindowGym(env: Any, m: int, *, include_action: bool = False) -> Any:  # noqa: N802 (a wrapper factory)
-    """A ``gymnasium.Wrapper`` whose observation is the last ``m`` (flattened) observations,
-    newest first, then optionally the previous action (one-hot for ``Discrete``, the values for
-    ``Box``). The observation space is a ``Box`` with the bounds repeated."""
-    import gymnasium as gym
-
-    class _HistoryWindowGym(gym.Wrapper):
-        def __init__(self, env: gym.Env) -> None:
-            super().__init__(env)
-            self.m, self.include_action = _check_m(m), bool(include_action)
-            space = env.observation_space
-            if not isinstance(space, gym.spaces.Box):
-                raise ValueError(f"Invalid env: HistoryWindowGym needs a Box observation space, got {space}")
-            low, high = [np.tile(b.astype(np.float32).ravel(), self.m) for b in (space.low, space.high)]
-            act = env.action_space
-            if include_action:
-                if isinstance(act, gym.spaces.Discrete):
-                    self._act_dim = int(act.n)
-                    alow, ahigh = np.zeros(self._act_dim, np.float32), np.ones(self._act_dim, np.float32)
-                elif isinstance(act, gym.spaces.Box):
-                    self._act_dim = int(np.prod(act.shape))
-                    alow, ahigh = act.low.astype(np.float32).ravel(), act.high.astype(np.float32).ravel()
-                else:
-                    raise ValueError(f"Invalid env: include_action needs a Discrete or Box action space, got {act}")
-                low, high = np.concatenate([low, alow]), np.concatenate([high, ahigh])
-            self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
-            self._window: np.ndarray | None = None
-            self._last = None
-
-        def _obs(self) -> np.ndarray:
-            parts = [self._window.ravel()]
-            if self.include_action:
-                parts.append(self._last)
-            return np.concatenate(parts).astype(np.float32)
-
-        def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
-            obs, info = self.env.reset(**kwargs)
-            flat = np.asarray(obs, dtype=np.float32).ravel()
-            self._window = np.tile(flat, (self.m, 1))
-            if self.include_action:
-                self._last = np.zeros(self._act_dim, np.float32)
-            return self._obs(), info
-
-        def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
-            if self._window is None:
-                raise RuntimeError("HistoryWindowGym.step() called before reset(): call env.reset() first")
-            obs, reward, terminated, truncated, info = self.env.step(action)
-            self._window = np.concatenate([np.asarray(obs, dtype=np.float32).ravel()[None], self._window[:-1]])
-            if self.include_action:
-                if isinstance(self.env.action_space, gym.spaces.Discrete):
-                    self._last = np.zeros(self._act_dim, np.float32)
-                    self._last[int(action) - int(self.env.action_space.start)] = 1.0
-                else:
-                    self._last = np.asarray(action, dtype=np.float32).ravel()
-            return self._obs(), reward, terminated, truncated, info
-
-    return _HistoryWindowGym(env)

@@ -28,6 +28,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from envs.protocol import TensorEnv
+
 __all__ = ["POMDP", "POMDPEnv", "aliased_cycle", "random_pomdp", "two_state_switch"]
 
 
@@ -132,7 +134,7 @@ class POMDP:
         return grad
 
 
-class POMDPEnv:
+class POMDPEnv(TensorEnv):
     """``num_envs`` independent copies of a :class:`POMDP`, simulated as tensors.
 
     Observations are one-hot float vectors ``[num_envs, X]`` (``info["obs_index"]`` holds the
@@ -172,8 +174,15 @@ class POMDPEnv:
     def obs_dim(self) -> int:
         return self.pomdp.n_obs
 
+    one_hot_obs = True
+
+    @property
+    def num_actions(self) -> int:
+        return self.pomdp.n_actions
+
     @property
     def n_actions(self) -> int:
+        """Alias of :attr:`num_actions`."""
         return self.pomdp.n_actions
 
     def _draw(self, cdf: Tensor) -> Tensor:
@@ -188,6 +197,7 @@ class POMDPEnv:
 
     def reset(self, seed: int | None = None, state: Tensor | None = None) -> tuple[Tensor, dict[str, Any]]:
         """Start every copy afresh: states from ``start`` (or the given ``[num_envs]`` ``state``)."""
+        self._check_open("reset")
         seed = self._seed if seed is None and self.state is None else seed
         if seed is not None:
             self.generator.manual_seed(seed)
@@ -224,6 +234,7 @@ class POMDPEnv:
         return idx.to(self.device)
 
     def step(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict[str, Any]]:
+        self._check_open("step")
         if self.state is None:
             raise RuntimeError("POMDPEnv.step() called before reset(): call env.reset(seed=...) first")
         a = self.action_index(action)
@@ -232,6 +243,23 @@ class POMDPEnv:
         obs, info = self._observe()
         done = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         return obs, reward, done, done.clone(), info
+
+    def state_dict(self) -> dict[str, Any]:
+        """The hidden states, the observation indices last emitted and the generator state."""
+        if self.state is None:
+            raise RuntimeError("POMDPEnv.state_dict() called before reset(): call env.reset(seed=...) first")
+        return {"state": self.state.clone(), "generator": self.generator.get_state(), "name": self.pomdp.name}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("name") != self.pomdp.name:
+            raise ValueError(f"Invalid state_dict: saved for POMDP {state.get('name')!r}, this env is {self.pomdp.name!r}")
+        s = state["state"]
+        if not isinstance(s, Tensor) or s.shape != (self.num_envs,) or s.dtype != torch.long:
+            raise ValueError(f"Invalid state_dict: 'state' must be a [{self.num_envs}] long tensor")
+        if ((s < 0) | (s >= self.pomdp.n_states)).any():
+            raise ValueError(f"Invalid state_dict: states outside 0..{self.pomdp.n_states - 1}")
+        self.state = s.to(self.device).clone()
+        self.generator.set_state(state["generator"])
 
 
 def aliased_cycle(dtype: torch.dtype = torch.float64) -> POMDP:

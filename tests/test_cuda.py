@@ -17,7 +17,7 @@ pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a C
 @pytest.mark.parametrize("learner, observation", [("sga", 4), ("sga", "continuous"), ("q", 4), ("q", "continuous"),
                                                   ("jsj", 4)])
 def test_runs_on_cuda_through_the_general_path(tmp_path, learner, observation):
-    cfg = Config(learner=learner, observation=observation, trials=8, steps=400, log_interval=100,
+    cfg = Config.from_flat(learner=learner, observation=observation, trials=8, steps=400, log_interval=100,
                  summary_window=100, device="cuda", logdir=str(tmp_path), run_name="g", progress=False)
     with pytest.warns(UserWarning, match="general path"):
         result = run(cfg)
@@ -29,7 +29,7 @@ def test_runs_on_cuda_through_the_general_path(tmp_path, learner, observation):
 
 
 def test_sga_learns_to_crawl_on_cuda():
-    cfg = Config(trials=32, steps=3000, summary_window=1000, device="cuda", progress=False)
+    cfg = Config.from_flat(trials=32, steps=3000, summary_window=1000, device="cuda", progress=False)
     with pytest.warns(UserWarning, match="general path"):
         result = run(cfg, log=False)
     lo = result.final_mean - result.final_ci
@@ -40,16 +40,16 @@ def test_resume_on_cuda_is_bit_identical(tmp_path):
     common = dict(trials=4, steps=400, log_interval=100, summary_window=100, device="cuda", progress=False,
                   hist_interval=0)
     with pytest.warns(UserWarning):
-        full = run(Config(**common, logdir=str(tmp_path / "full"), run_name="a"))
+        full = run(Config.from_flat(**common, logdir=str(tmp_path / "full"), run_name="a"))
 
     def stop_at_200(runner, rec):
         if runner.step == 200:
             raise KeyboardInterrupt
 
     with pytest.warns(UserWarning), pytest.raises(RunInterrupted) as info:
-        run(Config(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_200)
+        run(Config.from_flat(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_200)
     with pytest.warns(UserWarning):
-        resumed = run(Config(**common, logdir=str(tmp_path / "part"), resume=str(info.value.checkpoint)))
+        resumed = run(Config.from_flat(**common, logdir=str(tmp_path / "part"), resume=str(info.value.checkpoint)))
     assert torch.equal(full.curve, resumed.curve)
     assert torch.equal(full.runner.learner.policy.weight, resumed.runner.learner.policy.weight)
 

@@ -88,7 +88,7 @@ def test_run_history_is_thinned_past_the_bound_and_tensorboard_is_not(tmp_path, 
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     monkeypatch.setattr(runner_module, "HISTORY_RECORDS", 8)
-    cfg = Config(trials=4, steps=200, log_interval=10, logdir=str(tmp_path), run_name="r", progress=False)
+    cfg = Config.from_flat(trials=4, steps=200, log_interval=10, logdir=str(tmp_path), run_name="r", progress=False)
     result = run(cfg)
     # 20 records offered to a history of 8: stride 4 keeps steps 10, 50, 90, ..., 170
     assert result.history.stride == 4
@@ -126,15 +126,15 @@ def test_resume_across_a_thinning_gives_the_uninterrupted_history(tmp_path, monk
 
     monkeypatch.setattr(runner_module, "HISTORY_RECORDS", 4)
     common = dict(trials=4, steps=600, log_interval=50, summary_window=100, progress=False, hist_interval=0)
-    full = run(Config(**common, logdir=str(tmp_path / "full"), run_name="a"))
+    full = run(Config.from_flat(**common, logdir=str(tmp_path / "full"), run_name="a"))
 
     def stop_at_350(runner, rec):
         if runner.step == 350:
             raise KeyboardInterrupt
 
     with pytest.raises(RunInterrupted) as info:
-        run(Config(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_350)
-    resumed = run(Config(**common, logdir=str(tmp_path / "part"), resume=str(info.value.checkpoint)))
+        run(Config.from_flat(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_350)
+    resumed = run(Config.from_flat(**common, logdir=str(tmp_path / "part"), resume=str(info.value.checkpoint)))
     # 12 records offered to 4 rows: thinned at the 5th and the 9th, stride 4 (steps 50, 250, 450)
     assert full.history.stride == resumed.history.stride == 4
     def learned(history):  # everything but the wall-clock rates

@@ -92,9 +92,9 @@ def test_a_mismatch_stops_the_engine_and_the_runner_falls_back_with_the_reason(l
     with pytest.raises(NotApplicable, match=r"struct Params .* field hist \(C offset 224\) is missing"):
         FusedSGACrawler(env, SGALearner.bernoulli(4, 4, seed=0))
     with pytest.warns(UserWarning, match=r"fast path not used: struct Params .* field hist .* missing"):
-        runner = Runner(Config(trials=3, steps=100, fast=True, summary_window=100))
+        runner = Runner(Config.from_flat(trials=3, steps=100, fast=True, summary_window=100))
     assert runner.path == "general" and runner.engine is None
     monkeypatch.undo()
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the real structs: no warning, the fused path
-        assert Runner(Config(trials=3, steps=100, fast=True, summary_window=100)).path == "fused"
+        assert Runner(Config.from_flat(trials=3, steps=100, fast=True, summary_window=100)).path == "fused"

@@ -95,9 +95,9 @@ def test_fast_and_general_paths_learn_the_same_curves_across_seeds():
     """Independent seeds: the two paths' final and early levels agree within a CI from the
     sample; the same test rejects a fast path with a wrong discount."""
     common = dict(observation=4, trials=64, steps=2000, curve_bin=100, summary_window=500, progress=False)
-    general = run(Config(**common, seed=11, fast=False), log=False)
-    fast = run(Config(**common, seed=12, fast=True), log=False)
-    wrong = run(Config(**common, seed=13, fast=True, gamma=0.5), log=False)
+    general = run(Config.from_flat(**common, seed=11, fast=False), log=False)
+    fast = run(Config.from_flat(**common, seed=12, fast=True), log=False)
+    wrong = run(Config.from_flat(**common, seed=13, fast=True, gamma=0.5), log=False)
     assert general.runner.path == "general" and fast.runner.path == "fused"
 
     def levels(r):
@@ -150,10 +150,10 @@ def test_not_applicable_cases_and_clean_fallback(monkeypatch):
     monkeypatch.setattr(_build, "load", lambda: None)
     monkeypatch.setattr(_build, "load_error", "no C compiler found (set CC)")
     with pytest.warns(UserWarning, match=r"fast path not used: no C compiler found"):
-        runner = Runner(Config(trials=3, steps=100, fast=True, summary_window=100))
+        runner = Runner(Config.from_flat(trials=3, steps=100, fast=True, summary_window=100))
     assert runner.path == "general"
     runner.advance(100)
-    ref = Runner(Config(trials=3, steps=100, fast=False, summary_window=100))
+    ref = Runner(Config.from_flat(trials=3, steps=100, fast=False, summary_window=100))
     ref.advance(100)
     assert torch.equal(runner.curve.values()[1], ref.curve.values()[1])
 
@@ -180,12 +180,12 @@ def test_fused_baselines_equal_their_general_path_on_the_same_draws(learner, obs
     from torchsga.fast import fused_engine
 
     K, n = 12, 400
-    cfg = Config(learner=learner, observation=observation, trials=K, dtype="float64")
+    cfg = Config.from_flat(learner=learner, observation=observation, trials=K, dtype="float64")
     pairs = []
     for _ in range(2):
         env = Crawler(K, observation=observation, dtype=F64, seed=3)
         o, _ = env.reset()
-        pairs.append((env, make_learner(cfg, env.obs_dim, torch.device("cpu")), o))
+        pairs.append((env, make_learner(cfg, env, torch.device("cpu")), o))
     draws = _draws(n, K, seed=6)
     (env_g, l_g, o_g), (env_f, l_f, o_f) = pairs
     state_g, obs_g, rewards_g = _general_baseline_on_draws(env_g, l_g, o_g, draws)

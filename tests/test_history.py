@@ -134,7 +134,7 @@ def test_gym_window_previous_action_discrete_and_box():
 def test_history_config_builds_the_window_and_trains_through_the_fused_path(tmp_path):
     from torchsga.experiment import run
 
-    cfg = Config(trials=4, steps=300, observation=2, history=2, logdir=str(tmp_path), progress=False, seed=3)
+    cfg = Config.from_flat(trials=4, steps=300, observation=2, history=2, logdir=str(tmp_path), progress=False, seed=3)
     result = run(cfg, log=False)
     assert isinstance(result.runner.env, HistoryWindow) and result.runner.env.obs_dim == 8
     assert result.runner.learner.policy.weight.shape == (4, 8, 2)  # [trials, inputs, units]: it sees the window
@@ -142,12 +142,13 @@ def test_history_config_builds_the_window_and_trains_through_the_fused_path(tmp_
     again = run(cfg.replace(logdir=str(tmp_path / "again")), log=False)
     assert torch.equal(result.runner.learner.policy.weight, again.runner.learner.policy.weight)  # seeded
     with pytest.raises(ConfigError, match="history"):
-        Config(history=0)
+        Config.from_flat(history=0)
 
 
 def test_gym_optimizer_options_are_parsed_and_checked():
     pytest.importorskip("gymnasium")
-    from torchsga.experiment.gym_runner import GymRunner, parse_kwargs
+    from torchsga.experiment import Runner
+    from torchsga.experiment.factory import parse_kwargs
 
     assert parse_kwargs("betas=(0.9, 0.99), eps=1e-3, amsgrad=True, mode='fast'") == {
         "betas": (0.9, 0.99), "eps": 1e-3, "amsgrad": True, "mode": "fast"}
@@ -159,14 +160,14 @@ def test_gym_optimizer_options_are_parsed_and_checked():
         with pytest.raises(ConfigError, match=re.escape(part) + " is not a Python literal"):
             parse_kwargs(bad)  # a bare word is refused, not passed on as a (truthy) string
     base = dict(env="CartPole-v1", num_envs=2, hidden_sizes="4", steps=100, progress=False)
-    runner = GymRunner(Config(optimizer="adam", optim_kwargs="betas=(0.5, 0.75)", **base))
-    assert runner.optimizer.param_groups[0]["betas"] == (0.5, 0.75)
-    runner = GymRunner(Config(optimizer="sgd", lr=0.1, optim_kwargs="momentum=0.9", **base))
-    assert runner.optimizer.param_groups[0]["momentum"] == 0.9
+    runner = Runner(Config.from_flat(optimizer="adam", optim_kwargs="betas=(0.5, 0.75)", **base))
+    assert runner.learner.optimizer.param_groups[0]["betas"] == (0.5, 0.75)
+    runner = Runner(Config.from_flat(optimizer="sgd", lr=0.1, optim_kwargs="momentum=0.9", **base))
+    assert runner.learner.optimizer.param_groups[0]["momentum"] == 0.9
     with pytest.raises(ConfigError, match=r"Invalid optim_kwargs value: 'momentum=0.9'.*takes no options"):
-        GymRunner(Config(optimizer="sga", optim_kwargs="momentum=0.9", **base))
+        Runner(Config.from_flat(optimizer="sga", optim_kwargs="momentum=0.9", **base))
     with pytest.raises(ConfigError, match=r"Invalid optim_kwargs value: 'no_such=1' for adam"):
-        GymRunner(Config(optimizer="adam", optim_kwargs="no_such=1", **base))
+        Runner(Config.from_flat(optimizer="adam", optim_kwargs="no_such=1", **base))
 
 
 def test_paper_report_has_the_history_window_table(tmp_path):
@@ -174,7 +175,7 @@ def test_paper_report_has_the_history_window_table(tmp_path):
     from torchsga.stats import welch_ci
 
     runs = [r for r in paper_runs(600) if r.key in ("sga_c4", "sga_c9")] + history_runs(600)
-    out = run_paper(tmp_path, base=Config(progress=False), trials=8, discrete_steps=600, runs=runs,
+    out = run_paper(tmp_path, base=Config.from_flat(progress=False), trials=8, discrete_steps=600, runs=runs,
                     log=lambda s: None)
     report = (tmp_path / "REPORT.md").read_text()
     rows = re.findall(r"^\| (4|9) \| ([123]) \| (\d+) \| ", report, flags=re.M)

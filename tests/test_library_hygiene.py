@@ -46,7 +46,7 @@ def test_plotting_and_logging_leave_the_backend_and_pyplot_alone(tmp_path):
         for i, fig in enumerate(figs):
             logger.figure(f"fig{i}", fig, 0)
         logger.close()
-        result = run(Config(trials=2, steps=100, curve_bin=50, summary_window=100, logdir="runs", run_name="r",
+        result = run(Config.from_flat(trials=2, steps=100, curve_bin=50, summary_window=100, logdir="runs", run_name="r",
                             progress=False))
         assert result.files["learning_curve"].exists()
         assert backend() == "svg", backend()

@@ -83,10 +83,10 @@ def test_readme_shared_policy_example_is_verbatim_and_prints_what_the_readme_quo
 
 
 def test_readme_cartpole_table_matches_the_benchmark_defaults():
-    from torchsga.experiment.config import ENV_PRESETS
+    from torchsga.experiment.config import PRESETS
 
     readme = (ROOT / "README.md").read_text()
-    preset = ENV_PRESETS["CartPole-v1"]
+    preset = PRESETS[("CartPole-v1", "shared")]
     line = re.search(r"CartPole-v1 defaults: (.*)", readme).group(1)
     for key in ("num_envs", "hidden_sizes", "optimizer", "lr", "gamma", "baseline", "env_kwargs", "optim_kwargs"):
         assert f"{key}={preset[key]!r}" in line, key

@@ -33,7 +33,7 @@ def test_cli_smoke_run_writes_files_and_a_true_summary(tmp_path, capsys, learner
     out = capsys.readouterr().out.strip().splitlines()[-1]
     run_dir = _only_run_dir(tmp_path)
     cells = "continuous" if observation == "continuous" else f"cells{int(observation) ** 2}"
-    assert re.fullmatch(rf"crawler__{learner}__{cells}__seed1__\d+", run_dir.name)
+    assert re.fullmatch(rf"crawler__{learner}__{cells}__trials__seed1__\d+", run_dir.name)
     names = {p.name for p in run_dir.iterdir()}
     assert {"checkpoint.pt", "learning_curve.png", "curve.csv"} <= names
     assert any(n.startswith("events.out.tfevents") for n in names)
@@ -75,7 +75,7 @@ def test_help_lists_every_option():
 def test_event_file_scalars_match_the_runners_numbers(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    cfg = Config(trials=5, steps=400, log_interval=100, curve_bin=100, summary_window=100, hist_interval=200,
+    cfg = Config.from_flat(trials=5, steps=400, log_interval=100, curve_bin=100, summary_window=100, hist_interval=200,
                  logdir=str(tmp_path), run_name="tb", progress=False)
     result = run(cfg)
     acc = EventAccumulator(str(tmp_path / "tb"), size_guidance={"scalars": 0, "histograms": 0, "images": 0, "tensors": 0})
@@ -107,7 +107,7 @@ def test_event_file_scalars_match_the_runners_numbers(tmp_path):
 def test_resume_is_bit_identical_to_the_uninterrupted_run(tmp_path, learner, observation, fast):
     common = dict(learner=learner, observation=observation, trials=4, steps=600, log_interval=100, curve_bin=100,
                   summary_window=100, progress=False, hist_interval=0, fast=fast)
-    full = run(Config(**common, logdir=str(tmp_path / "full"), run_name="a"))
+    full = run(Config.from_flat(**common, logdir=str(tmp_path / "full"), run_name="a"))
     assert full.runner.path == ("fused" if fast else "general")
 
     def stop_at_300(runner, rec):
@@ -115,9 +115,9 @@ def test_resume_is_bit_identical_to_the_uninterrupted_run(tmp_path, learner, obs
             raise KeyboardInterrupt
 
     with pytest.raises(RunInterrupted) as info:
-        run(Config(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_300)
+        run(Config.from_flat(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_300)
     assert info.value.step == 300 and info.value.checkpoint.is_file()
-    resumed = run(Config(**common, logdir=str(tmp_path / "part"), resume=str(info.value.checkpoint)))
+    resumed = run(Config.from_flat(**common, logdir=str(tmp_path / "part"), resume=str(info.value.checkpoint)))
     assert resumed.run_dir == (tmp_path / "part" / "b").resolve()
     assert torch.equal(full.curve, resumed.curve)
     params_full, params_resumed = full.runner.learner.parameters_per_trial(), resumed.runner.learner.parameters_per_trial()
@@ -182,20 +182,25 @@ def test_bad_flags_give_clear_errors_and_no_files(tmp_path, capsys, args, patter
 
 def test_config_file_sets_values_and_flags_override(tmp_path, capsys):
     cfg = tmp_path / "run.toml"
-    cfg.write_text('learner = "q"\nobservation = 2\ntrials = 3\nsteps = 200\nq_alpha = 0.2\nrun_name = "from_toml"\n')
+    cfg.write_text('[run]\nlearner = "q"\ntrials = 3\nsteps = 200\n[crawler]\nobservation = 2\n[q]\nalpha = 0.2\n'
+                   '[log]\nrun_name = "from_toml"\n')
     code = main(["--config", str(cfg), "--steps", "100", "--logdir", str(tmp_path / "logs"), "--no-progress",
                  "--summary-window", "100"])
     assert code == 0
     ckpt = load_checkpoint(tmp_path / "logs" / "from_toml" / "checkpoint.pt")
-    assert ckpt["config"]["learner"] == "q" and ckpt["config"]["q_alpha"] == 0.2 and ckpt["step"] == 100
+    assert ckpt["config"]["run"]["learner"] == "q" and ckpt["config"]["q"]["alpha"] == 0.2 and ckpt["step"] == 100
     assert "cells4" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("text, pattern", [
-    ('learner = "sga"\nlearning_rate = 0.3\n', r"Unknown key\(s\) \['learning_rate'\] in config file"),
-    ('trials = "ten"\n', r"Invalid trials value: 'ten' of type str \(expected int\)"),
-    ('lr = true\n', r"Invalid lr value: True of type bool \(expected float\)"),
-    ('steps = [1, 2]\n', r"Invalid steps value: \[1, 2\]"),
+    ('[sga]\nlearning_rate = 0.3\n', r"Unknown key 'learning_rate' in table \[sga\] of config file"),
+    ('[learner]\nlr = 0.3\n', r"Unknown table \[learner\] in config file"),
+    ('lr = 0.3\n', r"Unknown table \[lr\] in config file .*settings go in tables such as \[run\] or \[sga\]"),
+    ('[run]\ntrials = "ten"\n', r"Invalid trials value: 'ten' of type str in config file .* \(expected int\)"),
+    ('[sga]\nlr = true\n', r"Invalid lr value: True of type bool in config file .* \(expected float\)"),
+    ('[run]\nsteps = [1, 2]\n', r"Invalid steps value: \[1, 2\]"),
+    ('[shared]\nnum_envs = 4\n', r"Invalid num_envs value: 4 \(a shared-policy setting; it has no effect in trials mode"),
+    ('[q]\nalpha = 0.1\n', r"Invalid q_alpha value: 0\.1 \(a q setting; it has no effect with learner='sga'"),
     ('this is not toml', r"is not valid TOML"),
 ])
 def test_bad_config_files(tmp_path, capsys, text, pattern):
@@ -227,7 +232,7 @@ def test_corrupt_and_foreign_checkpoints_get_clear_errors(tmp_path):
     with pytest.raises(CheckpointError, match=r"Checkpoint not found"):
         load_checkpoint(tmp_path / "missing.pt")
     # a truncated real checkpoint
-    assert run(Config(trials=2, steps=100, logdir=str(tmp_path), run_name="t", progress=False, summary_window=100)).files
+    assert run(Config.from_flat(trials=2, steps=100, logdir=str(tmp_path), run_name="t", progress=False, summary_window=100)).files
     real = (tmp_path / "t" / "checkpoint.pt").read_bytes()
     cut = tmp_path / "cut.pt"
     cut.write_bytes(real[: len(real) // 2])
@@ -236,9 +241,9 @@ def test_corrupt_and_foreign_checkpoints_get_clear_errors(tmp_path):
 
 
 def test_same_seed_same_numbers_other_seed_other_numbers():
-    a = run(Config(trials=3, steps=200, seed=5, progress=False, summary_window=100), log=False)
-    b = run(Config(trials=3, steps=200, seed=5, progress=False, summary_window=100), log=False)
-    c = run(Config(trials=3, steps=200, seed=6, progress=False, summary_window=100), log=False)
+    a = run(Config.from_flat(trials=3, steps=200, seed=5, progress=False, summary_window=100), log=False)
+    b = run(Config.from_flat(trials=3, steps=200, seed=5, progress=False, summary_window=100), log=False)
+    c = run(Config.from_flat(trials=3, steps=200, seed=6, progress=False, summary_window=100), log=False)
     assert torch.equal(a.curve, b.curve) and not torch.equal(a.curve, c.curve)
 
 
@@ -262,7 +267,7 @@ def test_a_failed_checkpoint_write_leaves_no_files(tmp_path):
 @pytest.mark.parametrize("value, ok", [(1.0, True), (0.0, True), (1.01, False), (-0.1, False)])
 def test_jsj_gamma_range_is_the_learners(value, ok):
     def make():
-        return Config(learner="jsj", jsj_gamma=value, steps=100, summary_window=100)
+        return Config.from_flat(learner="jsj", jsj_gamma=value, steps=100, summary_window=100)
 
     if ok:
         from torchsga.learners import JSJLearner

@@ -1,10 +1,11 @@
-"""The experiment runner: learners x the crawler, curves, TensorBoard, checkpoints, reports."""
+"""The experiment runner: one run loop for any learner (trials or shared mode) on any environment,
+with curves, TensorBoard, checkpoints and reports."""
 
 from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from torchsga.experiment.config import Config, ConfigError, config_from_dict, load_toml
+from torchsga.experiment.config import Config, ConfigError, load_toml
 from torchsga.experiment.runner import RunInterrupted, RunResult, Runner, run
 
 __all__ = [
     "CheckpointError", "Config", "ConfigError", "RunInterrupted", "RunResult", "Runner",
-    "config_from_dict", "load_checkpoint", "load_toml", "run", "save_checkpoint",
+    "load_checkpoint", "load_toml", "run", "save_checkpoint",
 ]

@@ -8,12 +8,12 @@ from typing import Any
 
 import torch
 
-from torchsga.experiment.config import RESUMABLE_FIELDS, Config
+from torchsga.experiment.config import RESUMABLE, Config, ConfigError, flatten
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "FORMAT", "VERSION"]
 
 FORMAT = "torchsga-run-checkpoint"
-VERSION = 1
+VERSION = 2  # 2: sectioned config, one runner for every env and mode
 
 
 class CheckpointError(ValueError):
@@ -49,11 +49,20 @@ def load_checkpoint(path: str | Path, config: Config | None = None) -> dict[str,
     if data.get("version") != VERSION:
         raise CheckpointError(f"Checkpoint {path} has format version {data.get('version')!r}; this torchsga reads {VERSION}")
     if config is not None:
-        saved, current = data["config"], config.to_dict()
-        diff = [k for k in current if k not in RESUMABLE_FIELDS and saved.get(k) != current[k]]
+        try:
+            saved = flatten(data["config"], source=f"checkpoint {path}")
+        except (ConfigError, KeyError, TypeError, AttributeError) as e:
+            raise CheckpointError(f"Checkpoint {path} holds no valid configuration ({e})") from None
+        current = config.flat()
+        if saved.get("env") != current["env"] or data.get("mode") != config.mode:
+            raise CheckpointError(
+                f"Checkpoint {path} is of env {saved.get('env')!r} in {data.get('mode')} mode, not of env "
+                f"{current['env']!r} in {config.mode} mode")
+        diff = [k for k in current if k not in RESUMABLE and saved.get(k, current[k]) != current[k]]
         if diff:
             detail = ", ".join(f"{k}: checkpoint {saved.get(k)!r} vs now {current[k]!r}" for k in diff)
             raise CheckpointError(f"Checkpoint {path} was written by a different configuration ({detail})")
-        if data["step"] > config.steps:
-            raise CheckpointError(f"Checkpoint {path} is at step {data['step']}, beyond steps={config.steps}")
+        done = data.get("steps_done")
+        if not isinstance(done, int) or done > config.run.steps:
+            raise CheckpointError(f"Checkpoint {path} is at step {done!r}, beyond steps={config.run.steps}")
     return data

@@ -1,4 +1,5 @@
-"""The command line of ``train.py``, generated from :class:`~torchsga.experiment.config.Config`."""
+"""The command line of ``train.py``, generated from the sections of
+:class:`~torchsga.experiment.config.Config` (one flag per field, grouped by section)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import typing
 from typing import Any
 
 from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint
-from torchsga.experiment.config import ENV_PRESETS, Config, ConfigError, check_values, read_toml
+from torchsga.experiment.config import PRESETS, SECTIONS, Config, ConfigError, check_flat, flatten, read_toml
 
 __all__ = ["build_parser", "parse_config", "main"]
 
@@ -43,44 +44,66 @@ def _value_parser(name: str, hint: Any) -> Any:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="train.py",
-        description="Train SGA, Q-learning or JSJ on the crawler (Kimura, Miyazaki & Kobayashi 1997). "
-        "Defaults: the paper's SGA at 16 cells, 100 trials x 10,000 steps. Settings come from the "
-        "defaults, then --config FILE, then the flags.",
+        description="Train SGA, Q-learning or JSJ on any environment: the paper's crawler (default: the paper's "
+        "SGA at 16 cells, 100 trials x 10,000 steps), a shipped POMDP, a user's registered tensor env or a "
+        "Gymnasium id; as K independent trials or one shared policy. Settings come from the defaults, then the "
+        "env's preset, then --config FILE, then the flags.",
     )
-    parser.add_argument("--config", metavar="FILE", help="TOML file whose keys are the option names below (with _)")
+    parser.add_argument("--config", metavar="FILE", help="TOML file with the tables below ([run], [sga], ...)")
     parser.add_argument("--experiment", choices=["paper"], default=None,
                         help="run a preset experiment instead: 'paper' reproduces section 4.3 into reports/paper/")
     parser.add_argument("--out", default="reports/paper", help="output folder of --experiment paper")
-    hints = typing.get_type_hints(Config)
-    for f in dataclasses.fields(Config):
-        flag = "--" + f.name.replace("_", "-")
-        help_text = f"{f.metadata['help']} (default: {f.default!r})"
-        if hints[f.name] is bool:
-            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS, help=help_text)
-            continue
-        parser.add_argument(
-            flag, dest=f.name, type=_value_parser(f.name, hints[f.name]), default=argparse.SUPPRESS,
-            choices=f.metadata.get("choices"), help=help_text, metavar=f.name.upper(),
-        )
+    for section, cls, prefix in SECTIONS:
+        group = parser.add_argument_group(f"[{section}]", (cls.__doc__ or "").strip())
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            name = f.metadata.get("flag", prefix + f.name).replace("_", "-")
+            dest = name.replace("-", "_")
+            help_text = f"{f.metadata['help']} (default: {f.default!r})"
+            if hints[f.name] is bool:
+                group.add_argument(f"--{name}", dest=dest, action=argparse.BooleanOptionalAction,
+                                   default=argparse.SUPPRESS, help=help_text)
+                continue
+            group.add_argument(f"--{name}", dest=dest, type=_value_parser(name, hints[f.name]), default=argparse.SUPPRESS,
+                               choices=f.metadata.get("choices"), help=help_text, metavar=f.name.upper())
     return parser
 
 
+def _mode(env: str, mode: str) -> str:
+    if mode != "auto":
+        return mode
+    from envs.registry import is_gymnasium_id
+
+    try:
+        return "shared" if is_gymnasium_id(env) else "trials"
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
 def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namespace]:
-    """Defaults (or, with ``--resume``, the checkpoint's settings), then the env's preset for the
-    settings not given, then the TOML file, then the flags; raises ConfigError on a bad setting."""
+    """Defaults (or, with ``--resume``, the checkpoint's settings), then the preset of the env and
+    mode for the settings not given, then the TOML file, then the flags; raises ConfigError on a
+    bad setting."""
     parser = build_parser()
     ns = parser.parse_args(argv)
-    names = {f.name for f in dataclasses.fields(Config)}
-    given = check_values({k: v for k, v in vars(ns).items() if k in names}, source="the command line")
+    reserved = {"config", "experiment", "out"}
+    given = check_flat({k: v for k, v in vars(ns).items() if k not in reserved}, source="the command line")
     file_values = read_toml(ns.config) if ns.config else {}
-    resume = given.get("resume", file_values.get("resume", ""))
+    merged = {**file_values, **given}
+    resume = merged.get("resume", "")
     if resume:  # a setting that conflicts with the checkpoint's is refused when it is loaded
-        base = {k: v for k, v in load_checkpoint(resume)["config"].items() if k in names and k != "resume"}
-        base = check_values(base, source=f"checkpoint {resume}")
+        saved = load_checkpoint(resume)
+        try:
+            base = flatten(saved["config"], source=f"checkpoint {resume}")
+        except (KeyError, AttributeError) as e:
+            raise CheckpointError(f"Checkpoint {resume} holds no valid configuration ({e})") from None
+        base.pop("resume", None)
     else:
-        env = given.get("env", file_values.get("env", Config.env))
-        base = {k: v for k, v in ENV_PRESETS.get(env, {}).items() if k not in given and k not in file_values}
-    return Config(**{**base, **file_values, **given}), ns
+        defaults = Config()
+        env = merged.get("env", defaults.env.id)
+        mode = _mode(env, merged.get("mode", defaults.run.mode))
+        base = {k: v for k, v in PRESETS.get((env, mode), {}).items() if k not in merged}
+    return Config().replace(**{**base, **merged}), ns
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,10 +112,10 @@ def main(argv: list[str] | None = None) -> int:
         config, ns = parse_config(argv)
     except (ConfigError, CheckpointError) as e:
         parser.error(str(e))  # exits with status 2
-    if config.threads:
+    if config.run.threads:
         import torch
 
-        torch.set_num_threads(config.threads)  # the script's choice for this process, not the library's
+        torch.set_num_threads(config.run.threads)  # the script's choice for this process, not the library's
     if ns.experiment == "paper":
         from torchsga.experiment.paper import run_paper
 
@@ -101,12 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     from torchsga.experiment.runner import RunInterrupted, run
 
     try:
-        if config.env != "crawler":
-            from torchsga.experiment.gym_runner import run_gym
-
-            result = run_gym(config)
-        else:
-            result = run(config)
+        result = run(config)
     except RunInterrupted as e:
         print(f"\n{e}; resume with: python train.py --resume {e.checkpoint}", file=sys.stderr)  # its settings come from the checkpoint
         return 130

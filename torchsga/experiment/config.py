@@ -1,6 +1,26 @@
-"""The experiment configuration: one dataclass whose fields carry their help text.
+"""The experiment configuration: nested dataclasses, one per section, whose fields carry their help.
 
-The CLI (``train.py``) is generated from it, and a TOML file (``--config``) may set any field.
+============  ==================================================================================
+section       what it sets
+============  ==================================================================================
+``env``       which environment (an id of :mod:`envs.registry` or Gymnasium), its kwargs, history
+``crawler``   the crawler's observation, noise and substeps (``env.id == "crawler"`` only)
+``run``       mode (independent ``trials`` or one ``shared`` policy), learner, sizes, seed, device
+``sga``       the SGA update: lr, trace discount, baseline, initial weights (learner ``sga``)
+``policy``    the policy network of SGA (hidden sizes, Gaussian log std)
+``shared``    shared-policy mode: environments, the torch optimizer taking the SGA direction
+``q``         Q-learning (learner ``q``)
+``jsj``       the JSJ method (learner ``jsj``)
+``log``       run folder, TensorBoard intervals, checkpoints, curves, summary
+============  ==================================================================================
+
+A TOML file (``--config``) has the same tables (``[sga] lr = 0.2``). Every field is also a flag of
+``train.py``: its name, prefixed by ``q-`` / ``jsj-`` in those sections (``--q-alpha``), with
+``env.id`` as ``--env`` and ``env.kwargs`` as ``--env-kwargs``. :meth:`Config.from_flat` builds a
+config from those flat names (``Config.from_flat(learner="q", trials=10)``).
+
+A setting that does not apply to the chosen mode, learner or environment is an error, not a silent
+no-op: each section (and a few fields) states where it applies (:func:`applies`).
 """
 
 from __future__ import annotations
@@ -19,251 +39,461 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-__all__ = ["Config", "ConfigError", "ENV_PRESETS", "load_toml", "config_from_dict", "RESUMABLE_FIELDS"]
+__all__ = [
+    "Config", "ConfigError", "EnvConfig", "CrawlerConfig", "RunConfig", "SGAConfig", "PolicyConfig",
+    "SharedConfig", "QConfig", "JSJConfig", "LogConfig", "PRESETS", "RESUMABLE", "load_toml", "read_toml",
+    "flat_fields",
+]
 
 
 class ConfigError(ValueError):
-    """A configuration that cannot run: unknown key, wrong type or invalid value."""
+    """A configuration that cannot run: unknown key, wrong type, invalid value or a setting that
+    does not apply."""
 
 
-def _f(default: Any, help: str, **kw: Any) -> Any:
-    return field(default=default, metadata={"help": help, **kw})
+def _f(default: Any, help: str, check: str | None = None, **kw: Any) -> Any:
+    return field(default=default, metadata={"help": help, "check": check, **kw})
+
+
+@dataclass
+class EnvConfig:
+    """[env]: which environment."""
+
+    id: str = _f("crawler", "environment: a registered tensor env (crawler, aliased-cycle, two-state-switch, or a "
+                 "user's as module:id) or a Gymnasium id with a Box observation and a Discrete or Box action space "
+                 "(e.g. CartPole-v1)", flag="env")
+    kwargs: str = _f("", "keyword arguments of the environment, Python literals, e.g. sutton_barto_reward=True",
+                     flag="env-kwargs")
+    history: int = _f(1, "observation = the last H observations concatenated (1: memory-less, the paper's setting)",
+                      "int>=1")
+    history_action: bool = _f(False, "also append the previous action to the observation")
+
+
+@dataclass
+class CrawlerConfig:
+    """[crawler]: the paper's robot (docs/crawler.md); applies to env 'crawler'."""
+
+    observation: int | str = _f(4, "cells per joint k (k*k grid cells, one-hot) or 'continuous' for (u1, u2, 1)")
+    noise_std: float = _f(1.0, "sensor noise standard deviation, degrees", "finite>=0")
+    substeps: int = _f(8, "contact-integration substeps per step", "int>=1")
+
+
+@dataclass
+class RunConfig:
+    """[run]: what runs, how long, where."""
+
+    mode: str = _f("auto", "trials: K independent agents, one env each (the paper's 100 trials); shared: one policy "
+                   "over --num-envs envs with per-env traces and any torch optimizer; auto: trials on tensor envs, "
+                   "shared on Gymnasium ids", choices=("auto", "trials", "shared"))
+    learner: str = _f("sga", "learning method: sga (policy + SGAOptimizer), q (Q-learning: tabular on one-hot "
+                      "observations, linear otherwise) or jsj (Jaakkola-Singh-Jordan; trials mode)",
+                      choices=("sga", "q", "jsj"))
+    trials: int = _f(100, "independent trials, batched in one run (trials mode)", "int>=1")
+    steps: int = _f(10_000, "steps per trial (trials mode); environment steps in total over all envs (shared mode)",
+                    "int>=1")
+    seed: int = _f(1, "seed of every random stream of the run (learner, policy, environments)", "int>=0")
+    device: str = _f("cpu", "torch device: cpu, cuda, cuda:1, ... or auto (cuda when available); tensor envs only")
+    dtype: str = _f("float32", "floating dtype: float32 or float64", choices=("float32", "float64"))
+    fast: bool = _f(True, "trials mode on the crawler, CPU: step learner and crawler through the fused C kernel "
+                    "(torchsga.fast) when it applies; --no-fast forces the general path")
+    threads: int = _f(0, "torch (and fused-kernel) threads for the run; 0 keeps torch's default", "int>=0")
+    resume: str = _f("", "checkpoint to resume from (same configuration; --steps may grow)")
+
+
+@dataclass
+class SGAConfig:
+    """[sga]: the SGA update (section 4.2.1); applies to learner 'sga'."""
+
+    lr: float = _f(0.4, "learning rate alpha (shared mode: the torch optimizer's lr)", "finite>=0")
+    gamma: float = _f(0.9, "trace discount gamma", "[0,1)")
+    baseline: float | str = _f(0.01, "reinforcement baseline b, or 'running' (mean of earlier rewards)")
+    init_scale: float = _f(0.05, "initial output weights uniform in +-init_scale", "finite>=0")
+
+
+@dataclass
+class PolicyConfig:
+    """[policy]: SGA's policy; applies to learner 'sga'."""
+
+    hidden_sizes: str = _f("auto", "hidden layer sizes of the policy, e.g. 64,64 ('' for linear; auto: linear in "
+                           "trials mode, 64 in shared mode). Linear policies of 2**m actions are the paper's m "
+                           "Bernoulli units in trials mode")
+    init_log_std: float = _f(0.0, "Box actions: the Gaussian policy's initial log standard deviation", "finite")
+
+
+@dataclass
+class SharedConfig:
+    """[shared]: one policy over many environments; applies to mode 'shared'."""
+
+    num_envs: int = _f(16, "parallel environments sharing the policy", "int>=1")
+    optimizer: str = _f("sgd", "the torch optimizer taking the SGA direction as .grad: sga (plain SGA: SGD, no "
+                        "options), sgd (takes --optim-kwargs, e.g. momentum=0.9), adam, rmsprop",
+                        choices=("sga", "sgd", "adam", "rmsprop"))
+    optim_kwargs: str = _f("", "keyword arguments of the torch optimizer, e.g. betas=(0.9, 0.99)")
+    max_grad_norm: float = _f(0.0, "clip the direction's norm to this (0: no clipping)", "finite>=0")
+
+
+@dataclass
+class QConfig:
+    """[q]: Q-learning (section 4.2.2); applies to learner 'q'."""
+
+    alpha: float = _f(0.4, "Q-learning rate alpha", "finite>=0")
+    gamma: float = _f(0.9, "Q-learning discount gamma", "[0,1)")
+    temp_numerator: float = _f(1000.0, "Boltzmann temperature temp = numerator / (offset + step)", "finite>0")
+    temp_offset: float = _f(100.0, "Boltzmann temperature offset (see --q-temp-numerator)", "finite>0")
+
+
+@dataclass
+class JSJConfig:
+    """[jsj]: the JSJ method (section 4.2.3); applies to learner 'jsj'."""
+
+    gamma: float = _f(0.95, "evaluation discount gamma_t (fixed; 1 keeps undiscounted Monte-Carlo traces)", "[0,1]")
+    increment: float = _f(0.005, "policy-improvement increment added to the best action's weight", "finite>=0")
+
+
+@dataclass
+class LogConfig:
+    """[log]: files, intervals and the summary."""
+
+    logdir: str = _f("runs", "directory holding one folder per run (TensorBoard, checkpoint, curve)")
+    run_name: str = _f("", "run folder name; empty: <env>__<learner>__<mode>__seed<seed>__<unix time> (crawler: "
+                       "crawler__<learner>__<obs>__<mode>__...)")
+    log_interval: int = _f(100, "steps between TensorBoard scalar records", "int>=1")
+    hist_interval: int = _f(2_000, "steps between weight histograms (0: none)", "int>=0")
+    checkpoint_interval: int = _f(0, "steps between checkpoints (0: only at the end and on Ctrl-C)", "int>=0")
+    curve_bin: int = _f(100, "steps per bin of the stored per-trial (per-env) learning curves", "int>=1")
+    summary_window: int = _f(1_000, "final steps averaged for the summary of continuing tasks", "int>=1")
+    target_return: float = _f(0.0, "episodic tasks: report the step at which the mean of the last 100 episodes' "
+                              "figure (--report) first reaches this (0: none)", "finite")
+    report: str = _f("return", "episodic tasks: the per-episode figure of the summary: the return, or the episode "
+                     "length (CartPole's standard return when training on another reward)",
+                     choices=("return", "length"))
+    progress: bool = _f(True, "show a progress bar")
+
+
+#: (section, class, flag prefix)
+SECTIONS: tuple[tuple[str, type, str], ...] = (
+    ("env", EnvConfig, ""), ("crawler", CrawlerConfig, ""), ("run", RunConfig, ""), ("sga", SGAConfig, ""),
+    ("policy", PolicyConfig, ""), ("shared", SharedConfig, ""), ("q", QConfig, "q_"), ("jsj", JSJConfig, "jsj_"),
+    ("log", LogConfig, ""),
+)
+
+
+def flat_fields() -> dict[str, tuple[str, dataclasses.Field]]:
+    """``{flat name: (section, field)}`` for every setting (the flag without ``--``, with ``_``)."""
+    out = {}
+    for section, cls, prefix in SECTIONS:
+        for f in dataclasses.fields(cls):
+            out[f.metadata.get("flag", prefix + f.name).replace("-", "_")] = (section, f)
+    return out
 
 
 @dataclass
 class Config:
-    """Everything that defines a crawler run (defaults: the paper's SGA at 16 cells)."""
+    """Everything that defines a run (defaults: the paper's SGA at 16 cells, 100 trials x 10,000 steps)."""
 
-    # what to run
-    env: str = _f("crawler", "'crawler' (the paper's robot, batched trials) or a Gymnasium id with a Discrete or Box "
-                  "action space, e.g. CartPole-v1 (one shared MLP policy on --num-envs envs)")
-    learner: str = _f("sga", "learning method: sga (Bernoulli policy + SGAOptimizer), q (Q-learning: tabular on "
-                      "cells, linear on continuous input) or jsj (Jaakkola-Singh-Jordan)", choices=("sga", "q", "jsj"))
-    observation: int | str = _f(4, "cells per joint k (k*k grid cells, one-hot) or 'continuous' for (u1, u2, 1)")
-    trials: int = _f(100, "independent trials, batched in one run (crawler)")
-    steps: int = _f(10_000, "environment steps per trial (crawler); in total over all envs (Gymnasium)")
-    seed: int = _f(1, "seed: the learner's generator gets seed, the environment's seed + 1")
-    # SGA (section 4.2.1)
-    lr: float = _f(0.4, "SGA learning rate alpha")
-    gamma: float = _f(0.9, "SGA trace discount gamma")
-    baseline: float | str = _f(0.01, "SGA reinforcement baseline b, or 'running' (mean of earlier rewards)")
-    init_scale: float = _f(0.05, "SGA initial weights uniform in +-init_scale")
-    # Q-learning (section 4.2.2)
-    q_alpha: float = _f(0.4, "Q-learning rate alpha")
-    q_gamma: float = _f(0.9, "Q-learning discount gamma")
-    q_temp_numerator: float = _f(1000.0, "Boltzmann temperature temp = numerator / (offset + step)")
-    q_temp_offset: float = _f(100.0, "Boltzmann temperature offset (see --q-temp-numerator)")
-    # JSJ (section 4.2.3)
-    jsj_gamma: float = _f(0.95, "JSJ evaluation discount gamma_t (fixed)")
-    jsj_increment: float = _f(0.005, "JSJ policy-improvement increment added to the best action's weight")
-    # Gymnasium tasks (--env ID): one MLP policy shared by num_envs envs, per-environment traces
-    num_envs: int = _f(16, "Gymnasium: parallel environments sharing the policy")
-    hidden_sizes: str = _f("64", "Gymnasium: hidden layer sizes of the MLP policy, e.g. 64,64 ('' for linear)")
-    optimizer: str = _f("sgd", "Gymnasium: the torch optimizer taking the SGA direction as .grad: sga (plain SGA: "
-                        "SGD, no options), sgd (takes --optim-kwargs, e.g. momentum=0.9), adam, rmsprop",
-                        choices=("sga", "sgd", "adam", "rmsprop"))
-    max_grad_norm: float = _f(0.0, "Gymnasium: clip the gradient norm to this (0: no clipping)")
-    init_log_std: float = _f(0.0, "Gymnasium, Box actions: the Gaussian policy's initial log standard deviation")
-    optim_kwargs: str = _f("", "Gymnasium: keyword arguments of the torch optimizer, e.g. betas=(0.9, 0.99)")
-    env_kwargs: str = _f("", "Gymnasium: keyword arguments of gymnasium.make, e.g. sutton_barto_reward=True")
-    target_return: float = _f(0.0, "Gymnasium: report the env step at which the mean of the last 100 episodes' "
-                              "figure (--report) first reaches this (0: none)")
-    report: str = _f("return", "Gymnasium: the per-episode figure of the summary and --target-return: the env's "
-                     "return, or the episode length (CartPole's standard return when training on another reward)",
-                     choices=("return", "length"))
-    # the paper's future work: finite history windows
-    history: int = _f(1, "observation = the last H observations concatenated (1: memory-less, the paper's setting)")
-    history_action: bool = _f(False, "also append the previous action to the observation")
-    # the crawler (docs/crawler.md)
-    noise_std: float = _f(1.0, "sensor noise standard deviation, degrees")
-    substeps: int = _f(8, "contact-integration substeps per step")
-    # where and how
-    device: str = _f("cpu", "torch device: cpu, cuda, cuda:1, ... or auto (cuda when available)")
-    dtype: str = _f("float32", "floating dtype: float32 or float64", choices=("float32", "float64"))
-    logdir: str = _f("runs", "directory holding one folder per run (TensorBoard, checkpoint, curve)")
-    run_name: str = _f("", "run folder name; empty: crawler__<learner>__<obs>__seed<seed>__<unix time>")
-    log_interval: int = _f(100, "steps between TensorBoard scalar records")
-    hist_interval: int = _f(2_000, "steps between weight histograms (0: none)")
-    checkpoint_interval: int = _f(0, "steps between checkpoints (0: only at the end and on Ctrl-C)")
-    curve_bin: int = _f(100, "steps per bin of the stored per-trial learning curves")
-    summary_window: int = _f(1_000, "final steps averaged for the summary's mean reward per step")
-    fast: bool = _f(True, "on the CPU, step learner and crawler through the fused C kernel (torchsga.fast) when "
-                    "it applies; --no-fast forces the general path (autograd for SGA)")
-    threads: int = _f(0, "torch (and fused-kernel) threads for the run; 0 keeps torch's default")
-    progress: bool = _f(True, "show a progress bar")
-    resume: str = _f("", "checkpoint to resume from (same configuration; --steps may grow)")
+    env: EnvConfig = field(default_factory=EnvConfig)
+    crawler: CrawlerConfig = field(default_factory=CrawlerConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    sga: SGAConfig = field(default_factory=SGAConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    shared: SharedConfig = field(default_factory=SharedConfig)
+    q: QConfig = field(default_factory=QConfig)
+    jsj: JSJConfig = field(default_factory=JSJConfig)
+    log: LogConfig = field(default_factory=LogConfig)
 
     def __post_init__(self) -> None:
         self.validate()
 
-    # ------------------------------------------------------------------------------------------
-    def validate(self) -> None:
-        for f in dataclasses.fields(self):
-            _check_type(f, getattr(self, f.name))
-            choices = f.metadata.get("choices")
-            if choices and getattr(self, f.name) not in choices:
-                raise ConfigError(f"Invalid {f.name} value: {getattr(self, f.name)!r} (expected one of {', '.join(choices)})")
-        obs = self.observation
-        if isinstance(obs, str) and obs != "continuous":
-            raise ConfigError(f"Invalid observation value: {obs!r} (expected a cells-per-joint integer >= 1 or 'continuous')")
-        if isinstance(obs, int) and obs < 1:
-            raise ConfigError(f"Invalid observation value: {obs!r} (expected a cells-per-joint integer >= 1 or 'continuous')")
-        if self.env != "crawler" and self.learner != "sga":
-            raise ConfigError(f"Invalid learner value: {self.learner!r} on a Gymnasium env (only sga runs there)")
-        defaults = Config.__dataclass_fields__
-        unused = GYM_ONLY_FIELDS if self.env == "crawler" else CRAWLER_ONLY_FIELDS
-        for name in unused:
-            if getattr(self, name) != defaults[name].default:
-                where = "a Gymnasium setting" if self.env == "crawler" else "a crawler setting"
-                raise ConfigError(f"Invalid {name} value: {getattr(self, name)!r} ({where}; it has no effect with "
-                                  f"env={self.env!r}: leave it at its default {defaults[name].default!r})")
-        for name in ("init_log_std", "target_return"):
-            if not math.isfinite(getattr(self, name)):
-                raise ConfigError(f"Invalid {name} value: {getattr(self, name)!r} (expected a finite number)")
-        try:
-            self.hidden_tuple
-        except ValueError:
-            raise ConfigError(f"Invalid hidden_sizes value: {self.hidden_sizes!r} (expected sizes separated by commas)") from None
-        if self.learner == "jsj" and (self.history > 1 or self.history_action):
-            raise ConfigError("Invalid learner value: 'jsj' needs one cell per observation, not a history window")
-        if self.learner == "jsj" and obs == "continuous":
-            raise ConfigError("Invalid learner value: 'jsj' needs grid-cell observations, not observation='continuous'")
-        for name in ("trials", "steps", "log_interval", "curve_bin", "summary_window", "substeps", "num_envs", "history"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"Invalid {name} value: {getattr(self, name)!r} (expected an integer >= 1)")
-        for name in ("hist_interval", "checkpoint_interval", "seed", "threads"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"Invalid {name} value: {getattr(self, name)!r} (expected an integer >= 0)")
-        for name in ("lr", "q_alpha", "jsj_increment", "noise_std", "init_scale", "max_grad_norm"):
-            v = getattr(self, name)
-            if not math.isfinite(v) or v < 0:
-                raise ConfigError(f"Invalid {name} value: {v!r} (expected a finite number >= 0)")
-        for name in ("gamma", "q_gamma"):
-            v = getattr(self, name)
-            if not 0 <= v < 1:
-                raise ConfigError(f"Invalid {name} value: {v!r} (expected a number in [0, 1))")
-        if not 0 <= self.jsj_gamma <= 1:  # JSJLearner's range: 1 keeps undiscounted Monte-Carlo traces
-            raise ConfigError(f"Invalid jsj_gamma value: {self.jsj_gamma!r} (expected a number in [0, 1])")
-        for name in ("q_temp_numerator", "q_temp_offset"):
-            v = getattr(self, name)
-            if not math.isfinite(v) or v <= 0:
-                raise ConfigError(f"Invalid {name} value: {v!r} (expected a finite number > 0)")
-        if self.summary_window % self.curve_bin:
-            raise ConfigError(
-                f"Invalid summary_window value: {self.summary_window!r} (expected a multiple of curve_bin={self.curve_bin})"
-            )
-        if isinstance(self.baseline, str) and self.baseline != "running":
-            raise ConfigError(f"Invalid baseline value: {self.baseline!r} (expected a number or 'running')")
-        if not (self.device in ("cpu", "auto") or self.device.startswith("cuda")):
-            raise ConfigError(f"Invalid device value: {self.device!r} (expected cpu, cuda, cuda:N or auto)")
-
-    # ------------------------------------------------------------------------------------------
-    @property
-    def obs_label(self) -> str:
-        label = "continuous" if self.observation == "continuous" else f"cells{int(self.observation) ** 2}"
-        if self.history > 1:
-            label += f"_hist{self.history}"
-        return label + "_act" if self.history_action else label
-
-    @property
-    def hidden_tuple(self) -> tuple[int, ...]:
-        sizes = tuple(int(x) for x in self.hidden_sizes.replace(" ", "").split(",") if x)
-        if any(h < 1 for h in sizes):
-            raise ValueError(self.hidden_sizes)
-        return sizes
-
-    def default_run_name(self) -> str:
-        if self.env != "crawler":
-            return f"{self.env.replace('/', '_')}__sga__seed{self.seed}__{int(time.time())}"
-        return f"crawler__{self.learner}__{self.obs_label}__seed{self.seed}__{int(time.time())}"
+    # ---- building --------------------------------------------------------------------------------
+    @classmethod
+    def from_flat(cls, **settings: Any) -> Config:
+        """A config from flat setting names (the flags with ``_``): ``Config.from_flat(trials=10, q_alpha=0.2)``."""
+        return cls().replace(**settings)
 
     @classmethod
-    def for_env(cls, env: str, **overrides: Any) -> Config:
-        """The config ``train.py --env ENV`` uses: the defaults, then the preset for ``env`` (see
-        ``ENV_PRESETS``), then ``overrides``."""
-        return cls(env=env, **{**ENV_PRESETS.get(env, {}), **overrides})
+    def for_env(cls, env: str, mode: str = "auto", **settings: Any) -> Config:
+        """The config ``train.py --env ENV [--mode MODE]`` uses: the defaults, then the preset of the env
+        and mode (:data:`PRESETS`), then ``settings`` (flat names)."""
+        resolved = cls.from_flat(env=env, mode=mode).mode
+        return cls.from_flat(env=env, mode=mode, **{**PRESETS.get((env, resolved), {}), **settings})
 
-    def to_dict(self) -> dict[str, Any]:
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], *, source: str = "config") -> Config:
+        """A config from ``{section: {field: value}}`` (a TOML file's tables, or :meth:`to_dict`)."""
+        return cls.from_flat(**flatten(values, source=source))
+
+    def replace(self, **settings: Any) -> Config:
+        """A copy with flat-named settings changed (unknown names and wrong types raise ConfigError)."""
+        return Config(**self._sections(settings))
+
+    def adapted(self, **settings: Any) -> Config:
+        """Like :meth:`replace`, but settings that do not apply to the result (an SGA setting once
+        ``learner="q"``, say) go back to their defaults instead of raising."""
+        new = Config.__new__(Config)
+        new.__dict__.update(self._sections(settings))
+        for key, (section, f), _ in _inapplicable(new):
+            if key not in settings:
+                setattr(getattr(new, section), f.name, f.default)
+        new.validate()
+        return new
+
+    def _sections(self, settings: dict[str, Any]) -> dict[str, Any]:
+        checked = check_flat(settings)
+        sections = {name: getattr(self, name) for name, _, _ in SECTIONS}
+        changes: dict[str, dict[str, Any]] = {}
+        fields = flat_fields()
+        for key, value in checked.items():
+            section, f = fields[key]
+            changes.setdefault(section, {})[f.name] = value
+        return {name: dataclasses.replace(sec, **changes.get(name, {})) for name, sec in sections.items()}
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """``{section: {field: value}}``, the layout of the TOML file."""
         return dataclasses.asdict(self)
 
-    def replace(self, **changes: Any) -> Config:
-        return dataclasses.replace(self, **changes)
+    def flat(self) -> dict[str, Any]:
+        """``{flat name: value}`` for every setting."""
+        return {key: getattr(getattr(self, section), f.name) for key, (section, f) in flat_fields().items()}
+
+    # ---- what the settings resolve to ---------------------------------------------------------------
+    @property
+    def gymnasium(self) -> bool:
+        """Whether ``env.id`` is a Gymnasium id (not a registered tensor env)."""
+        from envs.registry import is_gymnasium_id
+
+        try:
+            return is_gymnasium_id(self.env.id)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+
+    @property
+    def mode(self) -> str:
+        """``trials`` or ``shared`` (``auto`` resolved: shared on Gymnasium ids, trials on tensor envs)."""
+        if self.run.mode != "auto":
+            return self.run.mode
+        return "shared" if self.gymnasium else "trials"
+
+    @property
+    def hidden(self) -> tuple[int, ...]:
+        text = self.policy.hidden_sizes
+        if text == "auto":
+            return (64,) if self.mode == "shared" else ()
+        return tuple(int(x) for x in text.replace(" ", "").split(",") if x)
+
+    @property
+    def obs_label(self) -> str:
+        """``cells16``, ``continuous``, ... (crawler), else the env id; ``_hist3``, ``_act`` for windows."""
+        if self.env.id == "crawler":
+            obs = self.crawler.observation
+            label = "continuous" if obs == "continuous" else f"cells{int(obs) ** 2}"
+        else:
+            label = self.env.id.replace("/", "_").replace(":", "_")
+        if self.env.history > 1:
+            label += f"_hist{self.env.history}"
+        return label + "_act" if self.env.history_action else label
+
+    def default_run_name(self) -> str:
+        parts = (["crawler", self.run.learner, self.obs_label] if self.env.id == "crawler"
+                 else [self.obs_label, self.run.learner])
+        return "__".join([*parts, self.mode]) + f"__seed{self.run.seed}__{int(time.time())}"
+
+    # ---- checks ----------------------------------------------------------------------------------
+    def validate(self) -> None:
+        for section, cls, _ in SECTIONS:
+            sec = getattr(self, section)
+            if type(sec) is not cls:
+                raise ConfigError(f"Invalid {section} value: {sec!r} (expected a {cls.__name__})")
+            for f in dataclasses.fields(cls):
+                _check_field(f, getattr(sec, f.name), _flag_of(section, f))
+        obs = self.crawler.observation
+        if (isinstance(obs, str) and obs != "continuous") or (isinstance(obs, int) and obs < 1):
+            raise ConfigError(f"Invalid observation value: {obs!r} (expected a cells-per-joint integer >= 1 or 'continuous')")
+        b = self.sga.baseline
+        if isinstance(b, str) and b != "running":
+            raise ConfigError(f"Invalid baseline value: {b!r} (expected a finite number or 'running')")
+        if not isinstance(b, str) and not math.isfinite(b):
+            raise ConfigError(f"Invalid baseline value: {b!r} (expected a finite number or 'running')")
+        text = self.policy.hidden_sizes
+        if text != "auto":
+            try:
+                sizes = [int(x) for x in text.replace(" ", "").split(",") if x]
+            except ValueError:
+                sizes = [0]
+            if any(h < 1 for h in sizes):
+                raise ConfigError(f"Invalid hidden_sizes value: {text!r} (expected sizes separated by commas, '' or auto)")
+        if self.log.summary_window % self.log.curve_bin:
+            raise ConfigError(f"Invalid summary_window value: {self.log.summary_window!r} (expected a multiple of "
+                              f"curve_bin={self.log.curve_bin})")
+        d = self.run.device
+        if not (d in ("cpu", "auto") or d.startswith("cuda")):
+            raise ConfigError(f"Invalid device value: {d!r} (expected cpu, cuda, cuda:N or auto)")
+        self._check_applicable()
+
+    def _check_applicable(self) -> None:
+        if not self.gymnasium:
+            from envs.registry import spec
+
+            try:
+                spec(self.env.id)
+            except ValueError as e:
+                raise ConfigError(str(e)) from None
+        mode, learner = self.mode, self.run.learner
+        if mode == "shared" and learner != "sga":
+            raise ConfigError(f"Invalid learner value: {learner!r} in shared mode (one policy over many envs takes "
+                              "the SGA direction; q and jsj run as independent trials: --mode trials)")
+        if learner == "jsj" and (self.env.history > 1 or self.env.history_action):
+            raise ConfigError("Invalid learner value: 'jsj' needs one cell per observation, not a history window")
+        if learner == "jsj" and self.env.id == "crawler" and self.crawler.observation == "continuous":
+            raise ConfigError("Invalid learner value: 'jsj' needs grid-cell observations, not observation='continuous'")
+        for key, (section, f), why in _inapplicable(self):
+            value = getattr(getattr(self, section), f.name)
+            if value != f.default:
+                raise ConfigError(f"Invalid {key} value: {value!r} ({why}: leave it at its default {f.default!r})")
 
 
-#: defaults ``train.py --env ID`` uses for these Gymnasium ids (any flag overrides them); chosen by
-#: benchmarks/cartpole.py and benchmarks/pendulum.py, documented in README.md
-ENV_PRESETS: dict[str, dict[str, Any]] = {
-    "CartPole-v1": dict(num_envs=32, hidden_sizes="32", optimizer="adam", optim_kwargs="betas=(0.9, 0.99)",
-                        lr=0.01, gamma=0.99, baseline=0.0, env_kwargs="sutton_barto_reward=True", steps=300_000,
-                        target_return=475.0, report="length", log_interval=2_000),
-    "Pendulum-v1": dict(num_envs=16, hidden_sizes="32", optimizer="sga", lr=0.003, gamma=0.95, baseline="running",
-                        init_log_std=0.0, steps=500_000, log_interval=4_000),
+def _inapplicable(config: Config) -> list[tuple[str, tuple[str, dataclasses.Field], str]]:
+    """The settings that have no effect in this config, with the reason."""
+    mode, learner = config.mode, config.run.learner
+    out = []
+    fields = flat_fields()
+    for key, (section, f) in fields.items():
+        why = None
+        if section == "crawler" and config.env.id != "crawler":
+            why = f"a crawler setting; it has no effect with env={config.env.id!r}"
+        elif section == "shared" and mode != "shared":
+            why = f"a shared-policy setting; it has no effect in {mode} mode"
+        elif section in ("sga", "policy") and learner != "sga":
+            why = f"an SGA setting; it has no effect with learner={learner!r}"
+        elif section in ("q", "jsj") and learner != section:
+            why = f"a {section} setting; it has no effect with learner={learner!r}"
+        elif key == "trials" and mode != "trials":
+            why = "the number of independent trials; it has no effect in shared mode (use --num-envs)"
+        elif key == "fast" and mode != "trials":
+            why = "the fused kernel runs trials mode only"
+        elif key == "device" and config.gymnasium:
+            why = "Gymnasium envs step on the CPU"
+        if why:
+            out.append((key, (section, f), why))
+    return out
+
+
+def applies(config: Config, key: str) -> bool:
+    """Whether the flat-named setting ``key`` has an effect in ``config``."""
+    return all(k != key for k, _, _ in _inapplicable(config))
+
+
+#: defaults that ``train.py --env ID`` uses for these ids, per mode (any flag or file setting overrides
+#: them); chosen by benchmarks/cartpole.py and benchmarks/pendulum.py, documented in README.md
+PRESETS: dict[tuple[str, str], dict[str, Any]] = {
+    ("CartPole-v1", "shared"): dict(num_envs=32, hidden_sizes="32", optimizer="adam", optim_kwargs="betas=(0.9, 0.99)",
+                                    lr=0.01, gamma=0.99, baseline=0.0, env_kwargs="sutton_barto_reward=True",
+                                    steps=300_000, target_return=475.0, report="length", log_interval=2_000),
+    ("CartPole-v1", "trials"): dict(trials=20, gamma=0.99, baseline=0.0, env_kwargs="sutton_barto_reward=True",
+                                    steps=20_000, target_return=475.0, report="length", log_interval=1_000),
+    ("Pendulum-v1", "shared"): dict(num_envs=16, hidden_sizes="32", optimizer="sga", lr=0.003, gamma=0.95,
+                                    baseline="running", init_log_std=0.0, steps=500_000, log_interval=4_000),
 }
 
-#: settings that only the Gymnasium runner reads, and those that only the crawler runs read: giving one
-#: in the other mode is an error rather than a silent no-op
-GYM_ONLY_FIELDS = ("num_envs", "hidden_sizes", "optimizer", "max_grad_norm", "init_log_std", "optim_kwargs",
-                   "env_kwargs", "target_return", "report")
-CRAWLER_ONLY_FIELDS = ("observation", "trials", "q_alpha", "q_gamma", "q_temp_numerator", "q_temp_offset",
-                       "jsj_gamma", "jsj_increment", "noise_std", "substeps", "device", "curve_bin", "fast",
-                       "summary_window", "hist_interval")
+#: flat settings that may differ between a checkpoint and the run resuming it (they do not change the numbers)
+RESUMABLE = frozenset({"steps", "logdir", "run_name", "log_interval", "hist_interval", "checkpoint_interval",
+                       "progress", "resume", "threads"})
 
-#: fields that may differ between a checkpoint and the run resuming it (they do not change the numbers)
-RESUMABLE_FIELDS = frozenset(
-    {"steps", "logdir", "run_name", "log_interval", "hist_interval", "checkpoint_interval", "progress", "resume",
-     "threads"}
-)
+
+# ---- types and values ---------------------------------------------------------------------------------
+def _flag_of(section: str, f: dataclasses.Field) -> str:
+    prefix = next(p for s, _, p in SECTIONS if s == section)
+    return f.metadata.get("flag", prefix + f.name).replace("-", "_")
 
 
 def _allowed_types(f: dataclasses.Field) -> tuple[type, ...]:
-    hint = typing.get_type_hints(Config)[f.name]
-    args = typing.get_args(hint) if isinstance(hint, types.UnionType) else (hint,)
-    return tuple(args)
+    owner = next(cls for _, cls, _ in SECTIONS if f in dataclasses.fields(cls))
+    hint = typing.get_type_hints(owner)[f.name]
+    return tuple(typing.get_args(hint)) if isinstance(hint, types.UnionType) else (hint,)
 
 
-def _check_type(f: dataclasses.Field, value: Any) -> None:
+def _type_ok(allowed: tuple[type, ...], value: Any) -> bool:
+    return any((isinstance(value, t) and not (t in (int, float) and isinstance(value, bool)))
+               or (t is float and isinstance(value, int) and not isinstance(value, bool)) for t in allowed)
+
+
+_CHECKS = {
+    "int>=1": (lambda v: v >= 1, "an integer >= 1"),
+    "int>=0": (lambda v: v >= 0, "an integer >= 0"),
+    "finite>=0": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
+    "finite>0": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
+    "finite": (lambda v: math.isfinite(v), "a finite number"),
+    "[0,1)": (lambda v: 0 <= v < 1, "a number in [0, 1)"),
+    "[0,1]": (lambda v: 0 <= v <= 1, "a number in [0, 1]"),
+}
+
+
+def _check_field(f: dataclasses.Field, value: Any, key: str) -> None:
     allowed = _allowed_types(f)
-    ok = any(
-        (isinstance(value, t) and not (t in (int, float) and isinstance(value, bool)))
-        or (t is float and isinstance(value, int) and not isinstance(value, bool))
-        for t in allowed
-    )
-    if not ok:
+    if not _type_ok(allowed, value):
         names = " or ".join(t.__name__ for t in allowed)
-        raise ConfigError(f"Invalid {f.name} value: {value!r} of type {type(value).__name__} (expected {names})")
+        raise ConfigError(f"Invalid {key} value: {value!r} of type {type(value).__name__} (expected {names})")
+    choices = f.metadata.get("choices")
+    if choices and value not in choices:
+        raise ConfigError(f"Invalid {key} value: {value!r} (expected one of {', '.join(choices)})")
+    check = f.metadata.get("check")
+    if check is not None:
+        ok, expected = _CHECKS[check]
+        if not ok(value):
+            raise ConfigError(f"Invalid {key} value: {value!r} (expected {expected})")
 
 
-def check_values(values: dict[str, Any], *, source: str = "config") -> dict[str, Any]:
-    """``values`` with unknown keys and wrong types refused (ConfigError naming ``source``) and ints
-    of float fields made floats; the combination is checked when a :class:`Config` is built."""
-    names = {f.name: f for f in dataclasses.fields(Config)}
-    unknown = sorted(set(values) - set(names))
+def check_flat(values: dict[str, Any], *, source: str = "config") -> dict[str, Any]:
+    """``values`` (flat names) with unknown keys and wrong types refused (ConfigError naming ``source``),
+    ints of float fields made floats; the combination is checked when a :class:`Config` is built."""
+    fields = flat_fields()
+    unknown = sorted(set(values) - set(fields))
     if unknown:
-        raise ConfigError(f"Unknown key(s) {unknown} in {source}; valid keys: {', '.join(names)}")
-    for k, v in values.items():
-        _check_type(names[k], v)
-    return {k: (float(v) if float in _allowed_types(names[k]) and int not in _allowed_types(names[k])
-                and isinstance(v, int) else v) for k, v in values.items()}
+        raise ConfigError(f"Unknown setting(s) {unknown} in {source}; valid settings: {', '.join(fields)}")
+    out = {}
+    for key, value in values.items():
+        f = fields[key][1]
+        allowed = _allowed_types(f)
+        if not _type_ok(allowed, value):
+            names = " or ".join(t.__name__ for t in allowed)
+            raise ConfigError(f"Invalid {key} value: {value!r} of type {type(value).__name__} in {source} (expected {names})")
+        out[key] = float(value) if float in allowed and int not in allowed and isinstance(value, int) else value
+    return out
 
 
-def config_from_dict(values: dict[str, Any], base: Config | None = None, *, source: str = "config") -> Config:
-    """``base`` (default: the defaults) with ``values`` applied; unknown keys and wrong types raise."""
-    return dataclasses.replace(base or Config(), **check_values(values, source=source))
+def flatten(values: dict[str, Any], *, source: str = "config") -> dict[str, Any]:
+    """``{section: {field: value}}`` -> flat names, refusing unknown tables and keys (naming ``source``)."""
+    names = {s: (cls, prefix) for s, cls, prefix in SECTIONS}
+    out: dict[str, Any] = {}
+    for section, table in values.items():
+        if section not in names:
+            hint = " (settings go in tables such as [run] or [sga])" if not isinstance(table, dict) else ""
+            raise ConfigError(f"Unknown table [{section}] in {source}{hint}; valid tables: {', '.join(names)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"Invalid [{section}] in {source}: expected a table of settings")
+        cls, prefix = names[section]
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        for key, value in table.items():
+            if key not in fields:
+                raise ConfigError(f"Unknown key {key!r} in table [{section}] of {source}; valid keys: {', '.join(fields)}")
+            out[_flag_of(section, fields[key])] = value
+    return check_flat(out, source=source)
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
-    """The top-level keys of a TOML file, checked by :func:`check_values`."""
+    """The settings of a TOML file (tables as the sections), as flat names, checked."""
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"Config file {path} is a folder (expected a TOML file)")
     try:
         with path.open("rb") as fh:
             values = tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(f"Config file not found: {path}") from None
-    except tomllib.TOMLDecodeError as e:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"Config file {path} is not valid TOML: {e}") from None
-    return check_values(values, source=f"config file {path}")
+    return flatten(values, source=f"config file {path}")
 
 
 def load_toml(path: str | Path, base: Config | None = None) -> Config:
-    """Read a TOML file whose top-level keys are :class:`Config` field names."""
-    return config_from_dict(read_toml(path), base, source=f"config file {path}")
+    """``base`` (default: the defaults) with the settings of a TOML file applied."""
+    return (base or Config()).replace(**read_toml(path))

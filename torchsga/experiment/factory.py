@@ -1,18 +1,48 @@
-"""Build the environment and the learner that a :class:`Config` describes."""
+"""Build the environment and the learner that a :class:`Config` describes, for either mode.
+
+Seeds: in trials mode the learner's generator gets ``seed`` and the environment ``seed + 1`` (the
+paper report's streams); in shared mode three independent streams come from
+``numpy.random.SeedSequence(seed)``: policy initialization, actions, environments.
+"""
 
 from __future__ import annotations
 
+import ast
+from typing import Any
+
+import numpy as np
 import torch
 
-from envs import Crawler
 from torchsga.experiment.config import Config, ConfigError
-from torchsga.learners import Learner, SGALearner
+from torchsga.learners import Learner
 
-__all__ = ["resolve_device", "make_env", "make_learner"]
+__all__ = ["resolve_device", "make_env", "make_learner", "parse_kwargs", "seeds"]
+
+
+def parse_kwargs(text: str, name: str = "env_kwargs") -> dict[str, Any]:
+    """``"sutton_barto_reward=True, max_episode_steps=200"`` -> a dict of Python literals: numbers,
+    True/False/None, quoted strings, tuples and lists (``betas=(0.9, 0.99)``). Anything else (a bare
+    word such as ``false``) is a ConfigError, not a string."""
+    if not text.strip():
+        return {}
+    try:
+        call = ast.parse(f"f({text})", mode="eval").body
+    except SyntaxError:
+        call = None
+    if not isinstance(call, ast.Call) or call.args or any(k.arg is None for k in call.keywords):
+        raise ConfigError(f"Invalid {name} value: {text!r} (expected key=value pairs separated by commas)")
+    out: dict[str, Any] = {}
+    for kw in call.keywords:
+        try:
+            out[kw.arg] = ast.literal_eval(kw.value)
+        except ValueError:
+            raise ConfigError(f"Invalid {name} value: {text!r} ({kw.arg}={ast.get_source_segment(f'f({text})', kw.value)} "
+                              "is not a Python literal: write True/False, numbers, tuples or quoted strings)") from None
+    return out
 
 
 def resolve_device(name: str) -> torch.device:
-    """The torch device of ``Config.device``; a device this machine lacks is a :class:`ConfigError`."""
+    """The torch device of ``run.device``; a device this machine lacks is a :class:`ConfigError`."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
@@ -28,37 +58,138 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
-def make_env(config: Config, device: torch.device) -> Crawler:
-    """The crawler, wrapped in a history window when ``config.history > 1`` or ``history_action``."""
-    env = Crawler(
-        config.trials, observation=config.observation, noise_std=config.noise_std, substeps=config.substeps,
-        device=device, dtype=getattr(torch, config.dtype), seed=config.seed + 1,
-    )
-    if config.history > 1 or config.history_action:
+def seeds(config: Config) -> dict[str, int]:
+    """The seeds of the run's streams: ``learner`` (trials mode: initial weights and actions),
+    ``init`` and ``action`` (shared mode), ``env``."""
+    s = config.run.seed
+    if config.mode == "trials":
+        return {"learner": s, "env": s + 1}
+    init, action, env = (int(x) for x in np.random.SeedSequence(s).generate_state(3))
+    return {"init": init, "action": action, "env": env}
+
+
+def make_env(config: Config, device: torch.device) -> Any:
+    """``envs.make(config.env.id, N, ...)`` (N: trials, or num_envs in shared mode), with the crawler's
+    settings and the history window; a bad id or kwargs is a ConfigError."""
+    import envs
+
+    kwargs = parse_kwargs(config.env.kwargs)
+    n = config.run.trials if config.mode == "trials" else config.shared.num_envs
+    dtype = getattr(torch, config.run.dtype)
+    window = config.env.history > 1 or config.env.history_action
+    if config.env.id == "crawler":
+        c = config.crawler
+        kwargs = {"observation": c.observation, "noise_std": c.noise_std, "substeps": c.substeps, **kwargs}
+    try:
+        if config.gymnasium:
+            import gymnasium as gym
+
+            wrappers = [_GymWindow(config.env.history, config.env.history_action)] if window else None
+            try:
+                return envs.make(config.env.id, n, seed=seeds(config)["env"], dtype=dtype, wrappers=wrappers, **kwargs)
+            except gym.error.Error as e:
+                raise ConfigError(f"Invalid env value: {config.env.id!r} ({type(e).__name__}: {e})") from None
+        env = envs.make(config.env.id, n, seed=seeds(config)["env"], device=device, dtype=dtype, **kwargs)
+    except TypeError as e:
+        raise ConfigError(f"Invalid env_kwargs value: {config.env.kwargs!r} for {config.env.id} ({e})") from None
+    except ValueError as e:
+        raise ConfigError(str(e) if str(e).startswith("Invalid") else f"Invalid env value: {config.env.id!r} ({e})") from None
+    if window:
         from envs.history import HistoryWindow
 
-        return HistoryWindow(env, config.history, include_action=config.history_action)
+        env = HistoryWindow(env, config.env.history, include_action=config.env.history_action)
     return env
 
 
-def make_learner(config: Config, obs_dim: int, device: torch.device) -> Learner:
-    dtype = getattr(torch, config.dtype)
-    common = dict(seed=config.seed, device=device, dtype=dtype)
-    if config.learner == "sga":
-        return SGALearner.bernoulli(
-            obs_dim, config.trials, lr=config.lr, gamma=config.gamma, baseline=config.baseline,
-            init_scale=config.init_scale, **common,
-        )
-    if config.learner == "q":
+class _GymWindow:
+    """The history-window wrapper factory for ``gymnasium.make_vec`` (a class, so it pickles)."""
+
+    def __init__(self, m: int, include_action: bool) -> None:
+        self.m, self.include_action = m, include_action
+
+    def __call__(self, env: Any) -> Any:
+        from envs.gym_adapters import HistoryWindowGym
+
+        return HistoryWindowGym(env, self.m, include_action=self.include_action)
+
+
+def make_learner(config: Config, env: Any, device: torch.device) -> Learner:
+    """The learner of ``config`` for ``env``: K trials (SGA, Q, JSJ) or one shared SGA policy."""
+    dtype = getattr(torch, config.run.dtype)
+    A, obs_dim = env.num_actions, env.obs_dim
+    learner = config.run.learner
+    if config.mode == "shared":
+        return _shared(config, env, device, dtype)
+    K = env.num_envs
+    common = dict(seed=seeds(config)["learner"], device=device, dtype=dtype)
+    if learner in ("q", "jsj"):
+        if A is None:
+            raise ConfigError(f"Invalid learner value: {learner!r} needs discrete actions; {config.env.id} has "
+                              "continuous ones (use learner sga)")
+        one_hot = bool(getattr(env, "one_hot_obs", False))
+        if learner == "jsj":
+            if not one_hot:
+                raise ConfigError(f"Invalid learner value: 'jsj' needs one-hot cell observations; {config.env.id} "
+                                  "gives other observations")
+            from torchsga.learners import JSJLearner
+
+            return JSJLearner(obs_dim, K, n_actions=A, gamma_t=config.jsj.gamma, increment=config.jsj.increment,
+                              **common)
         from torchsga.learners import BoltzmannSchedule, LinearQLearner, TabularQLearner
 
-        # a window of cells is multi-hot: Q is then linear in it (a table needs one cell per observation)
-        windowed = config.history > 1 or config.history_action
-        cls = LinearQLearner if config.observation == "continuous" or windowed else TabularQLearner
-        schedule = BoltzmannSchedule(config.q_temp_numerator, config.q_temp_offset)
-        return cls(obs_dim, config.trials, alpha=config.q_alpha, gamma=config.q_gamma, temperature=schedule, **common)
-    if config.learner == "jsj":
-        from torchsga.learners import JSJLearner
+        q = config.q
+        cls = TabularQLearner if one_hot else LinearQLearner  # Q is linear in a non-one-hot input
+        return cls(obs_dim, K, n_actions=A, alpha=q.alpha, gamma=q.gamma,
+                   temperature=BoltzmannSchedule(q.temp_numerator, q.temp_offset), **common)
+    return _trials_sga(config, env, device, dtype, common)
 
-        return JSJLearner(obs_dim, config.trials, gamma_t=config.jsj_gamma, increment=config.jsj_increment, **common)
-    raise ValueError(f"Invalid learner value: {config.learner!r} (expected sga, q or jsj)")
+
+def _trials_sga(config: Config, env: Any, device: torch.device, dtype: torch.dtype, common: dict[str, Any]) -> Learner:
+    from torchsga.learners import SGALearner
+    from torchsga.learners.base import make_generator
+    from torchsga.optim import SGAOptimizer
+    from torchsga.policies import CategoricalPolicy, GaussianPolicy
+
+    s, K, A, hidden = config.sga, env.num_envs, env.num_actions, config.hidden
+    opt = dict(lr=s.lr, gamma=s.gamma, baseline=s.baseline)
+    if A is not None and not hidden and A >= 2 and A & (A - 1) == 0:  # the paper's m Bernoulli units
+        return SGALearner.bernoulli(env.obs_dim, K, n_outputs=A.bit_length() - 1, init_scale=s.init_scale, **opt,
+                                    **common)
+    g = make_generator(common["seed"], device)
+    net = dict(n_agents=K, init_scale=s.init_scale, generator=g, device=device, dtype=dtype, validate_args=False)
+    if A is not None:
+        policy = CategoricalPolicy(env.obs_dim, A, hidden, **net)
+    else:
+        policy = GaussianPolicy(env.obs_dim, env.action_dim, hidden, init_log_std=config.policy.init_log_std, **net)
+    learner = SGALearner(policy, SGAOptimizer(policy.parameters(), **opt), K)
+    learner.generator = g
+    return learner
+
+
+def _shared(config: Config, env: Any, device: torch.device, dtype: torch.dtype) -> Learner:
+    from torchsga.learners import SharedPolicyLearner
+    from torchsga.policies import CategoricalPolicy, GaussianPolicy
+
+    s, hidden, streams = config.sga, config.hidden, seeds(config)
+    g = torch.Generator(device=device).manual_seed(streams["init"])
+    net = dict(init_scale=s.init_scale, generator=g, device=device, dtype=dtype, validate_args=False)
+    if env.num_actions is not None:
+        policy = CategoricalPolicy(env.obs_dim, env.num_actions, hidden, **net)
+    else:
+        policy = GaussianPolicy(env.obs_dim, env.action_dim, hidden, init_log_std=config.policy.init_log_std, **net)
+    return SharedPolicyLearner(policy, _optimizer(config, policy), env.num_envs, gamma=s.gamma, baseline=s.baseline,
+                               max_grad_norm=config.shared.max_grad_norm, seed=streams["action"])
+
+
+def _optimizer(config: Config, policy: torch.nn.Module) -> torch.optim.Optimizer:
+    classes = {"sga": torch.optim.SGD, "sgd": torch.optim.SGD, "adam": torch.optim.Adam,
+               "rmsprop": torch.optim.RMSprop}
+    name, text = config.shared.optimizer, config.shared.optim_kwargs
+    kwargs = parse_kwargs(text, "optim_kwargs")
+    if name == "sga" and kwargs:
+        raise ConfigError(f"Invalid optim_kwargs value: {text!r} (optimizer 'sga' is plain SGD on the SGA direction "
+                          "and takes no options; use optimizer 'sgd' for momentum)")
+    try:
+        return classes[name](policy.parameters(), lr=config.sga.lr, **kwargs)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"Invalid optim_kwargs value: {text!r} for {name} ({e})") from None

@@ -19,7 +19,7 @@ from typing import Any, Callable
 import torch
 from torch import Tensor
 
-from torchsga.experiment.config import Config
+from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.runner import Runner
 from torchsga.stats import mean_ci, welch_ci
 
@@ -332,7 +332,7 @@ CLAIMS = 10
 
 
 def _run_one(run: PaperRun, base: Config, trials: int) -> tuple[RunCurves, Runner]:
-    cfg = base.replace(learner=run.learner, observation=run.observation, trials=trials, steps=run.steps,
+    cfg = base.adapted(learner=run.learner, observation=run.observation, trials=trials, steps=run.steps,
                        resume="", progress=False, **run.overrides)
     runner = Runner(cfg)
     t0 = time.perf_counter()
@@ -375,13 +375,16 @@ def run_paper(
 ) -> dict[str, Any]:
     """Run the paper's experiments and write figures, CSV and REPORT.md into ``out``.
 
-    Defaults come from ``base`` (the CLI's config): ``base.trials`` trials (100), ``base.steps``
+    Defaults come from ``base`` (the CLI's config): ``base.run.trials`` trials (100), ``base.run.steps``
     steps for the discrete-input runs (10,000) and three times that for continuous input (30,000,
     the paper's Figure 17).
     """
     base = base or Config()
-    trials = trials or base.trials
-    discrete_steps = discrete_steps or base.steps
+    if base.env.id != "crawler" or base.mode != "trials":
+        raise ConfigError(f"Invalid env value: {base.env.id!r} in {base.mode} mode (the paper experiment runs the "
+                          "crawler as independent trials)")
+    trials = trials or base.run.trials
+    discrete_steps = discrete_steps or base.run.steps
     continuous_steps = continuous_steps or 3 * discrete_steps
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -488,15 +491,15 @@ def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunC
         "",
         "## Setup",
         "",
-        f"- Environment: crawler model v1 (docs/crawler.md): sensor noise {base.noise_std}°, {base.substeps} "
+        f"- Environment: crawler model v1 (docs/crawler.md): sensor noise {base.crawler.noise_std}°, {base.crawler.substeps} "
         "substeps, random start angles, continuing task.",
-        f"- {trials} independent trials per curve, batched in one run; seed {base.seed} for every run "
-        f"(learner generator `seed`, environment `seed + 1`); dtype {base.dtype}, device {base.device}.",
-        f"- SGA: lr (alpha) {base.lr}, gamma {base.gamma}, baseline b {base.baseline}, weights uniform in "
-        f"±{base.init_scale}. Q-learning: alpha {base.q_alpha}, gamma {base.q_gamma}, Boltzmann temperature "
-        f"{base.q_temp_numerator:g}/({base.q_temp_offset:g} + step). JSJ: gamma_t {base.jsj_gamma}, "
-        f"increment {base.jsj_increment}, initial weights 0.25.",
-        f"- Curves: mean reward per step in {base.curve_bin}-step bins, mean across trials with a 95% "
+        f"- {trials} independent trials per curve, batched in one run; seed {base.run.seed} for every run "
+        f"(learner generator `seed`, environment `seed + 1`); dtype {base.run.dtype}, device {base.run.device}.",
+        f"- SGA: lr (alpha) {base.sga.lr}, gamma {base.sga.gamma}, baseline b {base.sga.baseline}, weights uniform in "
+        f"±{base.sga.init_scale}. Q-learning: alpha {base.q.alpha}, gamma {base.q.gamma}, Boltzmann temperature "
+        f"{base.q.temp_numerator:g}/({base.q.temp_offset:g} + step). JSJ: gamma_t {base.jsj.gamma}, "
+        f"increment {base.jsj.increment}, initial weights 0.25.",
+        f"- Curves: mean reward per step in {base.log.curve_bin}-step bins, mean across trials with a 95% "
         "t-interval band. \"Final\" = the last 1,000 steps; \"early\" = the first 2,000.",
         f"- Wall time of the whole experiment: {wall:.1f} s on {platform.machine()} with "
         f"{torch.get_num_threads()} torch threads ({platform.processor() or platform.platform()}).",

@@ -1,12 +1,18 @@
-"""The experiment runner: a learner x the crawler, with curves, TensorBoard, checkpoints, reports.
+"""The run loop: any learner (trials or shared mode) on any environment of :mod:`envs`, with curves,
+TensorBoard, checkpoints, Ctrl-C handling and the final files, written once.
 
 From Python::
 
     from torchsga.experiment import Config, run
-    result = run(Config(learner="sga", observation=4, trials=100, steps=10_000))
+    result = run(Config.from_flat(learner="sga", observation=4, trials=100, steps=10_000))
     print(result.summary())
 
-``train.py`` is this, with the CLI generated from :class:`Config`.
+``train.py`` is this, with the CLI generated from :class:`Config`. A user's own tensor env goes in
+as ``run(config, env=my_env)`` (its ``num_envs`` equal to the trials or ``num_envs`` of the config),
+or through :func:`envs.register` and ``config.env.id``.
+
+Steps: in trials mode ``run.steps`` and every ``log.*`` interval count the steps of one trial; in
+shared mode they count environment steps in total (a vector step of ``N`` envs is ``N`` of them).
 """
 
 from __future__ import annotations
@@ -23,10 +29,12 @@ from typing import Any, Callable, NoReturn
 import torch
 from torch import Tensor
 
+from envs.protocol import next_obs_seen
 from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.curve import BinnedCurve, ScalarHistory
-from torchsga.experiment.factory import make_env, make_learner, resolve_device
+from torchsga.experiment.episodes import EpisodeLog, first_step_reaching, per_env_curve
+from torchsga.experiment.factory import make_env, make_learner, resolve_device, seeds
 from torchsga.stats import mean_ci
 
 __all__ = ["Runner", "RunResult", "RunInterrupted", "run", "HISTORY_RECORDS"]
@@ -45,224 +53,319 @@ class RunInterrupted(KeyboardInterrupt):
 
 
 class Runner:
-    """Steps ``config.trials`` independent trials of one learner on the crawler.
+    """Steps one learner on one environment batch (see the module docstring).
 
-    Holds the env, the learner, the step count, the binned per-trial reward curve and the
-    accumulators of the current logging interval; :meth:`state_dict` captures all of it.
+    Holds the env, the learner, the vector-step count, the binned per-env reward curve, the
+    episodes and the accumulators of the current logging interval; :meth:`state_dict` captures
+    all of it. ``env``: a ready environment following :mod:`envs.protocol` to use instead of
+    ``config.env.id`` (after :meth:`reset`; its ``num_envs`` must match the config).
     """
 
-    def __init__(self, config: Config) -> None:
+    def __init__(self, config: Config, env: Any = None) -> None:
         config.validate()
-        self.config = config
-        self.device = resolve_device(config.device)
-        self.env = make_env(config, self.device)
-        self.learner = make_learner(config, self.env.obs_dim, self.device)
+        self.config, self.mode = config, config.mode
+        self.device = torch.device("cpu") if config.gymnasium else resolve_device(config.run.device)
+        n = config.run.trials if self.mode == "trials" else config.shared.num_envs
+        self.env = make_env(config, self.device) if env is None else env
+        if self.env.num_envs != n:
+            what = "trials" if self.mode == "trials" else "num_envs"
+            raise ConfigError(f"Invalid {what} value: {n} (the environment has num_envs={self.env.num_envs})")
+        if env is not None:
+            self.device = torch.device(env.device)
+        self.learner = make_learner(config, self.env, self.device)
         self.obs, _ = self.env.reset()
-        self.step = 0
-        # room for the whole run's bins up front (at most 2**24 values; the curve grows past that)
-        bins = min(config.steps // config.curve_bin + 1, max(64, 2**24 // config.trials))
-        self.curve = BinnedCurve(config.curve_bin, config.trials, self.device, capacity=bins)
-        self._log_acc = torch.zeros(config.trials, dtype=torch.float64, device=self.device)
+        self.step = 0  # vector steps: every environment steps once in each
+        N = self.env.num_envs
+        #: run steps (config.run.steps units) per vector step
+        self.unit = 1 if self.mode == "trials" else N
+        self.target = -(-config.run.steps // self.unit)
+        self.bin = max(1, config.log.curve_bin // self.unit)
+        bins = min(self.target // self.bin + 1, max(64, 2**24 // N))  # room for the whole run (<= 2**24 values)
+        self.curve = BinnedCurve(self.bin, N, self.device, capacity=bins)
+        self.episodes = EpisodeLog(N, self.device)
+        self._log_acc = torch.zeros(N, dtype=torch.float64, device=self.device)
         self._log_count = 0
+        self._episodes_logged = 0
         self.engine = None
-        self.path, self.path_note = "general", "autograd policy + SGAOptimizer" if config.learner == "sga" else "tensor ops"
-        if config.fast:
+        self.path = "general"
+        self.path_note = "autograd policy + SGAOptimizer" if config.run.learner == "sga" else "tensor ops"
+        if self.mode == "trials" and config.run.fast and config.env.id == "crawler":
             from torchsga.fast import NotApplicable, fused_engine
 
             try:
-                self.engine = fused_engine(self.env, self.learner, threads=config.threads or None)
+                self.engine = fused_engine(self.env, self.learner, threads=config.run.threads or None)
                 self.path, self.path_note = "fused", "C kernel" + (" + OpenMP" if self.engine.openmp else "")
             except NotApplicable as e:
                 self.path_note = f"fast path not used: {e}"
                 warnings.warn(f"torchsga: {self.path_note}; running the general path", stacklevel=2)
 
+    @property
+    def steps_done(self) -> int:
+        """Steps in the unit of ``config.run.steps`` (per trial, or env steps in total)."""
+        return self.step * self.unit
+
+    def vector_steps(self, interval: int) -> int:
+        """An interval of ``config`` (run-step units) in vector steps (at least 1)."""
+        return max(1, interval // self.unit)
+
     def advance(self, n: int) -> None:
-        """Run ``n`` steps: act, step the env, learn, record the reward."""
+        """Run ``n`` vector steps: act, step the env, learn, record rewards and episodes."""
         if self.engine is not None:
             self.engine.advance(n, self.obs, self.curve, self._log_acc)
             self.step += n
             self._log_count += n
             return
-        env, learner, curve, acc = self.env, self.learner, self.curve, self._log_acc
+        env, learner, curve, acc, episodes = self.env, self.learner, self.curve, self._log_acc, self.episodes
         obs = self.obs
         for _ in range(n):
             action = learner.act(obs)
             next_obs, reward, terminated, truncated, info = env.step(action)
-            final = info.get("final_obs")
-            seen = next_obs if final is None else torch.where((terminated | truncated)[:, None], final, next_obs)
-            learner.learn(reward, seen, terminated, truncated)
+            learner.learn(reward, next_obs_seen(next_obs, terminated, truncated, info), terminated, truncated)
             curve.add(reward)
             acc.add_(reward)
+            self.step += 1
+            episodes.add(reward, terminated | truncated, self.steps_done)
             obs = next_obs
         self.obs = obs
-        self.step += n
         self._log_count += n
 
     def interval_record(self) -> dict[str, float]:
         """Scalars for the steps since the last record (then restarts the interval)."""
-        per_trial = self._log_acc / max(self._log_count, 1)
-        mean, half = mean_ci(per_trial)
+        per_env = self._log_acc / max(self._log_count, 1)
+        mean, half = mean_ci(per_env)
         rec = {"charts/mean_reward": mean, "charts/mean_reward_ci95": half}
         body_x = getattr(self.env, "body_x", None)
-        if body_x is not None:
+        if isinstance(body_x, Tensor):
             rec["charts/body_x_mean"] = float(body_x.double().mean())
+        n = len(self.episodes)
+        if n:
+            rec["charts/episodes"] = float(n)
+            if n > self._episodes_logged:
+                new = self.episodes.episodes
+                rec["charts/episodic_return"] = float(new.column("return")[self._episodes_logged:].mean())
+                rec["charts/episodic_length"] = float(new.column("length")[self._episodes_logged:].mean())
+            rec["charts/mean_return_100"] = float(self.episodes.recent("return").mean())
+            rec["charts/mean_length_100"] = float(self.episodes.recent("length").mean())
+        self._episodes_logged = n
         for name, value in self.learner.metrics(self.obs).items():
-            rec[f"policy/{name}"] = float(value.double().mean())
+            group = "losses" if name == "grad_norm" else "policy"
+            rec[f"{group}/{name}"] = float(value.double().mean())
         self._log_acc.zero_()
         self._log_count = 0
         return rec
 
     def state_dict(self) -> dict[str, Any]:
+        restores = self.env.restores_state
         return {
             "step": self.step,
+            "steps_done": self.steps_done,
+            "env_id": self.config.env.id,
+            "mode": self.mode,
             "learner": self.learner.state_dict(),
             "env": self.env.state_dict(),
-            "obs": self.obs.clone(),
+            "obs": self.obs.clone() if restores else torch.zeros(0),
             "curve": self.curve.state_dict(),
+            "episodes": self.episodes.state_dict(),
             "log_acc": self._log_acc.clone(),
             "log_count": self._log_count,
-            "torch_rng": torch.get_rng_state(),
+            "episodes_logged": self._episodes_logged,
             "fast": self.engine.state_dict() if self.engine is not None else {},
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.learner.load_state_dict(state["learner"])
         self.env.load_state_dict(state["env"])
-        self.obs = state["obs"].to(self.device)
         self.curve.load_state_dict(state["curve"])
+        self.episodes.load_state_dict(state["episodes"])
         self._log_acc.copy_(state["log_acc"])
         self._log_count = int(state["log_count"])
+        self._episodes_logged = int(state["episodes_logged"])
         self.step = int(state["step"])
-        torch.set_rng_state(state["torch_rng"])
+        if self.env.restores_state:
+            self.obs = state["obs"].to(self.device)
+        else:  # fresh episodes from a seed of their own, and nothing tying the learner to the old ones
+            self.obs, _ = self.env.reset(seed=seeds(self.config)["env"] + self.step)
+            self.learner.episode_reset()
+            self.episodes.restart()
         if self.engine is not None:
             self.engine.load_state_dict(state["fast"])
 
 
 @dataclass
 class RunResult:
-    """What a run produced: per-trial curves, the final figure with its CI, files, timings."""
+    """What a run produced: per-trial (per-env) curves, the final figure with its CI, files, timings.
+
+    Continuing tasks: ``final_per_trial`` is each trial's (env's) mean reward per step over the last
+    ``summary_window`` steps. Episodic tasks: in trials mode each trial's mean ``report`` figure over
+    its last 100 episodes (NaN: none ended); in shared mode the last 100 episodes' figures.
+    """
 
     config: Config
     runner: Runner
-    steps: Tensor  # [n_bins] step at the end of each bin
-    curve: Tensor  # [n_bins, K] per-trial mean reward per step in each bin
-    final_per_trial: Tensor  # [K] mean reward per step over the last summary_window steps
+    steps: Tensor  # [n_bins] run steps at the end of each bin
+    curve: Tensor  # [n_bins, N] per-trial (per-env) mean reward per step in each bin
+    final_per_trial: Tensor
     final_mean: float
     final_ci: float
     wall_time: float
     run_dir: Path | None
     history: ScalarHistory = field(default_factory=ScalarHistory)  # logged scalars, thinned past HISTORY_RECORDS
     files: dict[str, Path] = field(default_factory=dict)
+    episodic: bool = False
+    first_hit: int | None = None  # shared mode: the step at which the mean of 100 episodes reached target_return
+    trials_reaching: int | None = None  # trials mode: how many trials' mean of 100 reached target_return
 
     def summary(self) -> str:
-        c = self.config
+        c, r = self.config, self.runner
         where = f" | {self.run_dir}" if self.run_dir is not None else ""
         if self.files:
             where += " (" + ", ".join(p.name for p in self.files.values()) + ")"
-        return (
-            f"{c.learner} on the crawler, {c.obs_label}, {c.trials} trials x {self.runner.step:,} steps: "
-            f"final mean reward per step {self.final_mean:.3f} +- {self.final_ci:.3f} "
-            f"(95% CI, last {min(c.summary_window, self.runner.step):,} steps) | {self.wall_time:.1f} s, "
-            f"{self.runner.path} path{where}"
-        )
+        on = f"the crawler, {c.obs_label}" if c.env.id == "crawler" else c.obs_label
+        N = r.env.num_envs
+        size = (f"{N} trials x {r.steps_done:,} steps" if r.mode == "trials"
+                else f"{N} envs x {r.steps_done:,} env steps (shared policy)")
+        tail = f" | {self.wall_time:.1f} s, {r.path} path{where}"
+        if not self.episodic:
+            across = "" if r.mode == "trials" else " across envs"
+            return (f"{c.run.learner} on {on}, {size}: final mean reward per step {self.final_mean:.3f} +- "
+                    f"{self.final_ci:.3f} (95% CI{across}, last {min(c.log.summary_window, r.steps_done):,} steps)"
+                    f"{tail}")
+        what = "return" if c.log.report == "return" else "episode length"
+        target = c.log.target_return
+        if r.mode == "shared":
+            n = min(100, len(r.episodes))
+            hit = ""
+            if target:
+                hit = (f" | mean of 100 reached {target:g} at env step {self.first_hit:,}" if self.first_hit is not None
+                       else f" | mean of 100 did not reach {target:g}")
+            return (f"{c.run.learner} on {on}, {size}, {len(r.episodes):,} episodes: mean {what} of the last {n} "
+                    f"episodes {self.final_mean:.1f} +- {self.final_ci:.1f} (95% CI){hit}{tail}")
+        hit = f" | {self.trials_reaching} of {N} trials reached {target:g}" if target else ""
+        return (f"{c.run.learner} on {on}, {size}, {len(r.episodes):,} episodes: mean {what} of each trial's last "
+                f"100 episodes {self.final_mean:.1f} +- {self.final_ci:.1f} (95% CI across trials){hit}{tail}")
+
+
+def _result(config: Config, runner: Runner, wall: float, run_dir: Path | None, history: ScalarHistory) -> RunResult:
+    steps, curve = runner.curve.values()
+    steps = steps * runner.unit
+    episodic = len(runner.episodes) > 0
+    first_hit = reaching = None
+    if not episodic:
+        final = runner.curve.window_mean(max(runner.bin, config.log.summary_window // runner.unit))
+        mean, half = mean_ci(final)
+    elif runner.mode == "shared":
+        final = runner.episodes.recent(config.log.report)
+        mean, half = mean_ci(final)
+        if config.log.target_return:
+            first_hit = first_step_reaching(runner.episodes.episodes, config.log.target_return, column=config.log.report)
+    else:
+        final = runner.episodes.per_env_recent(config.log.report)
+        seen = final[~final.isnan()]
+        mean, half = mean_ci(seen) if seen.numel() else (float("nan"), float("nan"))
+        if config.log.target_return:
+            reached = per_env_curve(runner.episodes, config.log.report, steps.double()) >= config.log.target_return
+            reaching = int(reached.any(0).sum())
+    return RunResult(config, runner, steps, curve, final, mean, half, wall, run_dir, history, episodic=episodic,
+                     first_hit=first_hit, trials_reaching=reaching)
 
 
 def run(
     config: Config,
     *,
+    env: Any = None,
     log: bool = True,
     progress: bool | None = None,
     on_interval: Callable[[Runner, dict[str, float]], None] | None = None,
 ) -> RunResult:
-    """Run ``config`` to ``config.steps`` (resuming from ``config.resume`` if set).
+    """Run ``config`` to ``config.run.steps`` (resuming from ``config.run.resume`` if set).
 
     With ``log=True`` a folder ``<logdir>/<run name>`` receives the TensorBoard events, the
-    checkpoint (``checkpoint.pt``), the learning curve (``learning_curve.png``) and the per-bin
-    curve (``curve.csv``). Every check happens before anything is written. Ctrl-C saves a
-    checkpoint and raises :class:`RunInterrupted`.
+    checkpoint (``checkpoint.pt``), the learning curve (``learning_curve.png``), the per-bin curve
+    (``curve.csv``) and, for episodic tasks, ``episodes.csv``. Every check happens before anything
+    is written. Ctrl-C saves a checkpoint and raises :class:`RunInterrupted`. ``env``: a ready
+    environment to train on instead of ``config.env.id`` (see :class:`Runner`).
     """
     config.validate()
-    ckpt = load_checkpoint(config.resume, config) if config.resume else None
-    runner = Runner(config)
-    run_dir = None
-    if log:
-        if ckpt is not None:
-            run_dir = Path(config.resume).resolve().parent
-        else:
-            run_dir = _new_run_dir(config)
+    resume = config.run.resume
+    ckpt = load_checkpoint(resume, config) if resume else None
+    runner = Runner(config, env)
     history = ScalarHistory(max_records=HISTORY_RECORDS)
     if ckpt is not None:
         try:
             runner.load_state_dict(ckpt)
             history.load_state_dict(ckpt["history"])
         except (KeyError, TypeError, ValueError, RuntimeError) as e:
-            raise CheckpointError(f"Checkpoint {config.resume} does not fit this run ({type(e).__name__}: {e})") from None
-
+            raise CheckpointError(f"Checkpoint {resume} does not fit this run ({type(e).__name__}: {e})") from None
+    run_dir = None
+    if log:
+        run_dir = Path(resume).resolve().parent if ckpt is not None else _new_run_dir(config)
     logger = None
+    episodic_tag = f"final/mean_{config.log.report}_100"  # episodic tasks: the mean of 100 episodes' figure
+    final_tags = ["final/mean_reward", "final/mean_reward_ci95", episodic_tag]
     if run_dir is not None:
         from torchsga.logging import TensorBoardLogger
 
         run_dir.mkdir(parents=True, exist_ok=True)
         logger = TensorBoardLogger(run_dir)
         if ckpt is None:
-            logger.config(config.to_dict(), ["final/mean_reward", "final/mean_reward_ci95"])
+            logger.config(config.flat(), final_tags)
     ckpt_path = run_dir / "checkpoint.pt" if run_dir is not None else None
 
     def checkpoint() -> None:
         if ckpt_path is not None:
             save_checkpoint(ckpt_path, {"config": config.to_dict(), "history": history.state_dict(), **runner.state_dict()})
 
-    show = config.progress if progress is None else progress
-    bar = _progress_bar(show, config.steps, runner.step)
+    lg = config.log
+    log_every = runner.vector_steps(lg.log_interval)
+    ckpt_every = runner.vector_steps(lg.checkpoint_interval) if lg.checkpoint_interval else 0
+    hist_every = runner.vector_steps(lg.hist_interval) if lg.hist_interval and logger is not None else 0
+    show = lg.progress if progress is None else progress
+    bar = _progress_bar(show, config.run.steps, runner.steps_done)
     t_start = time.perf_counter()
-    t_last, step_last = t_start, runner.step
+    t_last, step_last = t_start, runner.steps_done
     sigint = _DeferredSigint()
     try:
         with sigint:
-            while runner.step < config.steps:
-                stops = [config.steps, _next_multiple(runner.step, config.log_interval)]
-                if config.checkpoint_interval:
-                    stops.append(_next_multiple(runner.step, config.checkpoint_interval))
-                if config.hist_interval and logger is not None:
-                    stops.append(_next_multiple(runner.step, config.hist_interval))
+            while runner.step < runner.target:
+                stops = [runner.target, _next_multiple(runner.step, log_every)]
+                stops += [_next_multiple(runner.step, k) for k in (ckpt_every, hist_every) if k]
                 runner.advance(min(stops) - runner.step)
-                step = runner.step
-                if step % config.log_interval == 0 or step == config.steps:
+                step, done = runner.step, runner.steps_done
+                if step % log_every == 0 or step == runner.target:
                     now = time.perf_counter()
                     rec = runner.interval_record()
-                    rec["charts/steps_per_second"] = (step - step_last) / max(now - t_last, 1e-9)
-                    rec["charts/agent_steps_per_second"] = rec["charts/steps_per_second"] * config.trials
-                    t_last, step_last = now, step
-                    history.append({"step": step, **rec})
+                    rec["charts/steps_per_second"] = (done - step_last) / max(now - t_last, 1e-9)
+                    if runner.mode == "trials":
+                        rec["charts/agent_steps_per_second"] = rec["charts/steps_per_second"] * runner.env.num_envs
+                    t_last, step_last = now, done
+                    history.append({"step": done, **rec})
                     if logger is not None:
-                        logger.scalars(step, rec)
+                        logger.scalars(done, rec)
                     if bar is not None:
-                        bar.update(step - bar.n)
-                        bar.set_postfix(reward=f"{rec['charts/mean_reward']:.3f}")
+                        bar.update(min(done, config.run.steps) - bar.n)
+                        key = "charts/mean_return_100" if "charts/mean_return_100" in rec else "charts/mean_reward"
+                        bar.set_postfix({key.split("/")[1]: f"{rec[key]:.3f}"})
                     if on_interval is not None:
                         on_interval(runner, rec)
-                if logger is not None and config.hist_interval and step % config.hist_interval == 0:
-                    logger.histograms(step, {f"weights/{k}": v for k, v in runner.learner.parameters_per_trial().items()})
-                if config.checkpoint_interval and step % config.checkpoint_interval == 0 and step < config.steps:
+                if hist_every and step % hist_every == 0:
+                    logger.histograms(done, {f"weights/{k}": v for k, v in runner.learner.parameters_per_trial().items()})
+                if ckpt_every and step % ckpt_every == 0 and step < runner.target:
                     checkpoint()
                 if sigint.requested:
                     raise KeyboardInterrupt
     except KeyboardInterrupt:
-        _interrupted(runner.step, ckpt_path, sigint, checkpoint, bar, logger)
+        _interrupted(runner.steps_done, ckpt_path, sigint, checkpoint, bar, logger)
     wall = time.perf_counter() - t_start
     if bar is not None:
         bar.close()
-
-    steps, curve = runner.curve.values()
-    final = runner.curve.window_mean(config.summary_window)
-    mean, half = mean_ci(final)
-    result = RunResult(config, runner, steps, curve, final, mean, half, wall, run_dir, history)
+    result = _result(config, runner, wall, run_dir, history)
     if logger is not None:
-        logger.scalars(runner.step, {"final/mean_reward": mean, "final/mean_reward_ci95": half})
+        final = ({episodic_tag: result.final_mean, f"{episodic_tag}_ci95": result.final_ci} if result.episodic
+                 else {"final/mean_reward": result.final_mean, "final/mean_reward_ci95": result.final_ci})
+        logger.scalars(runner.steps_done, final)
         checkpoint()
         result.files["checkpoint"] = ckpt_path
-        result.files["curve_csv"] = _write_curve_csv(run_dir / "curve.csv", steps, curve)
-        _log_learning_curve(_plot(result, run_dir / "learning_curve.png"), run_dir, runner.step, logger, result.files)
+        _write_files(result, run_dir, logger)
         logger.close()
     return result
 
@@ -282,7 +385,7 @@ class _DeferredSigint:
             raise KeyboardInterrupt
         self.requested = True
 
-    def __enter__(self) -> "_DeferredSigint":
+    def __enter__(self) -> _DeferredSigint:
         if threading.current_thread() is threading.main_thread():
             self._previous = signal.signal(signal.SIGINT, self._handler)
         return self
@@ -307,23 +410,14 @@ def _interrupted(step: int, ckpt_path: Path | None, sigint: _DeferredSigint, che
     raise RunInterrupted(step, ckpt_path) from None
 
 
-def _log_learning_curve(fig: Any, run_dir: Path, step: int, logger: Any, files: dict[str, Path]) -> None:
-    """The learning-curve figure saved as ``run_dir/learning_curve.png`` (None: matplotlib is
-    missing): list the file, log the figure to TensorBoard."""
-    if fig is None:
-        return
-    files["learning_curve"] = run_dir / "learning_curve.png"
-    logger.figure("charts/learning_curve", fig, step)
-
-
 def _next_multiple(step: int, k: int) -> int:
     return (step // k + 1) * k
 
 
 def _new_run_dir(config: Config) -> Path:
-    root = Path(config.logdir)
-    if config.run_name:
-        path = root / config.run_name
+    root = Path(config.log.logdir)
+    if config.log.run_name:
+        path = root / config.log.run_name
         if path.exists():
             raise ConfigError(f"Run folder {path} already exists: choose another --run-name, or --resume {path}/checkpoint.pt")
         return path
@@ -343,32 +437,61 @@ def _progress_bar(show: bool, total: int, initial: int) -> Any:
     return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, smoothing=0.1)
 
 
-def _write_curve_csv(path: Path, steps: Tensor, curve: Tensor) -> Path:
+# ---- the final files ---------------------------------------------------------------------------------
+def _write_files(result: RunResult, run_dir: Path, logger: Any) -> None:
+    """``curve.csv`` (and ``episodes.csv``), the learning-curve figure as PNG and in TensorBoard."""
+    c, runner = result.config, result.runner
+    label = f"{c.run.learner}, {c.obs_label}"
+    if result.episodic:
+        result.files["episodes_csv"] = _write_episodes(run_dir / "episodes.csv", runner.episodes.episodes)
+    if result.episodic and runner.mode == "trials":  # the "N seeds" plot: each trial's mean of 100 episodes
+        curve = per_env_curve(runner.episodes, c.log.report, result.steps.double())
+        full = ~curve.isnan().any(1)  # the steps by which every trial has ended an episode
+        steps, curve, column = result.steps[full], curve[full], f"mean_{c.log.report}_100"
+        ylabel = f"episode {c.log.report}, mean of each trial's last 100"
+    else:
+        steps, curve, column, ylabel = result.steps, result.curve, "mean_reward", "mean reward per step"
+    result.files["curve_csv"] = _write_curve_csv(run_dir / "curve.csv", steps, curve, column)
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        warnings.warn("matplotlib is not installed (pip install 'torchsga[plot]'): no learning-curve PNG", stacklevel=3)
+        return
+    path = run_dir / "learning_curve.png"
+    unit = "trials" if runner.mode == "trials" else "envs"
+    title = f"{c.obs_label}: {c.run.learner} ({runner.mode}), seed {c.run.seed} (mean over {unit}, 95% band)"
+    if result.episodic and runner.mode == "shared":
+        from torchsga.plots.episodes import plot_episodes
+
+        fig = plot_episodes(runner.episodes.episodes, path, column=c.log.report, target=c.log.target_return,
+                            title=f"{c.obs_label}: SGA, {runner.env.num_envs} envs, seed {c.run.seed}")
+    else:
+        from torchsga.plots import plot_learning_curves
+
+        fig = plot_learning_curves({label: (steps, curve)}, path, title=title, ylabel=ylabel,
+                                   xlabel="step" if runner.mode == "trials" else "environment steps")
+    result.files["learning_curve"] = path
+    logger.figure("charts/learning_curve", fig, runner.steps_done)
+
+
+def _write_curve_csv(path: Path, steps: Tensor, curve: Tensor, column: str = "mean_reward") -> Path:
     from torchsga.plots.curves import curve_band
 
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["step", "mean_reward", "ci95_low", "ci95_high"])
+        w.writerow(["step", column, "ci95_low", "ci95_high"])
         for start in range(0, steps.numel(), 512):  # in chunks: no column of every bin at once
             part = slice(start, start + 512)
             mean, lo, hi = curve_band(curve[part])
             for row in zip(steps[part].tolist(), mean.tolist(), lo.tolist(), hi.tolist()):
-                w.writerow([row[0], *(f"{v:.6g}" for v in row[1:])])
+                w.writerow([int(row[0]), *(f"{v:.6g}" for v in row[1:])])
     return path
 
 
-def _plot(result: RunResult, path: Path) -> Any:
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        import warnings
+def _write_episodes(path: Path, episodes: ScalarHistory) -> Path:
+    with path.open("w") as fh:
+        fh.write("step,env,return,length\n")
+        for rec in episodes:
+            fh.write(f"{int(rec['step'])},{int(rec['env'])},{rec['return']:.6g},{int(rec['length'])}\n")
+    return path
 
-        warnings.warn("matplotlib is not installed (pip install 'torchsga[plot]'): no learning-curve PNG", stacklevel=3)
-        return None
-    from torchsga.plots import plot_learning_curves
-
-    c = result.config
-    return plot_learning_curves(
-        {f"{c.learner}, {c.obs_label}": (result.steps, result.curve)}, path,
-        title=f"crawler: {c.learner}, {c.obs_label}, seed {c.seed} (mean over trials, 95% band)",
-    )

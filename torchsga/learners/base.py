@@ -41,8 +41,20 @@ class Learner(ABC):
 
     #: short name used in run names and reports ("sga", "q", "jsj")
     name: str = "learner"
+    #: "trials" (K agents with their own parameters, one env each) or "shared" (one policy over N envs)
+    mode: str = "trials"
+    #: the batch the learner acts on: K trials, or N environments of one shared policy
     n_trials: int
     generator: torch.Generator
+
+    @property
+    def num_envs(self) -> int:
+        """The number of environments the learner acts in (``n_trials``)."""
+        return self.n_trials
+
+    def episode_reset(self) -> None:
+        """Every environment restarted without a final step (a resume on envs that cannot save their
+        state): forget what ties the learner to the old episodes (traces). Default: nothing."""
 
     @abstractmethod
     def act(self, obs: Tensor) -> Tensor:

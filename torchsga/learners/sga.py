@@ -75,6 +75,9 @@ class SGALearner(Learner):
         if done is not None and bool(done.any()):
             self.optimizer.reset_traces(done)
 
+    def episode_reset(self) -> None:
+        self.optimizer.reset_traces()
+
     def action_probs(self, obs: Tensor) -> Tensor:
         """Over action indices; independent bits ``(y1, ..., ym)`` map to ``a = sum_j y_j 2**(m-1-j)``."""
         with torch.no_grad():

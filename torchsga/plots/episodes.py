@@ -1,0 +1,38 @@
+"""Episode figures of episodic tasks: every episode's figure and the mean of the last 100."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+__all__ = ["plot_episodes"]
+
+
+def plot_episodes(episodes: Any, path: str | Path | None = None, *, column: str = "return", target: float = 0.0,
+                  title: str = "", window: int = 100) -> Any:
+    """Plot each episode's ``column`` (``return`` or ``length``) against the step at which it ended,
+    with the moving mean of the last ``window``; save a PNG to ``path`` if given. ``episodes``: a
+    :class:`~torchsga.experiment.curve.ScalarHistory` of ``{"step", column}`` records. Draws on a
+    ``matplotlib.figure.Figure`` with an Agg canvas (no pyplot state, no backend switch)."""
+    from torchsga.experiment.episodes import moving_mean
+    from torchsga.plots.figures import agg_figure
+
+    fig = agg_figure((7, 4.2), dpi=110)
+    ax = fig.add_subplot()
+    if len(episodes):
+        steps, values = episodes.column("step").numpy(), episodes.column(column).numpy()
+        ax.plot(steps, values, ".", ms=2, alpha=0.3, label="episodes")
+        w = min(window, len(values))
+        ax.plot(*(t.numpy() for t in moving_mean(episodes, column, w)), lw=1.8, label=f"mean of the last {w}")
+    if target:
+        ax.axhline(target, color="0.4", ls=":", lw=1)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("episodic return" if column == "return" else "episode length")
+    if title:
+        ax.set_title(title)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path)
+    return fig
