@@ -1,4 +1,5 @@
-"""Environments for torchsga: batched torch-tensor tasks. Imports nothing from ``torchsga``.
+"""Environments for torchsga: batched torch-tensor tasks. Imports nothing from ``torchsga`` but its
+torch-only leaf ``torchsga._primitives`` (the action encoding, the sampling rule, the number check).
 
 - :class:`Crawler`: the paper's two-link crawling robot (crawler model v1, docs/crawler.md);
 - :mod:`envs.pomdp`: small exact POMDPs with exact, differentiable values.

@@ -30,6 +30,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from torchsga._primitives import is_real
+
 __all__ = [
     "CrawlerParams",
     "CrawlerState",
@@ -159,8 +161,8 @@ def _is_int(x: object) -> bool:
     return isinstance(x, numbers.Integral) and not isinstance(x, bool)
 
 
-def _is_real(x: object) -> bool:
-    return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
+def _is_real(x: object) -> bool:  # a finite real number
+    return is_real(x) and math.isfinite(x)
 
 
 def _limits(params: CrawlerParams, like: Tensor) -> tuple[Tensor, Tensor]:

@@ -21,6 +21,7 @@ from envs._crawler_core import (
     in_contact,
     tip_position,
 )
+from torchsga._primitives import index_to_bits
 
 __all__ = ["Crawler", "scripted_gait"]
 
@@ -308,7 +309,7 @@ class Crawler:
             if ((action < 0) | (action > 3)).any():
                 bad = action[(action < 0) | (action > 3)].unique()[:5].tolist()
                 raise ValueError(f"Invalid action values: {bad} as action indices (expected 0..3)")
-            return torch.stack((action >> 1, action & 1), dim=-1)
+            return index_to_bits(action, 2)
         raise ValueError(f"Invalid action shape: {tuple(action.shape)} (expected {forms})")
 
 

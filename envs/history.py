@@ -25,6 +25,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchsga._primitives import bits_to_index
+
 __all__ = ["HistoryWindow", "HistoryWindowGym"]
 
 
@@ -73,8 +75,7 @@ class HistoryWindow:
 
     def _action_code(self, action: Tensor) -> Tensor:
         if action.ndim == 2:  # bits (y1, ..., yk) -> index
-            weights = 2 ** torch.arange(action.shape[1] - 1, -1, -1, device=action.device)
-            action = (action.long() * weights).sum(-1)
+            action = bits_to_index(action)
         return torch.nn.functional.one_hot(action.long(), self.n_actions).to(self._window.dtype)
 
     def step(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict[str, Any]]:

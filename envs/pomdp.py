@@ -28,6 +28,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchsga._primitives import bits_to_index, categorical_sample
+
 __all__ = ["POMDP", "POMDPEnv", "aliased_cycle", "random_pomdp", "two_state_switch"]
 
 
@@ -177,9 +179,7 @@ class POMDPEnv:
         return self.pomdp.n_actions
 
     def _draw(self, cdf: Tensor) -> Tensor:
-        u = torch.rand(cdf.shape[:-1], generator=self.generator, dtype=self.dtype, device=self.device)
-        idx = (u.unsqueeze(-1) >= cdf).sum(-1)
-        return idx.clamp_(max=cdf.shape[-1] - 1)
+        return categorical_sample(cdf, self.generator, cumulative=True)
 
     def _observe(self) -> tuple[Tensor, dict[str, Any]]:
         x = self._draw(self._O_cdf[self.state])
@@ -211,8 +211,7 @@ class POMDPEnv:
         elif action.ndim == 2 and action.shape[0] == N and 2 ** action.shape[1] == A:
             if not ((action == 0) | (action == 1)).all():
                 raise ValueError("Invalid action: bit actions must be 0 or 1")
-            weights = 2 ** torch.arange(action.shape[1] - 1, -1, -1, device=action.device)
-            idx = (action.long() * weights).sum(-1)
+            idx = bits_to_index(action)
         else:
             raise ValueError(
                 f"Invalid action of shape {tuple(action.shape)} and dtype {action.dtype}: expected "

@@ -19,6 +19,7 @@ from typing import Any, Callable
 import torch
 from torch import Tensor
 
+from torchsga._primitives import categorical_sample
 from torchsga.experiment.config import Config
 from torchsga.experiment.runner import Runner
 from torchsga.stats import mean_ci, welch_ci
@@ -354,8 +355,7 @@ def _frozen_rollout(runner: Runner, steps: int, record: int = 0) -> tuple[Tensor
     for _ in range(steps):
         probs = learner.action_probs(obs)  # [K, 4] over a = 2*y1 + y2
         ent += -(probs * probs.clamp_min(1e-30).log()).sum(-1).double().cpu()
-        u = torch.rand(K, 1, generator=learner.generator, dtype=probs.dtype, device=probs.device)
-        a = (u >= probs.cumsum(-1)).sum(-1).clamp(max=probs.shape[-1] - 1)
+        a = categorical_sample(probs, learner.generator)
         low += (probs.gather(-1, a[:, None])[:, 0] < 0.9).double().cpu()
         obs, *_ = env.step(a)
         thetas.append(env.theta[record].double().cpu().numpy())

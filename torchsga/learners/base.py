@@ -8,6 +8,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchsga._primitives import DrawSource, Randomness
+
 __all__ = ["Learner"]
 
 
@@ -26,7 +28,11 @@ class Learner(ABC):
 
     ``next_obs`` given to :meth:`learn` is the observation that followed the action; where an
     episode ended and the environment reset itself, pass the final observation of the ended
-    episode (the runner does). Randomness comes from the learner's own ``generator``.
+    episode (the runner does). Randomness comes from the learner's own ``generator``, or, where
+    ``draws`` is set, from that draw source (an object with ``uniform(shape)`` and
+    ``normal(shape)``, :class:`torchsga._primitives.DrawSource`): tests replay fixed draws through
+    it, e.g. the fused kernel's, so that the library's own learner and the kernel see the same
+    numbers. The draw source is not part of :meth:`state_dict`.
 
     ===============  ====================  ===============================================
     method           shapes                meaning
@@ -43,6 +49,13 @@ class Learner(ABC):
     name: str = "learner"
     n_trials: int
     generator: torch.Generator
+    #: ``None`` (draw from ``generator``) or a draw source that replaces it for the action draws
+    draws: DrawSource | None = None
+
+    @property
+    def randomness(self) -> Randomness:
+        """Where the next action's random numbers come from: ``draws`` if set, else ``generator``."""
+        return self.generator if self.draws is None else self.draws
 
     @abstractmethod
     def act(self, obs: Tensor) -> Tensor:
@@ -84,6 +97,16 @@ def make_generator(seed: int | None, device: torch.device | str | None = None) -
     else:
         g.manual_seed(seed)
     return g
+
+
+def check_draws(draws: object, who: str) -> DrawSource | None:
+    """``draws`` as given, after checking it is ``None`` or has ``uniform`` and ``normal`` methods."""
+    if draws is not None and not all(callable(getattr(draws, m, None)) for m in ("uniform", "normal")):
+        raise TypeError(
+            f"Invalid draws value for {who}: {draws!r} (expected None or an object with uniform(shape) "
+            "and normal(shape) methods returning tensors)"
+        )
+    return draws
 
 
 def check_obs(obs: Tensor, n_trials: int, obs_dim: int, who: str) -> None:

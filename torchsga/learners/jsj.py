@@ -10,8 +10,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchsga.learners.base import Learner, make_generator
-from torchsga.learners.qlearning import _check_per_trial, _sample_index, one_hot_index
+from torchsga._primitives import DrawSource, categorical_sample, is_real
+from torchsga.learners.base import Learner, check_draws, make_generator
+from torchsga.learners.qlearning import _check_per_trial, one_hot_index
 
 __all__ = ["JSJLearner"]
 
@@ -75,6 +76,8 @@ class JSJLearner(Learner):
         increment: added to the best action's weight each step, a finite number > 0 (0.005).
         seed: seeds the learner's own generator (action draws); ``None`` draws fresh entropy.
         device, dtype: of the estimates (default CPU and the default dtype).
+        draws: ``None``, or a draw source that replaces the generator for the action draws
+            (:class:`~torchsga.learners.Learner`).
 
     Notes (choices the paper leaves open):
         * The branch for :math:`Q, \beta(X, a)` is chosen by the pair, :math:`(X, a) = (X_t, a_t)`;
@@ -103,13 +106,14 @@ class JSJLearner(Learner):
     def __init__(
         self, obs_dim: int, n_trials: int, *, n_actions: int = 4, gamma_t: float = 0.95, increment: float = 0.005,
         seed: int | None = None, device: torch.device | str | None = None, dtype: torch.dtype | None = None,
+        draws: DrawSource | None = None,
     ) -> None:
         for arg, x in (("obs_dim", obs_dim), ("n_trials", n_trials), ("n_actions", n_actions)):
             if not isinstance(x, numbers.Integral) or isinstance(x, bool) or x < 1:
                 raise ValueError(f"Invalid {arg} value: {x!r} (expected an int >= 1) for JSJLearner")
-        if not _is_real(gamma_t) or not 0.0 <= gamma_t <= 1.0:
+        if not is_real(gamma_t) or not 0.0 <= gamma_t <= 1.0:
             raise ValueError(f"Invalid gamma_t value: {gamma_t!r} (expected a number in [0, 1])")
-        if not _is_real(increment) or not math.isfinite(increment) or increment <= 0:
+        if not is_real(increment) or not math.isfinite(increment) or increment <= 0:
             raise ValueError(f"Invalid increment value: {increment!r} (expected a finite number > 0)")
         dtype = torch.get_default_dtype() if dtype is None else dtype
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
@@ -118,6 +122,7 @@ class JSJLearner(Learner):
         self.obs_dim, self.n_trials, self.n_actions = X, K, A
         self.gamma_t, self.increment = float(gamma_t), float(increment)
         self.generator = make_generator(seed, device)
+        self.draws = check_draws(draws, "JSJLearner")
         kw = dict(device=device, dtype=dtype)
         self.k_xa = torch.zeros(K, X, A, device=device, dtype=torch.long)
         self.k_x = torch.zeros(K, X, device=device, dtype=torch.long)
@@ -145,7 +150,7 @@ class JSJLearner(Learner):
 
     def act(self, obs: Tensor) -> Tensor:
         x = self._cells(obs)
-        action = _sample_index(self._rows_at(self.weights, x), self.generator)
+        action = categorical_sample(self._rows_at(self.weights, x), self.randomness)
         self._last = (x, action)
         return action
 
@@ -246,7 +251,3 @@ def _done(terminated: Tensor | None, truncated: Tensor | None, n_trials: int) ->
     if not flags:
         return None
     return flags[0] if len(flags) == 1 else flags[0] | flags[1]
-
-
-def _is_real(x: Any) -> bool:
-    return isinstance(x, numbers.Real) and not isinstance(x, bool)

@@ -17,13 +17,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchsga.learners.base import Learner, check_obs, make_generator
+from torchsga._primitives import DrawSource, categorical_sample, is_real
+from torchsga.learners.base import Learner, check_draws, check_obs, make_generator
 
 __all__ = ["BoltzmannSchedule", "boltzmann_probs", "TabularQLearner", "LinearQLearner"]
-
-
-def _is_real(x: Any) -> bool:
-    return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
 @dataclass(frozen=True)
@@ -41,7 +38,7 @@ class BoltzmannSchedule:
     def __post_init__(self) -> None:
         for arg in ("numerator", "offset"):
             x = getattr(self, arg)
-            if not _is_real(x) or not math.isfinite(x) or x <= 0:
+            if not is_real(x) or not math.isfinite(x) or x <= 0:
                 raise ValueError(f"Invalid {arg} value: {x!r} (expected a finite number > 0)")
 
     def __call__(self, step: int) -> float:
@@ -52,12 +49,6 @@ def boltzmann_probs(q: Tensor, temp: float) -> Tensor:
     r"""``softmax(q / temp)`` over the last dimension, computed as ``softmax((q - max q) / temp)``
     so that large values of ``q`` or a small ``temp`` never overflow (``q / temp`` alone can)."""
     return torch.softmax((q - q.amax(-1, keepdim=True)).div_(temp), -1)
-
-
-def _sample_index(probs: Tensor, generator: torch.Generator) -> Tensor:
-    """Inverse CDF from one ``rand(K, 1)`` draw, as ``torchsga.policies.sample`` does for Categorical."""
-    u = torch.rand(probs.shape[0], 1, generator=generator, dtype=probs.dtype, device=probs.device)
-    return (u >= probs.cumsum(-1)).sum(-1).clamp_(max=probs.shape[-1] - 1)
 
 
 class _BoltzmannQLearner(Learner):
@@ -74,16 +65,17 @@ class _BoltzmannQLearner(Learner):
         self, obs_dim: int, n_trials: int, *, n_actions: int = 4, alpha: float = 0.4, gamma: float = 0.9,
         temperature: BoltzmannSchedule | Callable[[int], float] | float = BoltzmannSchedule(),
         seed: int | None = None, device: torch.device | str | None = None, dtype: torch.dtype | None = None,
+        draws: DrawSource | None = None,
     ) -> None:
         who = type(self).__name__
         for arg, x in (("obs_dim", obs_dim), ("n_trials", n_trials), ("n_actions", n_actions)):
             if not isinstance(x, numbers.Integral) or isinstance(x, bool) or x < 1:
                 raise ValueError(f"Invalid {arg} value: {x!r} (expected an int >= 1) for {who}")
-        if not _is_real(alpha) or not math.isfinite(alpha) or alpha <= 0:
+        if not is_real(alpha) or not math.isfinite(alpha) or alpha <= 0:
             raise ValueError(f"Invalid alpha value: {alpha!r} (expected a finite number > 0)")
-        if not _is_real(gamma) or not 0.0 <= gamma < 1.0:
+        if not is_real(gamma) or not 0.0 <= gamma < 1.0:
             raise ValueError(f"Invalid gamma value: {gamma!r} (expected a number in [0, 1))")
-        if _is_real(temperature):
+        if is_real(temperature):
             if not math.isfinite(temperature) or temperature <= 0:
                 raise ValueError(
                     f"Invalid temperature value: {temperature!r} (expected a number > 0, a "
@@ -101,13 +93,15 @@ class _BoltzmannQLearner(Learner):
         self.obs_dim, self.n_trials, self.n_actions = int(obs_dim), int(n_trials), int(n_actions)
         self.alpha, self.gamma, self.temperature = float(alpha), float(gamma), temperature
         self.generator = make_generator(seed, device)
+        self.draws = check_draws(draws, who)
         self.table = torch.zeros(self.n_trials, self.obs_dim, self.n_actions, device=device, dtype=dtype)
         self.step = 0
         self._rows = torch.arange(self.n_trials, device=self.table.device)
         self._last: tuple[Tensor, Tensor] | None = None  # (features of X_t, a_t) between act and learn
-        # (X_{t+1}, its version counter, its features) from learn: act(X_{t+1}) reuses them, so the
-        # one-hot check runs once per step; an in-place change of the tensor bumps the version
-        self._next: tuple[Tensor, int, Tensor] | None = None
+        # (a copy of X_{t+1}, its features) from learn: act(X_{t+1}) reuses the features where its
+        # observation equals the copy, so the one-hot check (~135 us for K=100, 64 cells) runs once
+        # per step; comparing with the copy costs ~10 us and holds whatever happened to the tensor
+        self._next: tuple[Tensor, Tensor] | None = None
 
     # ---- what the subclasses define -----------------------------------------------------------
 
@@ -127,7 +121,7 @@ class _BoltzmannQLearner(Learner):
     def current_temperature(self) -> float:
         """``temperature(step)`` for the next action; checked to be a finite number > 0."""
         temp = self.temperature(self.step)
-        if not _is_real(temp) or not math.isfinite(temp) or temp <= 0:
+        if not is_real(temp) or not math.isfinite(temp) or temp <= 0:
             raise ValueError(
                 f"Invalid temperature value: the schedule gave {temp!r} at step {self.step} "
                 "(expected a finite number > 0)"
@@ -139,13 +133,14 @@ class _BoltzmannQLearner(Learner):
 
     def _features_cached(self, obs: Tensor) -> Tensor:
         cached = self._next
-        if cached is not None and cached[0] is obs and cached[1] == obs._version:
-            return cached[2]
+        if (cached is not None and isinstance(obs, Tensor) and obs.shape == cached[0].shape
+                and obs.dtype == cached[0].dtype and obs.device == cached[0].device and torch.equal(obs, cached[0])):
+            return cached[1]
         return self._features(obs)
 
     def act(self, obs: Tensor) -> Tensor:
         feats = self._features_cached(obs)
-        action = _sample_index(boltzmann_probs(self._q(feats), self.current_temperature()), self.generator)
+        action = categorical_sample(boltzmann_probs(self._q(feats), self.current_temperature()), self.randomness)
         self._last = (feats, action)
         return action
 
@@ -166,7 +161,7 @@ class _BoltzmannQLearner(Learner):
         delta = torch.add(reward, next_max, alpha=self.gamma).sub_(q_taken)
         self._add(feats, action, delta.mul_(self.alpha))
         self._last = None
-        self._next = (next_obs, next_obs._version, next_feats)
+        self._next = (next_obs.clone(), next_feats)
         self.step += 1
 
     def metrics(self, obs: Tensor) -> dict[str, Tensor]:
@@ -236,6 +231,8 @@ class TabularQLearner(_BoltzmannQLearner):
             ``step -> temp``, or a constant number > 0. ``step`` counts ``learn`` calls from 0.
         seed: seeds the learner's own generator (action draws); ``None`` draws fresh entropy.
         device, dtype: of the table (default CPU and the default dtype).
+        draws: ``None``, or a draw source that replaces the generator for the action draws
+            (:class:`~torchsga.learners.Learner`).
 
     Notes (choices the paper leaves open):
         * ``Q`` starts at 0 for every pair.

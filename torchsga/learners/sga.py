@@ -8,7 +8,8 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Bernoulli, Categorical, Independent
 
-from torchsga.learners.base import Learner, make_generator
+from torchsga._primitives import DrawSource, index_to_bits
+from torchsga.learners.base import Learner, check_draws, make_generator
 from torchsga.optim import SGAOptimizer
 from torchsga.policies import BernoulliPolicy, sample
 
@@ -28,11 +29,14 @@ class SGALearner(Learner):
         optimizer: an :class:`~torchsga.SGAOptimizer` over ``policy.parameters()``.
         n_trials: ``K``.
         seed: seeds the learner's generator (action sampling); ``None`` draws fresh entropy.
+        draws: ``None``, or a draw source that replaces the generator for the action draws
+            (:class:`~torchsga.learners.Learner`).
     """
 
     name = "sga"
 
-    def __init__(self, policy: nn.Module, optimizer: SGAOptimizer, n_trials: int, *, seed: int | None = None) -> None:
+    def __init__(self, policy: nn.Module, optimizer: SGAOptimizer, n_trials: int, *, seed: int | None = None,
+                 draws: DrawSource | None = None) -> None:
         if getattr(policy, "n_agents", None) != n_trials:
             raise ValueError(
                 f"Invalid policy: SGALearner needs one agent per trial (policy.n_agents == n_trials == {n_trials}), "
@@ -43,12 +47,14 @@ class SGALearner(Learner):
         self.policy, self.optimizer, self.n_trials = policy, optimizer, n_trials
         device = next(policy.parameters()).device
         self.generator = make_generator(seed, device)
+        self.draws = check_draws(draws, "SGALearner")
 
     @classmethod
     def bernoulli(
         cls, obs_dim: int, n_trials: int, *, n_outputs: int = 2, lr: float = 0.4, gamma: float = 0.9,
         baseline: float | str = 0.01, init_scale: float = 0.05, seed: int | None = None,
         device: torch.device | str | None = None, dtype: torch.dtype | None = None,
+        draws: DrawSource | None = None,
     ) -> SGALearner:
         """The paper's agent (Figure 8): ``BernoulliPolicy`` + ``SGAOptimizer``, ``K`` trials.
 
@@ -57,13 +63,14 @@ class SGALearner(Learner):
         g = make_generator(seed, device)
         policy = BernoulliPolicy(obs_dim, n_outputs, n_agents=n_trials, init_scale=init_scale,
                                  generator=g, device=device, dtype=dtype, validate_args=False)
-        learner = cls(policy, SGAOptimizer(policy.parameters(), lr=lr, gamma=gamma, baseline=baseline), n_trials)
+        learner = cls(policy, SGAOptimizer(policy.parameters(), lr=lr, gamma=gamma, baseline=baseline), n_trials,
+                      draws=draws)
         learner.generator = g
         return learner
 
     def act(self, obs: Tensor) -> Tensor:
         dist = self.policy(obs)  # the policy checks the observation shape
-        action = sample(dist, self.generator)
+        action = sample(dist, self.randomness)
         self.optimizer.zero_grad()
         dist.log_prob(action).sum().backward()  # p.grad = e(t) for every trial
         return action
@@ -86,8 +93,7 @@ class SGALearner(Learner):
                 raise TypeError(f"action_probs needs a discrete policy, got {type(base).__name__}")
             p = base.probs.unsqueeze(-2)  # [K, 1, m]
             m = p.shape[-1]
-            shifts = torch.arange(m - 1, -1, -1, device=p.device)
-            bits = ((torch.arange(2**m, device=p.device)[:, None] >> shifts) & 1).to(p.dtype)  # [2**m, m]
+            bits = index_to_bits(torch.arange(2**m, device=p.device), m).to(p.dtype)  # [2**m, m]
             return (bits * p + (1 - bits) * (1 - p)).prod(-1)
 
     def metrics(self, obs: Tensor) -> dict[str, Tensor]:

@@ -11,15 +11,19 @@ import torch
 from torch import Tensor
 from torch.distributions import Bernoulli, Categorical, Distribution, Independent, Normal
 
+from torchsga._primitives import Randomness, categorical_sample, normal, uniform
+
 __all__ = ["sample"]
 
 
-def sample(dist: Distribution, generator: torch.Generator | None = None) -> Tensor:
+def sample(dist: Distribution, generator: Randomness | None = None) -> Tensor:
     """Draw one sample of ``dist`` using ``generator``.
 
     Bernoulli, Categorical and Normal (plain or wrapped in ``Independent``) are drawn by
-    inverse-CDF / reparameterized draws from ``generator``; any other distribution falls back to
-    ``dist.sample()`` (the global RNG). With ``generator=None`` this is ``dist.sample()``.
+    inverse-CDF / reparameterized draws from ``generator``: a ``torch.Generator`` or a draw source
+    (an object with ``uniform(shape)`` / ``normal(shape)``, see :mod:`torchsga._primitives`); any
+    other distribution falls back to ``dist.sample()`` (the global RNG). With ``generator=None``
+    this is ``dist.sample()``.
     """
     if generator is None:
         return dist.sample()
@@ -27,15 +31,12 @@ def sample(dist: Distribution, generator: torch.Generator | None = None) -> Tens
     with torch.no_grad():
         if isinstance(base, Bernoulli):
             p = base.probs
-            u = torch.rand(p.shape, generator=generator, dtype=p.dtype, device=p.device)
+            u = uniform(p.shape, generator, dtype=p.dtype, device=p.device)
             return (u < p).to(p.dtype)
         if isinstance(base, Categorical):
-            p = base.probs
-            u = torch.rand(p.shape[:-1] + (1,), generator=generator, dtype=p.dtype, device=p.device)
-            idx = (u >= p.cumsum(-1)).sum(-1)
-            return idx.clamp_(max=p.shape[-1] - 1)
+            return categorical_sample(base.probs, generator)
         if isinstance(base, Normal):
             loc, scale = base.loc, base.scale
-            eps = torch.randn(loc.shape, generator=generator, dtype=loc.dtype, device=loc.device)
+            eps = normal(loc.shape, generator, dtype=loc.dtype, device=loc.device)
             return loc + scale * eps
     return dist.sample()
