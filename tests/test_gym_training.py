@@ -63,7 +63,7 @@ def test_episodes_and_credited_rewards_in_every_autoreset_mode(mode):
             k = t % per_episode
             if k < length:
                 real[n].append(k + 1)
-    assert torch.allclose(runner.traces.reward_mean, torch.tensor([np.mean(real[0]), np.mean(real[1])], dtype=torch.float64))
+    assert torch.allclose(runner.traces.reward_mean.double(), torch.tensor([np.mean(real[0]), np.mean(real[1])], dtype=torch.float64))
     assert (seen_zero_traces > 0) == (mode == AutoresetMode.NEXT_STEP)
     env_steps = sum(len(r) for r in real)
     assert runner.env_steps == env_steps

@@ -152,6 +152,27 @@ def test_functional_form_equals_class():
     assert torch.equal(opt.state[p1]["trace"], trace)
 
 
+def test_functional_form_with_a_running_baseline_equals_class_in_float32():
+    """sga(baseline="running") keeps the mean and count in the dict it is given, as the class keeps
+    them in self.state[p]: the same bits, the same state."""
+    g = torch.Generator().manual_seed(3)
+    p1 = torch.nn.Parameter(torch.randn(3, 4, generator=g))
+    p2 = torch.nn.Parameter(p1.detach().clone())
+    opt = SGAOptimizer([p1], lr=0.3, gamma=0.8, baseline="running")
+    trace, state = torch.zeros_like(p2), {}
+    for _ in range(200):
+        grad = torch.randn(3, 4, generator=g)
+        r = torch.randn(3, generator=g) + 2
+        p1.grad = grad.clone()
+        opt.step(reward=r)
+        sga([p2], [grad], [trace], reward=r, lr=0.3, gamma=0.8, baseline="running", running_states=[state])
+    assert torch.equal(p1, p2) and torch.equal(opt.state[p1]["trace"], trace)
+    assert torch.equal(opt.state[p1]["reward_mean"], state["reward_mean"]) and state["reward_count"] == 200
+    assert state["reward_mean"].dtype == torch.float32 and abs(float(state["reward_mean"].mean()) - 2) < 0.3
+    with pytest.raises(ValueError, match=r"Invalid running_states: baseline='running' needs one dict per parameter \(1\), got None"):
+        sga([p2], [grad], [trace], reward=r, lr=0.3, gamma=0.8, baseline="running")
+
+
 def test_closure_runs_and_its_value_is_returned():
     policy = BernoulliPolicy(3, 2, dtype=F64)
     opt = SGAOptimizer(policy.parameters())

@@ -217,3 +217,81 @@ def test_traces_state_dict_round_trip_and_validation():
         traces.step(torch.ones(2), {"v": torch.ones(2, 2, 3)})
     with pytest.raises(ValueError, match=r"Invalid done: expected a \[2\] bool tensor, got torch.int64 \(2,\)"):
         traces.step(torch.ones(2), {"w": torch.ones(2, 2, 3)}, done=torch.ones(2, dtype=torch.long))
+
+
+@pytest.mark.parametrize("baseline", [0.01, "running"])
+@pytest.mark.parametrize("per_agent", [True, False])
+def test_traces_with_sgd_equal_sga_optimizer_to_the_bit_in_float32(baseline, per_agent):
+    """Both call torchsga.optim._core: the direction d = D ((1 - gamma) adv) is formed once;
+    SGAOptimizer adds lr * d, SGD adds (-lr) * (-d), the same bits. 1,000 float32 steps, with traces
+    of unvisited inputs decaying into the flushed range and a grad-less parameter (a bias no loss
+    reaches) whose trace only decays."""
+    K, T, lr = (4 if per_agent else 1), 1000, 0.4
+    a = BernoulliPolicy(6, 2, n_agents=K, init_scale=1.0, generator=torch.Generator().manual_seed(0))
+    b = BernoulliPolicy(6, 2, n_agents=K)
+    b.load_state_dict(a.state_dict())
+    extra_a, extra_b = nn.Parameter(torch.ones(K, 3)), nn.Parameter(torch.ones(K, 3))
+    opt_a = SGAOptimizer([*a.parameters(), extra_a], lr=lr, gamma=0.9, baseline=baseline)
+    traces = EligibilityTraces([*b.parameters(), extra_b], gamma=0.9, baseline=baseline)
+    opt_b = torch.optim.SGD([*b.parameters(), extra_b], lr=lr)
+    g = torch.Generator().manual_seed(1)
+    for t in range(T):
+        x = torch.nn.functional.one_hot(torch.randint(0, 3 if t > 100 else 6, (K,), generator=g), 6).float()
+        y = (torch.rand(K, 2, generator=g) < 0.5).float()
+        r = torch.randn(K, generator=g) * 3 + 1
+        if t == 0:
+            extra_a.grad, extra_b.grad = torch.ones(K, 3), torch.ones(K, 3)  # a first eligibility, then none
+        for pol in (a, b):
+            pol.zero_grad()
+            pol(x).log_prob(y).sum().backward()
+        reward = r if per_agent else float(r[0])
+        opt_a.step(reward=reward)
+        traces.step(reward)
+        opt_b.step()
+        extra_a.grad = extra_b.grad = None
+    assert torch.equal(a.weight, b.weight) and torch.equal(extra_a, extra_b)
+    assert not torch.equal(a.weight, BernoulliPolicy(6, 2, n_agents=K, init_scale=1.0,
+                                                     generator=torch.Generator().manual_seed(0)).weight)
+    assert not torch.equal(extra_a, torch.ones(K, 3))  # the decaying trace kept moving it
+    assert torch.equal(opt_a.state[a.weight]["trace"], traces.traces[0])
+    if baseline == "running":
+        s = opt_a.state[a.weight]
+        assert torch.equal(s["reward_mean"], traces.reward_mean) and s["reward_count"] == traces.reward_count == T
+        assert s["reward_mean"].dtype == torch.float32
+
+
+def test_masked_running_baseline_generalizes_the_unmasked_rule():
+    """running_advantage with per-environment counts and every step valid gives the bits of the
+    int-count rule (the kernel's); a masked-out entry keeps its mean and count and gets advantage 0."""
+    from torchsga.optim._core import running_advantage
+
+    g = torch.Generator().manual_seed(2)
+    like = torch.empty(0)
+    plain, masked = {}, {"reward_count": torch.zeros(5, dtype=torch.int64)}
+    for _ in range(300):
+        r = torch.randn(5, generator=g) * 10
+        a1 = running_advantage(plain, r, like)
+        a2 = running_advantage(masked, r, like, torch.ones(5, dtype=torch.bool))
+        assert torch.equal(a1, a2)
+    assert torch.equal(plain["reward_mean"], masked["reward_mean"]) and plain["reward_count"] == 300
+    before = masked["reward_mean"].clone()
+    valid = torch.tensor([True, False, True, False, True])
+    adv = running_advantage(masked, torch.full((5,), 1e6), like, valid)
+    assert torch.equal(adv[~valid], torch.zeros(2)) and torch.equal(masked["reward_mean"][~valid], before[~valid])
+    assert masked["reward_count"].tolist() == [301, 300, 301, 300, 301]
+
+
+def test_old_traces_state_dict_with_a_float64_baseline_loads():
+    """Before the rule was shared, EligibilityTraces kept the running mean and counts in float64;
+    such a state dict loads, converted to the parameters' dtype and integer counts."""
+    w = nn.Parameter(torch.zeros(2, 3))
+    old = {"traces": [torch.ones(2, 2, 3)], "names": ["w"],
+           "reward_mean": torch.tensor([0.5, 1.5], dtype=F64), "reward_count": torch.tensor([4.0, 3.0], dtype=F64)}
+    per_env = EligibilityTraces([("w", w)], n_envs=2, baseline="running")
+    per_env.load_state_dict(old)
+    assert per_env.reward_mean.dtype == torch.float32 and per_env.reward_count.tolist() == [4, 3]
+    per_env.step(torch.tensor([1.5, 1.5]), {"w": torch.zeros(2, 2, 3)})
+    assert torch.allclose(per_env.reward_mean, torch.tensor([0.7, 1.5])) and per_env.reward_count.tolist() == [5, 4]
+    shared = EligibilityTraces([torch.zeros(2, 3)], baseline="running")
+    shared.load_state_dict({**old, "traces": [torch.ones(2, 3)], "reward_count": torch.tensor([4.0, 4.0], dtype=F64)})
+    assert shared.reward_count == 4 and isinstance(shared.reward_count, int)

@@ -10,6 +10,41 @@
  * arithmetic, libm calls and random numbers are in that precision, like the general path's.
  * Trace and weight arithmetic runs with flush-to-zero and denormals-are-zero set for the duration
  * of the call (and restored), so traces of unvisited cells do not decay into slow subnormals.
+ *
+ * What each part ports (the Python function it mirrors, line for line; tests/test_fast_path.py runs
+ * both on the same draws):
+ *   next_u64, uniform01, normal_pair  per-trial streams in place of the learner's and env's
+ *                          torch.Generator (seeded by torchsga.fast.engine._splitmix64); replaced
+ *                          by caller-supplied draws [n, K, 6] where given
+ *   small_sincos, pose_at, displacement
+ *                          envs._crawler_core.body_displacement (with _tip_xy); the early exit uses
+ *                          torchsga.fast.engine._contact_bounds
+ *   crawler_move           envs._crawler_core.step_state = move_joints + body_displacement, the first
+ *                          half of envs._crawler_core.env_step
+ *   crawler_observe, obs_read, obs_write
+ *                          envs._crawler_core.observe (normalized_readings, cell_index), the second
+ *                          half of env_step
+ *   acc_add                torchsga.experiment.curve.BinnedCurve.add
+ *   sga_crawler_run        torchsga.learners.SGALearner.act / learn:
+ *     policy               torchsga.policies.BernoulliPolicy (f = sigmoid of the logits) and
+ *                          torchsga.policies.sample (Bernoulli: y = [u < f])
+ *     eligibility          e_ij = x_i (y_j - f_j), the gradient of BernoulliPolicy's log_prob
+ *                          (torchsga.func._closed gives it in closed form)
+ *     running baseline     torchsga.optim._core.running_advantage (mean of earlier rewards only, in
+ *                          the parameter's dtype, integer count, 1 / count rounded from double)
+ *     trace and update     torchsga.optim._core.sga_direction (D = gamma D + e) and the ascent of
+ *                          torchsga.optim.sga._single_tensor_sga (W += lr d); the kernel associates
+ *                          the product as (lr (1 - gamma) (r - b)) D, Python as lr (D ((1 - gamma) (r - b))):
+ *                          equal up to rounding
+ *     history window       envs.history.HistoryWindow.step (newest block first)
+ *   inverse_cdf            torchsga._primitives.categorical_sample
+ *   (act >> 1, act & 1)    torchsga._primitives.index_to_bits (envs.Crawler's action indices)
+ *   q_values, q_crawler_run
+ *                          torchsga.learners.qlearning: BoltzmannSchedule.__call__, boltzmann_probs,
+ *                          _BoltzmannQLearner.act / learn, TabularQLearner._q / _add (cells),
+ *                          LinearQLearner._q / _add (continuous)
+ *   jsj_evaluate           torchsga.learners.JSJLearner._evaluate
+ *   jsj_crawler_run        torchsga.learners.JSJLearner.act / learn (its rbar includes r_t)
  */
 #include <math.h>
 #include <stdint.h>

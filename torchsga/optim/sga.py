@@ -3,13 +3,15 @@ r"""Stochastic gradient ascent with a discounted eligibility trace (Kimura et al
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import torch
 from torch import Tensor
 from torch.optim import Optimizer
+
+from torchsga._primitives import is_real
+from torchsga.optim._core import advantage, agent_view, running_advantage, sga_direction
 
 __all__ = ["SGAOptimizer", "sga"]
 
@@ -56,7 +58,10 @@ class SGAOptimizer(Optimizer):
         baseline: the reinforcement baseline :math:`b`, a finite number (the paper's 0.01), or
             ``"running"``: :math:`b` is then the mean of the rewards of all *earlier* steps
             (0 before the first reward), one mean per agent when rewards come as a ``[K]`` tensor.
-            It lives in ``self.state[p]["reward_mean"]`` and ``["reward_count"]``.
+            It lives in ``self.state[p]["reward_mean"]`` (in the parameter's dtype) and
+            ``["reward_count"]`` (an ``int``); the rule, shared with
+            :class:`~torchsga.optim.EligibilityTraces` and the fused C kernel, is
+            :func:`torchsga.optim._core.running_advantage`.
         allow_nonfinite: if ``False`` (default), a reward containing NaN or infinity raises
             ``ValueError`` before anything changes. ``True`` skips the check (and the device
             synchronization it costs on a GPU); a non-finite reward then propagates into the
@@ -154,7 +159,7 @@ class SGAOptimizer(Optimizer):
         # Gather and check everything first, so that a bad call changes no state.
         plans = []
         for gi, group in enumerate(self.param_groups):
-            params, grads, traces, advantages, stats = [], [], [], [], []
+            params, grads, traces, stats = [], [], [], []
             for pi, p in enumerate(group["params"]):
                 if p.grad is not None and p.grad.is_sparse:
                     raise RuntimeError("SGAOptimizer does not support sparse gradients")
@@ -179,12 +184,11 @@ class SGAOptimizer(Optimizer):
             for i, p in enumerate(params):
                 if traces[i] is None:
                     traces[i] = self.state[p]["trace"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-            if group["baseline"] == "running":
-                advantages = [_running_advantage(state, reward, p) for state, p in zip(stats, params)]
-            else:
-                advantages = [_advantage(reward, group["baseline"], p) for p in params]
-            _single_tensor_sga(params, grads, traces, advantages, lr=group["lr"], gamma=group["gamma"],
-                               flush_subnormals=group["flush_subnormals"])
+            running = group["baseline"] == "running"
+            # the reward was checked for every group above, before any state changed
+            sga(params, grads, traces, reward=reward, lr=group["lr"], gamma=group["gamma"],
+                baseline=group["baseline"], running_states=stats if running else None,
+                flush_subnormals=group["flush_subnormals"], allow_nonfinite=True)
 
     @torch.no_grad()
     def reset_traces(self, mask: Tensor | None = None) -> None:
@@ -211,7 +215,7 @@ class SGAOptimizer(Optimizer):
                     "whose first dimension is not the agent dimension K"
                 )
         for trace in traces:
-            trace.masked_fill_(_agent_view(mask.to(trace.device), trace), 0)
+            trace.masked_fill_(agent_view(mask.to(trace.device), trace), 0)
 
 
 def sga(
@@ -222,8 +226,10 @@ def sga(
     reward: Reward,
     lr: float,
     gamma: float,
-    baseline: float | Tensor = 0.0,
+    baseline: float | Tensor | str = 0.0,
+    running_states: Sequence[dict[str, Any]] | None = None,
     flush_subnormals: bool = True,
+    allow_nonfinite: bool = False,
 ) -> None:
     r"""Functional form of :class:`SGAOptimizer`: one in-place step on ``params`` and ``traces``.
 
@@ -231,19 +237,33 @@ def sga(
     :math:`W \leftarrow W + \mathrm{lr}(1-\gamma)(r - b) D`. ``reward`` (and a tensor ``baseline``)
     may be a ``[K]`` tensor applied along the first dimension of every parameter. ``traces``
     must be tensors shaped like ``params`` (start from ``torch.zeros_like``).
+
+    ``baseline="running"``: :math:`b` is the mean of the earlier rewards, kept in
+    ``running_states``, one dict per parameter (``SGAOptimizer`` passes ``self.state[p]``; start
+    from ``{}``), updated in place: ``"reward_mean"``, a tensor shaped like the reward in the
+    parameter's dtype, and ``"reward_count"``, an ``int``. ``allow_nonfinite`` skips the check that
+    the reward is finite (and its device synchronization).
     """
     _check_hyperparameters(lr=lr, gamma=gamma, baseline=baseline if not isinstance(baseline, Tensor) else 0.0)
     if not (len(params) == len(grads) == len(traces)):
         raise ValueError(
             f"params, grads and traces must have equal lengths, got {len(params)}, {len(grads)}, {len(traces)}"
         )
-    reward = _check_reward(reward, check_finite=True)
+    running = isinstance(baseline, str)
+    if running and (running_states is None or len(running_states) != len(params)):
+        got = "None" if running_states is None else f"{len(running_states)} dicts"
+        raise ValueError(f"Invalid running_states: baseline='running' needs one dict per parameter "
+                         f"({len(params)}), got {got}")
+    reward = _check_reward(reward, check_finite=not allow_nonfinite)
     for i, (p, trace) in enumerate(zip(params, traces)):
         _check_agent_dim(reward, p, f"params[{i}]")
         if trace.shape != p.shape:
             raise ValueError(f"traces[{i}] has shape {tuple(trace.shape)}, expected {tuple(p.shape)} like params[{i}]")
     with torch.no_grad():
-        advantages = [_advantage(reward, baseline, p) for p in params]
+        if running:
+            advantages = [running_advantage(state, reward, p) for state, p in zip(running_states, params)]
+        else:
+            advantages = [advantage(reward, baseline, p) for p in params]
         _single_tensor_sga(list(params), list(grads), list(traces), advantages, lr=lr, gamma=gamma,
                            flush_subnormals=flush_subnormals)
 
@@ -259,45 +279,31 @@ def _single_tensor_sga(
     flush_subnormals: bool = True,
 ) -> None:
     for p, grad, trace, adv in zip(params, grads, traces, advantages):
-        trace.mul_(gamma)
-        if flush_subnormals and trace.dtype in _FLUSHED:
-            # |D| <= smallest normal -> 0, in place and in one pass (NaN and inf pass through)
-            torch.hardshrink(trace, torch.finfo(trace.dtype).tiny, out=trace)
-        if grad is not None:
-            trace.add_(grad)
-        if isinstance(adv, Tensor):
-            p.addcmul_(trace, adv, value=lr * (1.0 - gamma))
-        else:
-            p.add_(trace, alpha=lr * (1.0 - gamma) * adv)
+        p.add_(sga_direction(trace, grad, adv, gamma=gamma, flush_subnormals=flush_subnormals), alpha=lr)
 
 
 _HYPERPARAMETERS = ("lr", "gamma", "baseline", "allow_nonfinite", "flush_subnormals")
-_FLUSHED = (torch.float32, torch.float16, torch.bfloat16)
 
 
 def _check_hyperparameters(**kwargs: Any) -> None:
     if "lr" in kwargs:
         lr = kwargs["lr"]
-        if not _is_real(lr) or not math.isfinite(lr) or lr < 0.0:
+        if not is_real(lr) or not math.isfinite(lr) or lr < 0.0:
             raise ValueError(f"Invalid lr value: {lr!r} (expected a finite number >= 0)")
     if "gamma" in kwargs:
         gamma = kwargs["gamma"]
-        if not _is_real(gamma) or not 0.0 <= gamma < 1.0:
+        if not is_real(gamma) or not 0.0 <= gamma < 1.0:
             raise ValueError(f"Invalid gamma value: {gamma!r} (expected a number in [0, 1))")
     if "baseline" in kwargs:
         b = kwargs["baseline"]
         if isinstance(b, str):
             if b != "running":
                 raise ValueError(f"Invalid baseline value: {b!r} (expected a finite number or 'running')")
-        elif not _is_real(b) or not math.isfinite(b):
+        elif not is_real(b) or not math.isfinite(b):
             raise ValueError(f"Invalid baseline value: {b!r} (expected a finite number or 'running')")
     for flag in ("allow_nonfinite", "flush_subnormals"):
         if flag in kwargs and not isinstance(kwargs[flag], bool):
             raise TypeError(f"Invalid {flag} value: {kwargs[flag]!r} (expected True or False)")
-
-
-def _is_real(x: Any) -> bool:
-    return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
 def _check_reward(reward: Any, *, check_finite: bool) -> Reward:
@@ -317,7 +323,7 @@ def _check_reward(reward: Any, *, check_finite: bool) -> Reward:
                 "optimizer to skip this check"
             )
         return reward
-    if not _is_real(reward):
+    if not is_real(reward):
         raise TypeError(
             f"Invalid reward type {type(reward).__name__} ({reward!r}): expected a Python number, "
             "a 0-d tensor, or a [K] tensor (convert arrays with torch.as_tensor)"
@@ -338,31 +344,3 @@ def _check_agent_dim(reward: Reward, p: Tensor, name: str) -> None:
                 f"Invalid reward shape {tuple(reward.shape)}: a [K] reward needs K agents on the "
                 f"first dimension of every parameter, but {name} has shape {tuple(p.shape)}"
             )
-
-
-def _agent_view(x: Tensor, like: Tensor) -> Tensor:
-    """View a 0-d or [K] tensor so that it broadcasts along the first dimension of ``like``."""
-    if x.ndim == 0:
-        return x
-    return x.view(x.shape[0], *([1] * (like.ndim - 1)))
-
-
-def _advantage(reward: Reward, baseline: float | Tensor, p: Tensor) -> float | Tensor:
-    if not isinstance(reward, Tensor) and not isinstance(baseline, Tensor):
-        return reward - baseline
-    adv = torch.as_tensor(reward, dtype=p.dtype, device=p.device) - torch.as_tensor(
-        baseline, dtype=p.dtype, device=p.device
-    )
-    return _agent_view(adv, p)
-
-
-def _running_advantage(state: dict[str, Any], reward: Reward, p: Tensor) -> Tensor:
-    r = torch.as_tensor(reward, dtype=p.dtype, device=p.device)
-    if "reward_mean" not in state:
-        state["reward_mean"] = torch.zeros_like(r)
-        state["reward_count"] = 0
-    mean = state["reward_mean"]
-    adv = _agent_view(r - mean, p)  # the baseline is the mean of earlier rewards only
-    state["reward_count"] += 1
-    mean.add_(r - mean, alpha=1.0 / state["reward_count"])
-    return adv

@@ -3,13 +3,15 @@ and one shared policy acting in ``N`` environments with exact per-environment tr
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from torchsga.optim.sga import _FLUSHED, _agent_view, _check_agent_dim, _check_hyperparameters, _check_reward
+from torchsga.optim._core import advantage, agent_view, running_advantage, sga_direction
+from torchsga.optim.sga import _check_agent_dim, _check_hyperparameters, _check_reward
 
 __all__ = ["EligibilityTraces"]
 
@@ -31,7 +33,8 @@ class EligibilityTraces:
         \end{aligned}
 
     With ``torch.optim.SGD(params, lr)`` this is ``W += lr * Delta``: with ``n_envs=None`` exactly
-    :class:`~torchsga.SGAOptimizer` (tested), with ``n_envs=N`` the per-environment update
+    :class:`~torchsga.SGAOptimizer`, to the bit (both call ``torchsga.optim._core``; tested in
+    float32 over 1,000 steps), with ``n_envs=N`` the per-environment update
     :math:`W \leftarrow W + \mathrm{lr}\,(1-\gamma)\,\mathrm{mean}_n[(r_n - b_n) D_n]`.
 
     Two modes:
@@ -57,7 +60,9 @@ class EligibilityTraces:
         n_envs: ``None`` or the number of environments ``N`` sharing the policy.
         gamma: the trace discount in ``[0, 1)``.
         baseline: a number ``b``, or ``"running"``: the mean of each environment's (or agent's)
-            earlier valid rewards.
+            earlier valid rewards, :func:`torchsga.optim._core.running_advantage`: ``reward_mean`` in
+            the parameters' dtype (their promoted dtype if they differ), ``reward_count`` an ``int``
+            (``n_envs=None``) or an int64 ``[N]`` tensor of per-environment counts.
         flush_subnormals: as in :class:`~torchsga.SGAOptimizer` (no effect on results).
     """
 
@@ -85,8 +90,19 @@ class EligibilityTraces:
         self.n_envs, self.gamma, self.baseline, self.flush_subnormals = n_envs, gamma, baseline, flush_subnormals
         lead = () if n_envs is None else (n_envs,)
         self.traces = [torch.zeros(*lead, *p.shape, dtype=p.dtype, device=p.device) for p in self.params]
-        self.reward_mean: Tensor | None = None
-        self.reward_count: Tensor | None = None
+        dtype = functools.reduce(torch.promote_types, [p.dtype for p in self.params])
+        self._like = torch.empty(0, dtype=dtype, device=self.params[0].device)  # the running mean's dtype
+        self._baseline: dict[str, Any] = {}  # reward_mean, reward_count (running baseline)
+
+    @property
+    def reward_mean(self) -> Tensor | None:
+        """The running baseline's mean of the earlier (valid) rewards, ``None`` before the first step."""
+        return self._baseline.get("reward_mean")
+
+    @property
+    def reward_count(self) -> int | Tensor | None:
+        """How many rewards entered the running mean (per environment with ``n_envs=N``)."""
+        return self._baseline.get("reward_count")
 
     # ------------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -126,20 +142,12 @@ class EligibilityTraces:
         mask = _check_mask("valid", valid, lead)
         agents = reward.shape[0] if isinstance(reward, Tensor) and reward.ndim == 1 else None
         done = _check_mask("done", done, lead if lead is not None else agents)
-        for trace, e in zip(self.traces, elig):
-            trace.mul_(self.gamma)
-            if self.flush_subnormals and trace.dtype in _FLUSHED:
-                torch.hardshrink(trace, torch.finfo(trace.dtype).tiny, out=trace)
-            if e is not None:
-                trace.add_(e if mask is None else e * _agent_view(mask.to(e.dtype), e))
-        adv = self._advantage(reward, mask)  # [N] / [K] / scalar
+        adv = self._advantages(reward, mask)  # per trace: [N] / [K] / a scalar
         directions = []
-        for p, trace in zip(self.params, self.traces):
-            a = _agent_view(adv.to(trace.dtype), trace) if isinstance(adv, Tensor) else adv
-            if lead is None:  # per parameter (and per stacked agent): (1 - gamma) (r - b) D
-                d = trace * ((1.0 - self.gamma) * a)
-            else:  # one shared parameter: the mean over environments
-                d = (trace * a).mean(0).mul_(1.0 - self.gamma)
+        for p, trace, e, a in zip(self.params, self.traces, elig, adv):
+            d = sga_direction(trace, e, a, gamma=self.gamma, flush_subnormals=self.flush_subnormals, valid=mask)
+            if lead is not None:  # one shared parameter: the mean over environments
+                d = d.mean(0)
             directions.append(d)
             if write_grad:
                 p.grad = -d
@@ -156,7 +164,7 @@ class EligibilityTraces:
         for t in self.traces:
             if t.ndim == 0 or t.shape[0] != mask.shape[0]:
                 raise ValueError(f"Invalid mask of shape {tuple(mask.shape)} for a trace of shape {tuple(t.shape)}")
-            t.masked_fill_(_agent_view(mask.to(t.device), t), 0)
+            t.masked_fill_(agent_view(mask.to(t.device), t), 0)
 
     # ------------------------------------------------------------------------------------------
     def _eligibilities(self, eligibility: Any) -> list[Tensor | None]:
@@ -180,37 +188,41 @@ class EligibilityTraces:
                 raise ValueError(f"Invalid eligibility for parameter {name}: shape {tuple(e.shape)}, expected {tuple(t.shape)}")
         return elig
 
-    def _advantage(self, reward: Any, mask: Tensor | None) -> Any:
+    def _advantages(self, reward: Any, mask: Tensor | None) -> list[Any]:
         if self.baseline != "running":
-            adv = reward - self.baseline
-        else:
-            r = torch.as_tensor(reward, dtype=torch.float64, device=self.traces[0].device)
-            if self.reward_mean is None:
-                self.reward_mean = torch.zeros_like(r)
-                self.reward_count = torch.zeros_like(r)
-            if self.reward_mean.shape != r.shape:
-                raise ValueError(f"reward shape changed from {tuple(self.reward_mean.shape)} to {tuple(r.shape)}")
-            adv = r - self.reward_mean  # the mean of earlier valid rewards
-            m = torch.ones_like(r) if mask is None else mask.to(r.dtype)
-            self.reward_count.add_(m)
-            self.reward_mean.add_(m * (r - self.reward_mean) / self.reward_count.clamp_min(1))
-        if mask is not None:  # steps that are not the environment's own credit nothing
-            adv = adv * mask.to(adv.dtype)
-        return adv
+            return [advantage(reward, self.baseline, t, mask) for t in self.traces]
+        state = self._baseline
+        mean = state.get("reward_mean")
+        shape = reward.shape if isinstance(reward, Tensor) else torch.Size()
+        if mean is not None and mean.shape != shape:
+            raise ValueError(f"reward shape changed from {tuple(mean.shape)} to {tuple(shape)}")
+        if self.n_envs is not None and "reward_count" not in state:  # per-environment counts
+            state["reward_count"] = torch.zeros(self.n_envs, dtype=torch.int64, device=self._like.device)
+        return [running_advantage(state, reward, self._like, mask)] * len(self.traces)
 
     def state_dict(self) -> dict[str, Any]:
         state: dict[str, Any] = {"traces": [t.clone() for t in self.traces], "names": list(self.names)}
-        if self.reward_mean is not None:
-            state["reward_mean"], state["reward_count"] = self.reward_mean.clone(), self.reward_count.clone()
+        if "reward_mean" in self._baseline:
+            count = self._baseline["reward_count"]
+            state["reward_mean"] = self._baseline["reward_mean"].clone()
+            state["reward_count"] = count.clone() if isinstance(count, Tensor) else count
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict`, also one saved before the baseline's rule was shared with
+        ``SGAOptimizer`` (a float64 mean and float64 counts: converted)."""
         if [tuple(t.shape) for t in state["traces"]] != [tuple(t.shape) for t in self.traces]:
             raise ValueError("Invalid state_dict: the traces' shapes differ from these parameters'")
         for t, s in zip(self.traces, state["traces"]):
             t.copy_(s)
+        self._baseline = {}
         if "reward_mean" in state:
-            self.reward_mean, self.reward_count = state["reward_mean"].clone(), state["reward_count"].clone()
+            count = state["reward_count"]
+            if self.n_envs is not None:
+                count = torch.as_tensor(count).round().to(torch.int64, copy=True)
+            elif isinstance(count, Tensor):  # one count per agent, all equal without masks
+                count = int(count.reshape(-1)[0]) if count.numel() else 0
+            self._baseline = {"reward_mean": state["reward_mean"].to(self._like.dtype, copy=True), "reward_count": count}
 
 
 def _check_mask(arg: str, mask: Tensor | None, n: int | None) -> Tensor | None:

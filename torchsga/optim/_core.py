@@ -1,0 +1,100 @@
+r"""The SGA update written once: trace decay, subnormal flush, baseline and direction.
+
+:class:`~torchsga.SGAOptimizer` (through :func:`torchsga.optim.sga`) and
+:class:`~torchsga.optim.EligibilityTraces` both call these functions, and the fused C kernel
+(torchsga/fast/sga_crawler.c) ports them line for line, so the three compute the same numbers:
+
+* :func:`advantage` / :func:`running_advantage`: :math:`r - b`, with :math:`b` a constant or the
+  mean of the *earlier* rewards. The mean is kept in the parameter's dtype, the count is an
+  integer (a Python ``int``, or an int64 tensor of per-environment counts where steps can be
+  masked out), and one step is ``mean += (r - mean) * (1 / count)`` with ``1 / count`` formed in
+  float64 and rounded to the mean's dtype: the kernel's rule.
+* :func:`sga_direction`: :math:`D \leftarrow \gamma D` (entries below the dtype's smallest normal
+  flushed to 0), :math:`D \leftarrow D + e`, and the direction :math:`D\,((1-\gamma)(r-b))`, formed
+  once; the optimizer ascends ``p.add_(d, alpha=lr)``, ``EligibilityTraces`` writes ``p.grad = -d``
+  and ``SGD(lr)`` does ``p.add_(-d, alpha=-lr)``: the same bits.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+Reward = float | int | Tensor
+
+#: dtypes whose traces are flushed to zero below the smallest normal number
+FLUSHED = (torch.float32, torch.float16, torch.bfloat16)
+
+
+def agent_view(x: Tensor, like: Tensor) -> Tensor:
+    """View a 0-d or [K] tensor so that it broadcasts along the first dimension of ``like``."""
+    if x.ndim == 0:
+        return x
+    return x.view(x.shape[0], *([1] * (like.ndim - 1)))
+
+
+def advantage(reward: Reward, baseline: float | Tensor, like: Tensor, valid: Tensor | None = None) -> float | Tensor:
+    """``reward - baseline`` for a constant baseline: a Python float for numbers, else a tensor
+    shaped like the reward in ``like``'s dtype; 0 where ``valid`` is False."""
+    if not isinstance(reward, Tensor) and not isinstance(baseline, Tensor) and valid is None:
+        return reward - baseline
+    adv = torch.as_tensor(reward, dtype=like.dtype, device=like.device) - torch.as_tensor(
+        baseline, dtype=like.dtype, device=like.device
+    )
+    if valid is not None:
+        adv = adv * valid.to(adv.dtype)
+    return adv
+
+
+def running_advantage(state: dict[str, Any], reward: Reward, like: Tensor, valid: Tensor | None = None) -> Tensor:
+    """``reward - mean`` of the earlier rewards (shaped like the reward); then the reward enters the mean. The state dict holds ``reward_mean`` (a tensor shaped like the reward, in
+    ``like``'s dtype) and ``reward_count``, created here on the first call (0 before the first reward).
+
+    ``valid`` (a bool tensor shaped like the reward) marks the entries whose reward counts; the
+    others get advantage 0 and leave their mean and count alone. With ``valid`` the count must be
+    an int64 tensor of per-entry counts (put one in the state before the first call); without it,
+    an ``int`` or such a tensor. The same rule either way: with every entry valid, both give the
+    same bits.
+    """
+    r = torch.as_tensor(reward, dtype=like.dtype, device=like.device)
+    if "reward_mean" not in state:
+        state["reward_mean"] = torch.zeros_like(r)
+    state.setdefault("reward_count", 0)
+    mean, count = state["reward_mean"], state["reward_count"]
+    adv = r - mean  # the baseline is the mean of earlier rewards only
+    if valid is None:
+        count = count + 1
+        step = 1.0 / count if not isinstance(count, Tensor) else (1.0 / count.double()).to(mean.dtype)
+        mean.add_(adv * step)
+    else:
+        if not isinstance(count, Tensor):
+            raise TypeError("running_advantage with valid= needs per-entry counts: an int64 tensor reward_count")
+        count = count + valid.long()
+        step = (1.0 / count.clamp_min(1).double()).to(mean.dtype)
+        mean.add_(torch.where(valid, adv * step, torch.zeros_like(adv)))
+        adv = adv * valid.to(adv.dtype)
+    state["reward_count"] = count
+    return adv
+
+
+def sga_direction(trace: Tensor, eligibility: Tensor | None, adv: float | Tensor, *, gamma: float,
+                  flush_subnormals: bool = True, valid: Tensor | None = None) -> Tensor:
+    r"""Fold one eligibility into ``trace`` in place and return the ascent direction
+    :math:`D\,((1-\gamma)\,\mathrm{adv})` (without ``lr``); a ``[K]`` ``adv`` scales the trace's first
+    dimension (agents or environments), in the trace's dtype.
+
+    :math:`D \leftarrow \gamma D`, flushed where subnormal (float32/16, bfloat16; NaN and inf pass
+    through); then :math:`D \leftarrow D + e`, with ``e`` 0 where it is ``None`` and, with ``valid``
+    (a bool tensor along the trace's first dimension), 0 in the entries that are not valid.
+    """
+    trace.mul_(gamma)
+    if flush_subnormals and trace.dtype in FLUSHED:
+        # |D| <= smallest normal -> 0, in place and in one pass
+        torch.hardshrink(trace, torch.finfo(trace.dtype).tiny, out=trace)
+    if eligibility is not None:
+        trace.add_(eligibility if valid is None else eligibility * agent_view(valid.to(eligibility.dtype), eligibility))
+    if isinstance(adv, Tensor):
+        adv = agent_view(adv.to(trace.dtype), trace)
+    return trace * ((1.0 - gamma) * adv)
