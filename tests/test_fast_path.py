@@ -1,16 +1,14 @@
 """The fused fast path computes what the general path computes."""
 
-import math
-
 import pytest
 import torch
 
 from envs import Crawler
-from envs._crawler_core import CrawlerState, env_step
-from torchsga import BernoulliPolicy, SGAOptimizer
+from envs._crawler_core import env_step
+from torchsga._primitives import index_to_bits
 from torchsga.experiment import Config, Runner, run
 from torchsga.experiment.curve import BinnedCurve
-from torchsga.fast import FusedSGACrawler, NotApplicable
+from torchsga.fast import FusedSGACrawler, NotApplicable, fused_engine
 from torchsga.learners import SGALearner
 from torchsga.stats import welch_ci
 
@@ -24,56 +22,215 @@ def _draws(n, K, seed, dtype=F64):
     return torch.cat([u, z], dim=-1)  # policy u1, u2, motor u1, u2, sensor z1, z2
 
 
-def _general_path_on_draws(env, learner, obs, draws):
-    """The general path, fed the given draws: BernoulliPolicy + autograd + SGAOptimizer on the
-    env's pure functional core."""
-    policy, opt = learner.policy, learner.optimizer
-    state, rewards = env.state, []
-    for t in range(draws.shape[0]):
-        dist = policy(obs)
-        y = (draws[t, :, 0:2] < dist.base_dist.probs).to(obs.dtype)
-        opt.zero_grad()
-        dist.log_prob(y).sum().backward()
-        state, obs, reward, *_ = env_step(env.params, state, y, draws[t, :, 2:4], draws[t, :, 4:6])
-        opt.step(reward=reward)
+class _Replay:
+    """A draw source (torchsga._primitives.DrawSource) for the library's own learners: step t's
+    policy uniforms of the fused kernel's draws [n, K, 6], columns 0..w-1 for a [K, w] request
+    (SGA asks for u1, u2; Q-learning and JSJ for u1, as the kernel reads them)."""
+
+    def __init__(self, draws):
+        self.draws, self.t = draws, 0
+
+    def uniform(self, shape):
+        u = self.draws[self.t, :, : shape[-1]]
+        self.t += 1
+        return u.reshape(shape)
+
+    def normal(self, shape):
+        raise AssertionError("the learners draw no normals")
+
+
+class _CoreCrawler:
+    """The crawler stepped by its pure core, envs._crawler_core.env_step, on the kernel's motor and
+    sensor columns (2..3, 4..5) of the same draws; the state starts as ``env``'s."""
+
+    def __init__(self, env, draws):
+        self.params, self.state, self.draws, self.t = env.params, env.state, draws, 0
+
+    def step(self, action):
+        bits = action if action.ndim == 2 else index_to_bits(action, 2)
+        d = self.draws[self.t]
+        self.state, obs, reward, terminated, truncated, info = env_step(self.params, self.state, bits, d[:, 2:4], d[:, 4:6])
+        self.t += 1
+        return obs, reward, terminated, truncated, info
+
+
+def _general_path(env, learner, obs, draws, steps=None):
+    """The library's own learner (act / learn, its action draws replayed from ``draws``) on the
+    crawler's core fed the same draws; ``env`` is a _CoreCrawler or a HistoryWindow around one.
+    Returns the last observation and the rewards [steps, K]."""
+    learner.draws = _Replay(draws)
+    rewards = []
+    for _ in range(draws.shape[0] if steps is None else steps):
+        action = learner.act(obs)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        learner.learn(reward, obs, terminated, truncated)
         rewards.append(reward)
-    return state, obs, torch.stack(rewards)
+    return obs, torch.stack(rewards)
 
 
-@pytest.mark.parametrize("observation, baseline", [(4, 0.01), (8, "running"), ("continuous", 0.01),
-                                                   ("continuous", "running")])
-def test_fused_kernel_equals_general_path_on_the_same_draws(observation, baseline):
-    K, n = 16, 400
-    envs_, learners, obs = [], [], []
+def _pair(learner, observation, K, dtype, m=1, **overrides):
+    """Two identical (crawler, learner, obs) triples: one for the general path, one for the kernel."""
+    from envs.history import HistoryWindow
+    from torchsga.experiment.factory import make_learner
+
+    cfg = Config(learner=learner, observation=observation, trials=K, dtype=str(dtype).split(".")[-1], history=m,
+                 init_scale=1.0, **overrides)
+    out = []
     for _ in range(2):
-        env = Crawler(K, observation=observation, dtype=F64, seed=3)
+        env = Crawler(K, observation=observation, dtype=dtype, seed=3)
+        env = HistoryWindow(env, m) if m > 1 else env
         o, _ = env.reset()
-        learner = SGALearner.bernoulli(env.obs_dim, K, baseline=baseline, init_scale=1.0, seed=4, dtype=F64)
-        envs_.append(env), learners.append(learner), obs.append(o)
+        out.append((env, make_learner(cfg, env.obs_dim, torch.device("cpu")), o))
+    return out
+
+
+def _core(env, draws):
+    """``env`` with its crawler replaced by the core-driven one (a window keeps its own bookkeeping)."""
+    from envs.history import HistoryWindow
+
+    if isinstance(env, HistoryWindow):
+        env.env = _CoreCrawler(env.env, draws)
+        return env, env.env
+    core = _CoreCrawler(env, draws)
+    return core, core
+
+
+def _learned(learner):
+    """Every learned or running quantity of a learner, by name (as float64 for comparing)."""
+    if isinstance(learner, SGALearner):
+        w = learner.policy.weight
+        state = learner.optimizer.state[w]
+        out = {"weight": w.detach(), "trace": state.get("trace", torch.zeros_like(w))}
+        if "reward_mean" in state:
+            out["reward_mean"] = state["reward_mean"]
+        return {k: v.to(F64, copy=True) for k, v in out.items()}
+    out = dict(learner.parameters_per_trial())
+    for key in ("k_xa", "k_x", "beta_xa", "beta_x", "reward_mean"):
+        if hasattr(learner, key):
+            out[key] = getattr(learner, key)
+    return {k: v.to(F64, copy=True) for k, v in out.items()}
+
+
+CASES = [("sga", 4, 1, 0.01), ("sga", 8, 1, "running"), ("sga", "continuous", 1, 0.01),
+         ("sga", "continuous", 1, "running"), ("sga", 3, 2, 0.01), ("sga", 3, 3, "running"),
+         ("q", 4, 1, None), ("q", "continuous", 1, None), ("jsj", 3, 1, None), ("jsj", 8, 1, None)]
+
+
+@pytest.mark.parametrize("learner, observation, m, baseline", CASES)
+def test_fused_kernel_equals_the_librarys_learner_on_the_same_draws_in_float64(learner, observation, m, baseline):
+    """SGALearner / TabularQLearner / LinearQLearner / JSJLearner through their own act and learn,
+    their action draws replayed from the kernel's draws, against the fused kernel: to 1e-9."""
+    K, n = 12, 400
+    extra = {} if baseline is None else {"baseline": baseline}
+    (env_g, l_g, o_g), (env_f, l_f, o_f) = _pair(learner, observation, K, F64, m, **extra)
     draws = _draws(n, K, seed=5)
-    state_g, obs_g, rewards_g = _general_path_on_draws(envs_[0], learners[0], obs[0], draws)
-    engine = FusedSGACrawler(envs_[1], learners[1])
+    before = _learned(l_g)
+    driven, core = _core(env_g, draws)
+    obs_g, rewards_g = _general_path(driven, l_g, o_g, draws)
+    engine = fused_engine(env_f, l_f)
     curve, log_acc = BinnedCurve(50, K), torch.zeros(K, dtype=F64)
-    rewards_f = engine.advance(n, obs[1], curve, log_acc, draws=draws, return_rewards=True)
+    rewards_f = engine.advance(n, o_f, curve, log_acc, draws=draws, return_rewards=True)
     tol = dict(atol=1e-9, rtol=0)
     assert (rewards_g != 0).float().mean() > 0.1, "the trajectories include contact"
     assert torch.allclose(rewards_f, rewards_g, **tol)
-    assert torch.allclose(envs_[1].state.theta, state_g.theta, **tol)
-    assert torch.allclose(envs_[1].state.body_x, state_g.body_x, **tol)
-    assert torch.equal(envs_[1].state.steps, state_g.steps)
-    assert torch.allclose(obs[1], obs_g, **tol)
-    w_g, w_f = learners[0].policy.weight, learners[1].policy.weight
-    assert torch.allclose(w_f, w_g, **tol) and not torch.allclose(w_g, w_g.new_zeros(()).expand_as(w_g), atol=0.1)
-    d_g = learners[0].optimizer.state[w_g]["trace"]
-    assert torch.allclose(learners[1].optimizer.state[w_f]["trace"], d_g, **tol)
-    if baseline == "running":
-        s_g, s_f = learners[0].optimizer.state[w_g], learners[1].optimizer.state[w_f]
-        assert torch.allclose(s_f["reward_mean"], s_g["reward_mean"], **tol) and s_f["reward_count"] == n
-    # curves: bins of 50 steps, and the log accumulator
-    ends, bins = curve.values()
+    st_f = env_f.env.state if m > 1 else env_f.state
+    assert torch.allclose(st_f.theta, core.state.theta, **tol) and torch.allclose(st_f.body_x, core.state.body_x, **tol)
+    assert torch.equal(st_f.steps, core.state.steps) and torch.allclose(o_f, obs_g, **tol)
+    learned_g, learned_f = _learned(l_g), _learned(l_f)
+    assert learned_g.keys() == learned_f.keys()
+    for key, value in learned_g.items():
+        assert torch.allclose(learned_f[key], value, **tol), key
+    key = "weight" if learner == "sga" else next(iter(l_g.parameters_per_trial()))
+    assert (learned_g[key] - before[key]).abs().max() > 0.01, "the learner learned something"
+    if learner != "sga":
+        assert l_f.step == l_g.step == n
+    elif baseline == "running":
+        w_f = l_f.policy.weight
+        assert l_f.optimizer.state[w_f]["reward_count"] == l_g.optimizer.state[l_g.policy.weight]["reward_count"] == n
+    ends, bins = curve.values()  # curves: bins of 50 steps, and the log accumulator
     assert ends.tolist() == list(range(50, n + 1, 50))
     assert torch.allclose(bins, rewards_g.view(n // 50, 50, K).mean(1), atol=1e-9)
     assert torch.allclose(log_acc, rewards_g.sum(0), atol=1e-9)
+    # the learner goes on through its general act / learn from the state the kernel left
+    l_f.draws = _Replay(draws)
+    a = l_f.act(o_f)
+    l_f.learn(torch.zeros(K, dtype=F64), o_f)
+    assert a.shape[0] == K
+
+
+def _float32_worst(learner, observation, m, baseline, *, wrong=1.0, K=12, n=400):
+    """Both paths in float32 on the same draws, one step at a time. Returns the largest
+    |kernel - general| / bound over every learned quantity and the rewards, on the steps before
+    each trial's first differing action, and the share of trial-steps compared.
+
+    The bound. Until a trial's actions differ, both paths do the same operations on the same
+    float32 inputs, up to the association of some products and libm: the joint angles agree
+    exactly (asserted: same expression, same order), and a reward, a sum of S = substeps
+    differences of tip coordinates no larger than X = joint_x + upper_arm + forearm (86), differs
+    by at most 2 S u X, u = 2**-24 (one rounding per coordinate and path). Each learned quantity Q
+    changes every step by a step size <= 1 (lr, alpha, 1/k) times terms built from rewards and Q;
+    a discounted recursion carries each step's rounding on for 1 / (1 - gamma) steps (SGA's trace,
+    Q-learning's bootstrap; JSJ's beta <= 1 carries nothing). Adding the per-step errors (a first-
+    order bound, before any action flip) gives |Q_kernel - Q_general| <= 2 S A u (t + 1) max(X, |Q|)
+    after t + 1 steps, A = 1 / (1 - gamma) (SGA, Q) or 1 (JSJ). A differing action is seen as
+    angles more than 1 degree apart (a flipped bit turns a joint the other way, >= motor_low = 8
+    degrees apart); from then on that trial is not compared.
+    """
+    u = 2.0**-24
+    extra = {} if baseline is None else {"baseline": baseline}
+    (env_g, l_g, o_g), (env_f, l_f, o_f) = _pair(learner, observation, K, torch.float32, m, **extra)
+    if learner == "sga":
+        l_f.optimizer.param_groups[0]["lr"] *= wrong
+        A = 1 / (1 - l_g.optimizer.param_groups[0]["gamma"])
+    elif learner == "q":
+        l_f.alpha *= wrong
+        A = 1 / (1 - l_g.gamma)
+    else:
+        l_f.increment *= wrong
+        A = 1.0
+    p = env_g.params
+    S, X = p.substeps, abs(p.joint_x) + p.upper_arm + p.forearm
+    draws = _draws(n, K, seed=5, dtype=torch.float32)
+    driven, core = _core(env_g, draws)
+    l_g.draws = _Replay(draws)
+    engine = fused_engine(env_f, l_f)
+    curve, log_acc = BinnedCurve(50, K), torch.zeros(K, dtype=F64)
+    same = torch.ones(K, dtype=torch.bool)  # no differing action yet
+    worst, compared = 0.0, 0
+    for t in range(n):
+        action = l_g.act(o_g)
+        o_g, reward_g, terminated, truncated, _ = driven.step(action)
+        l_g.learn(reward_g, o_g, terminated, truncated)
+        reward_f = engine.advance(1, o_f, curve, log_acc, draws=draws[t : t + 1], return_rewards=True)[0]
+        theta_f = (env_f.env.state if m > 1 else env_f.state).theta
+        same &= (theta_f - core.state.theta).abs().amax(-1) <= 1.0
+        if not same.any():
+            break
+        assert torch.equal(theta_f[same], core.state.theta[same])
+        compared += int(same.sum())
+        ratios = [(reward_f - reward_g).abs()[same] / (2 * S * u * X)]
+        for key, q_g in _learned(l_g).items():
+            q_f = _learned(l_f)[key]
+            diff = (q_f - q_g).reshape(K, -1).abs().amax(-1)
+            scale = q_g.reshape(K, -1).abs().amax(-1).clamp_min(X)
+            ratios.append((diff / (2 * S * A * u * (t + 1) * scale))[same])
+        worst = max(worst, float(torch.cat(ratios).max()))
+    return worst, compared / (K * n)
+
+
+@pytest.mark.parametrize("learner, observation, m, baseline", CASES)
+def test_fused_kernel_equals_the_librarys_learner_in_float32_within_a_derived_bound(learner, observation, m, baseline):
+    worst, share = _float32_worst(learner, observation, m, baseline)
+    assert share > 0.5, "most trial-steps come before a differing action"
+    assert worst <= 1.0, worst
+
+
+@pytest.mark.parametrize("learner, observation", [("sga", 4), ("q", 4), ("jsj", 3)])
+def test_the_float32_bound_rejects_a_kernel_with_a_step_size_10_percent_off(learner, observation):
+    """lr (SGA), alpha (Q-learning) or increment (JSJ) 10% off in the kernel only: the bound of the
+    float32 comparison is exceeded."""
+    worst, _ = _float32_worst(learner, observation, 1, 0.01 if learner == "sga" else None, wrong=1.1)
+    assert worst > 1.0, worst
 
 
 def test_fused_kernel_is_deterministic_across_thread_counts_and_chunkings():
@@ -156,86 +313,3 @@ def test_not_applicable_cases_and_clean_fallback(monkeypatch):
     ref = Runner(Config(trials=3, steps=100, fast=False, summary_window=100))
     ref.advance(100)
     assert torch.equal(runner.curve.values()[1], ref.curve.values()[1])
-
-
-def _general_baseline_on_draws(env, learner, obs, draws):
-    """Q-learning or JSJ through their general learn/act, fed the given draws (the action uniform
-    replaces the learner's generator) on the env's pure functional core."""
-    state, rewards = env.state, []
-    for t in range(draws.shape[0]):
-        probs = learner.action_probs(obs)
-        a = (draws[t, :, :1] >= probs.cumsum(-1)).sum(-1).clamp(max=3)
-        # what act() stores for learn(), with the action from the given uniform
-        learner._last = (learner._features(obs), a) if hasattr(learner, "_features") else (learner._cells(obs), a)
-        bits = torch.stack((a >> 1, a & 1), -1)
-        state, obs, reward, *_ = env_step(env.params, state, bits, draws[t, :, 2:4], draws[t, :, 4:6])
-        learner.learn(reward, obs)
-        rewards.append(reward)
-    return state, obs, torch.stack(rewards)
-
-
-@pytest.mark.parametrize("learner, observation", [("q", 4), ("q", "continuous"), ("jsj", 3), ("jsj", 8)])
-def test_fused_baselines_equal_their_general_path_on_the_same_draws(learner, observation):
-    from torchsga.experiment.factory import make_learner
-    from torchsga.fast import fused_engine
-
-    K, n = 12, 400
-    cfg = Config(learner=learner, observation=observation, trials=K, dtype="float64")
-    pairs = []
-    for _ in range(2):
-        env = Crawler(K, observation=observation, dtype=F64, seed=3)
-        o, _ = env.reset()
-        pairs.append((env, make_learner(cfg, env.obs_dim, torch.device("cpu")), o))
-    draws = _draws(n, K, seed=6)
-    (env_g, l_g, o_g), (env_f, l_f, o_f) = pairs
-    state_g, obs_g, rewards_g = _general_baseline_on_draws(env_g, l_g, o_g, draws)
-    engine = fused_engine(env_f, l_f)
-    curve = BinnedCurve(100, K)
-    rewards_f = engine.advance(n, o_f, curve, torch.zeros(K, dtype=F64), draws=draws, return_rewards=True)
-    tol = dict(atol=1e-9, rtol=0)
-    assert (rewards_g != 0).float().mean() > 0.1
-    assert torch.allclose(rewards_f, rewards_g, **tol)
-    assert torch.allclose(env_f.state.theta, state_g.theta, **tol) and torch.allclose(o_f, obs_g, **tol)
-    assert l_f.step == l_g.step == n
-    for key, value in l_g.parameters_per_trial().items():
-        assert torch.allclose(l_f.parameters_per_trial()[key], value, **tol), key
-    if learner == "jsj":
-        for key in ("k_xa", "k_x", "beta_xa", "beta_x", "reward_mean"):
-            assert torch.allclose(getattr(l_f, key).double(), getattr(l_g, key).double(), **tol), key
-    # the learner goes on through its general act/learn from the state the kernel left
-    l_f.act(o_f)
-    l_f.learn(torch.zeros(K, dtype=F64), o_f)
-    assert l_f.step == n + 1
-
-
-@pytest.mark.parametrize("m", [2, 3])
-def test_fused_kernel_with_a_history_window_equals_the_general_path(m):
-    from envs.history import HistoryWindow
-
-    K, n = 10, 300
-    pairs = []
-    for _ in range(2):
-        env = HistoryWindow(Crawler(K, observation=3, dtype=F64, seed=3), m)
-        o, _ = env.reset()
-        pairs.append((env, SGALearner.bernoulli(env.obs_dim, K, init_scale=1.0, seed=4, dtype=F64), o))
-    (env_g, l_g, o_g), (env_f, l_f, o_f) = pairs
-    assert o_g.shape == (K, 9 * m) and torch.equal(o_g.sum(-1), torch.full((K,), float(m), dtype=F64))
-    draws = _draws(n, K, seed=8)
-    # the general path on the same draws, through the window's own bookkeeping
-    rewards_g = []
-    for t in range(n):
-        dist = l_g.policy(o_g)
-        y = (draws[t, :, 0:2] < dist.base_dist.probs).to(F64)
-        l_g.optimizer.zero_grad()
-        dist.log_prob(y).sum().backward()
-        state, obs1, reward, *_ = env_step(env_g.params, env_g.env.state, y, draws[t, :, 2:4], draws[t, :, 4:6])
-        env_g.env._state = state
-        env_g._window = torch.cat([obs1.unsqueeze(1), env_g._window[:, :-1]], dim=1)
-        o_g = env_g._obs()
-        l_g.optimizer.step(reward=reward)
-        rewards_g.append(reward)
-    engine = FusedSGACrawler(env_f, l_f)
-    rewards_f = engine.advance(n, o_f, BinnedCurve(100, K), torch.zeros(K, dtype=F64), draws=draws, return_rewards=True)
-    assert torch.allclose(rewards_f, torch.stack(rewards_g), atol=1e-9, rtol=0)
-    assert torch.allclose(l_f.policy.weight, l_g.policy.weight, atol=1e-9, rtol=0)
-    assert torch.equal(o_f, o_g) and torch.equal(env_f._window, env_g._window)

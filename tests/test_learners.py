@@ -192,3 +192,41 @@ def test_state_dict_round_trip_continues_bit_identically(cls, between_act_and_le
     assert a.step == b.step == 80
     fresh = cls(X, K, seed=1).state_dict()  # and the state did move: a restored learner is not a fresh one
     assert any(not torch.equal(v, a.state_dict()[k]) for k, v in fresh.items() if isinstance(v, torch.Tensor))
+
+
+class _Constant:
+    """A draw source giving the same uniform everywhere."""
+
+    def __init__(self, u):
+        self.u = u
+
+    def uniform(self, shape):
+        return torch.full(shape, self.u, dtype=F64)
+
+    def normal(self, shape):
+        return torch.zeros(shape, dtype=F64)
+
+
+@pytest.mark.parametrize("make", [
+    lambda d: SGALearner.bernoulli(2, 3, seed=0, dtype=F64, draws=d),
+    lambda d: TabularQLearner(2, 3, seed=0, dtype=F64, draws=d),
+    lambda d: LinearQLearner(2, 3, seed=0, dtype=F64, draws=d),
+    lambda d: JSJLearner(2, 3, seed=0, dtype=F64, draws=d),
+])
+def test_a_draw_source_replaces_the_generator_for_actions_and_bad_ones_are_refused(make):
+    """u = 0 picks action 0 by inverse CDF (and bit 1 where p > 0); u -> 1 picks the last action
+    (bit 0); the generator is not touched, and a draw source is not part of the state."""
+    obs = torch.eye(2, dtype=F64)[[0, 1, 0]]
+    low, high = make(_Constant(0.0)), make(_Constant(1.0 - 1e-12))
+    state = low.generator.get_state()
+    a_low, a_high = low.act(obs), high.act(obs)
+    if a_low.ndim == 2:  # Bernoulli bits: y = [u < p]
+        assert torch.equal(a_low, torch.ones(3, 2, dtype=F64)) and torch.equal(a_high, torch.zeros(3, 2, dtype=F64))
+    else:
+        assert a_low.tolist() == [0, 0, 0] and a_high.tolist() == [3, 3, 3]
+    assert torch.equal(low.generator.get_state(), state)
+    plain = make(None)
+    assert low.randomness is low.draws and plain.randomness is plain.generator
+    assert not any(isinstance(v, _Constant) for v in low.state_dict().values())
+    with pytest.raises(TypeError, match=r"Invalid draws value for .*: 3 \(expected None or an object with uniform"):
+        make(3)
