@@ -97,7 +97,7 @@ class CrawlerParams:
                 raise ValueError(f"Invalid {name} value: {value!r} (expected an int >= 1{extra})")
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name not in _NOT_REAL and not _is_real(value):
+            if f.name not in _NOT_REAL and not _is_finite_real(value):
                 raise ValueError(f"Invalid {f.name} value: {value!r} (expected a finite real number)")
         for name in ("noise_std", "motor_low"):
             if getattr(self, name) < 0:
@@ -161,7 +161,7 @@ def _is_int(x: object) -> bool:
     return isinstance(x, numbers.Integral) and not isinstance(x, bool)
 
 
-def _is_real(x: object) -> bool:  # a finite real number
+def _is_finite_real(x: object) -> bool:
     return is_real(x) and math.isfinite(x)
 
 

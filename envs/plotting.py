@@ -33,6 +33,7 @@ from torch import Tensor
 
 from envs._crawler_core import CrawlerParams, elbow_position, in_contact, tip_position
 from envs.crawler import Crawler, scripted_gait
+from torchsga._primitives import is_real
 
 __all__ = [
     "draw_crawler", "plot_state", "plot_trajectory", "plot_contact_map", "record_trajectory", "render_rgb", "main",
@@ -196,7 +197,7 @@ def plot_state(
     body_x = 0.0 if body_x is None else body_x
     if isinstance(body_x, Tensor) and body_x.numel() == 1:
         body_x = body_x.item()
-    if not isinstance(body_x, numbers.Real) or isinstance(body_x, bool) or not math.isfinite(body_x):
+    if not is_real(body_x) or not math.isfinite(body_x):
         raise ValueError(f"Invalid body_x value: {body_x!r} (expected a finite real number)")
     body_x = float(body_x)
 
