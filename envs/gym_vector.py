@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from envs.protocol import StepResult, TensorEnv
+from torchsga._primitives import bits_to_index
 
 __all__ = ["GymVectorEnv"]
 
@@ -114,8 +115,7 @@ class GymVectorEnv(TensorEnv):
         if self.num_actions is not None:
             A = self.num_actions
             if action.ndim == 2 and action.shape[0] == N and 2 ** action.shape[1] == A:
-                weights = 2 ** torch.arange(action.shape[1] - 1, -1, -1)
-                action = (action.long() * weights).sum(-1)
+                action = bits_to_index(action)
             if action.shape != (N,) or action.is_floating_point() or action.dtype == torch.bool:
                 raise ValueError(f"Invalid action of shape {tuple(action.shape)} and dtype {action.dtype}: expected "
                                  f"[{N}] integer indices in 0..{A - 1}")

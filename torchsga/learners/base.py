@@ -8,6 +8,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchsga._primitives import DrawSource, Randomness
+
 __all__ = ["Learner"]
 
 
@@ -26,7 +28,11 @@ class Learner(ABC):
 
     ``next_obs`` given to :meth:`learn` is the observation that followed the action; where an
     episode ended and the environment reset itself, pass the final observation of the ended
-    episode (the runner does). Randomness comes from the learner's own ``generator``.
+    episode (the runner does). Randomness comes from the learner's own ``generator``, or, where
+    ``draws`` is set, from that draw source (an object with ``uniform(shape)`` and
+    ``normal(shape)``, :class:`torchsga._primitives.DrawSource`): tests replay fixed draws through
+    it, e.g. the fused kernel's, so that the library's own learner and the kernel see the same
+    numbers. The draw source is not part of :meth:`state_dict`.
 
     ===============  ====================  ===============================================
     method           shapes                meaning
@@ -46,6 +52,13 @@ class Learner(ABC):
     #: the batch the learner acts on: K trials, or N environments of one shared policy
     n_trials: int
     generator: torch.Generator
+    #: ``None`` (draw from ``generator``) or a draw source that replaces it for the action draws
+    draws: DrawSource | None = None
+
+    @property
+    def randomness(self) -> Randomness:
+        """Where the next action's random numbers come from: ``draws`` if set, else ``generator``."""
+        return self.generator if self.draws is None else self.draws
 
     @property
     def num_envs(self) -> int:
@@ -94,6 +107,13 @@ class Learner(ABC):
         raise NotImplementedError(f"{type(self).__name__} cannot be advanced outside act() and learn()")
 
 
+def episode_ends(terminated: Tensor | None, truncated: Tensor | None) -> Tensor | None:
+    """``terminated | truncated`` where either may be ``None`` (``None`` when both are)."""
+    if terminated is None or truncated is None:
+        return terminated if truncated is None else truncated
+    return terminated | truncated
+
+
 def make_generator(seed: int | None, device: torch.device | str | None = None) -> torch.Generator:
     """A generator on ``device``, seeded with ``seed`` (fresh entropy when ``None``)."""
     g = torch.Generator(device=device if device is not None else "cpu")
@@ -102,6 +122,16 @@ def make_generator(seed: int | None, device: torch.device | str | None = None) -
     else:
         g.manual_seed(seed)
     return g
+
+
+def check_draws(draws: object, who: str) -> DrawSource | None:
+    """``draws`` as given, after checking it is ``None`` or has ``uniform`` and ``normal`` methods."""
+    if draws is not None and not all(callable(getattr(draws, m, None)) for m in ("uniform", "normal")):
+        raise TypeError(
+            f"Invalid draws value for {who}: {draws!r} (expected None or an object with uniform(shape) "
+            "and normal(shape) methods returning tensors)"
+        )
+    return draws
 
 
 def check_obs(obs: Tensor, n_trials: int, obs_dim: int, who: str) -> None:

@@ -8,8 +8,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from torchsga.learners.base import Learner, make_generator
-from torchsga.learners.sga import _done
+from torchsga.learners.base import Learner, episode_ends, make_generator
 from torchsga.optim import EligibilityTraces
 from torchsga.policies import sample
 
@@ -67,7 +66,7 @@ class SharedPolicyLearner(Learner):
               truncated: Tensor | None = None) -> None:
         if self._elig is None:
             raise RuntimeError("SharedPolicyLearner.learn() called before act()")
-        done = _done(terminated, truncated)
+        done = episode_ends(terminated, truncated)
         self.traces.step(reward.to(self.traces.traces[0].dtype), self._elig, done=done)
         self._elig = None
         if self.max_grad_norm > 0:
