@@ -49,11 +49,8 @@ def figure() -> tuple[Any, Any]:
 
 def save(fig: Any, ax: Any, out: str, title: str) -> None:
     """Label the 100-episode moving-mean axes, title them and write the PNG to ``out``."""
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("mean return of the last 100 episodes")
-    ax.set_title(title, fontsize=10)
-    ax.legend(loc="lower right", fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out)
+    from torchsga.plots.figures import finish_axes
+
+    finish_axes(fig, ax, xlabel="environment steps", ylabel="mean return of the last 100 episodes", title=title,
+                path=out)
     print(f"learning curves: {out}")

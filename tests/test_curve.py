@@ -142,3 +142,16 @@ def test_resume_across_a_thinning_gives_the_uninterrupted_history(tmp_path, monk
 
     assert learned(resumed.history) == learned(full.history)
     assert [r["step"] for r in full.history] == [50, 250, 450]
+
+
+@pytest.mark.parametrize("bounded", [None, 4])
+def test_history_takes_records_with_new_and_missing_tags_as_nan(bounded):
+    h = ScalarHistory(capacity=2, max_records=bounded)
+    h.append({"step": 1, "a": 1.0})
+    h.append({"step": 2, "a": 2.0, "b": 5.0})  # a new tag: NaN before
+    h.append({"step": 3, "b": 6.0})  # a missing tag: NaN
+    assert h.tags == ["step", "a", "b"]
+    a, b = h.column("a"), h.column("b")
+    assert a[:2].tolist() == [1.0, 2.0] and a[2].isnan()
+    assert b[0].isnan() and b[1:].tolist() == [5.0, 6.0]
+    assert [r["step"] for r in h] == [1, 2, 3]

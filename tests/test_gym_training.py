@@ -203,10 +203,10 @@ def test_settings_of_the_other_mode_and_bad_spaces_are_refused(tmp_path, capsys)
         Config.from_flat(num_envs=8)
     with pytest.raises(ConfigError, match=r"Invalid optimizer value: 'adam' \(a shared-policy setting"):
         Config.from_flat(optimizer="adam")
-    with pytest.raises(ConfigError, match=r"Invalid trials value: 5 \(the number of independent trials; it has no "
-                                          r"effect in shared mode"):
+    with pytest.raises(ConfigError, match=r"Invalid trials value: 5 \(a trials-mode setting; it has no effect in "
+                                          r"shared mode"):
         Config.for_env("CartPole-v1", trials=5)
-    with pytest.raises(ConfigError, match=r"Invalid device value: 'cuda' \(Gymnasium envs step on the CPU"):
+    with pytest.raises(ConfigError, match=r"Invalid device value: 'cuda' \(a tensor-env setting; Gymnasium envs step"):
         Config.for_env("CartPole-v1", device="cuda")
     with pytest.raises(ConfigError, match=r"Invalid observation value: 2 \(a crawler setting; it has no effect "
                                           r"with env='CartPole-v1'"):

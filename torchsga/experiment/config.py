@@ -88,14 +88,15 @@ class RunConfig:
     learner: str = _f("sga", "learning method: sga (policy + SGAOptimizer), q (Q-learning: tabular on one-hot "
                       "observations, linear otherwise) or jsj (Jaakkola-Singh-Jordan; trials mode)",
                       choices=("sga", "q", "jsj"))
-    trials: int = _f(100, "independent trials, batched in one run (trials mode)", "int>=1")
+    trials: int = _f(100, "independent trials, batched in one run (trials mode)", "int>=1", mode="trials")
     steps: int = _f(10_000, "steps per trial (trials mode); environment steps in total over all envs (shared mode)",
                     "int>=1")
     seed: int = _f(1, "seed of every random stream of the run (learner, policy, environments)", "int>=0")
-    device: str = _f("cpu", "torch device: cpu, cuda, cuda:1, ... or auto (cuda when available); tensor envs only")
+    device: str = _f("cpu", "torch device: cpu, cuda, cuda:1, ... or auto (cuda when available); tensor envs only",
+                     tensor_envs=True)
     dtype: str = _f("float32", "floating dtype: float32 or float64", choices=("float32", "float64"))
     fast: bool = _f(True, "trials mode on the crawler, CPU: step learner and crawler through the fused C kernel "
-                    "(torchsga.fast) when it applies; --no-fast forces the general path")
+                    "(torchsga.fast) when it applies; --no-fast forces the general path", mode="trials")
     threads: int = _f(0, "torch (and fused-kernel) threads for the run; 0 keeps torch's default", "int>=0")
     resume: str = _f("", "checkpoint to resume from (same configuration; --steps may grow)")
 
@@ -170,7 +171,8 @@ class LogConfig:
     progress: bool = _f(True, "show a progress bar")
 
 
-#: (section, class, flag prefix)
+#: (section, class, flag prefix). Where a setting applies: a section's (see _inapplicable) and, for a
+#: few fields, their metadata: ``mode`` (it acts in that mode only), ``tensor_envs`` (not on Gymnasium)
 SECTIONS: tuple[tuple[str, type, str], ...] = (
     ("env", EnvConfig, ""), ("crawler", CrawlerConfig, ""), ("run", RunConfig, ""), ("sga", SGAConfig, ""),
     ("policy", PolicyConfig, ""), ("shared", SharedConfig, ""), ("q", QConfig, "q_"), ("jsj", JSJConfig, "jsj_"),
@@ -366,12 +368,10 @@ def _inapplicable(config: Config) -> list[tuple[str, tuple[str, dataclasses.Fiel
             why = f"an SGA setting; it has no effect with learner={learner!r}"
         elif section in ("q", "jsj") and learner != section:
             why = f"a {section} setting; it has no effect with learner={learner!r}"
-        elif key == "trials" and mode != "trials":
-            why = "the number of independent trials; it has no effect in shared mode (use --num-envs)"
-        elif key == "fast" and mode != "trials":
-            why = "the fused kernel runs trials mode only"
-        elif key == "device" and config.gymnasium:
-            why = "Gymnasium envs step on the CPU"
+        elif f.metadata.get("mode", mode) != mode:
+            why = f"a {f.metadata['mode']}-mode setting; it has no effect in {mode} mode"
+        elif f.metadata.get("tensor_envs") and config.gymnasium:
+            why = "a tensor-env setting; Gymnasium envs step on the CPU"
         if why:
             out.append((key, (section, f), why))
     return out

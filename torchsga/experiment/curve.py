@@ -114,7 +114,9 @@ class ScalarHistory:
     another of the same size), so its memory does not grow with the run. Without it, every record
     is kept (the buffer grows by doubling).
 
-    Behaves as a sequence of dicts: ``len(h)``, ``h[i]``, ``for rec in h``.
+    Behaves as a sequence of dicts: ``len(h)``, ``h[i]``, ``for rec in h``. A record may lack tags
+    of earlier ones or bring new ones (the episode scalars of a task once its first episode ended):
+    the gaps are NaN.
     """
 
     def __init__(self, capacity: int = 64, max_records: int | None = None) -> None:
@@ -135,8 +137,11 @@ class ScalarHistory:
             # bounded: the full size at once (and touched), whatever the run's length
             alloc = torch.zeros if self.max_records is not None else torch.empty
             self._store = alloc(self._capacity, len(self.tags), dtype=torch.float64)
-        if list(record) != self.tags:
-            raise ValueError(f"record tags {list(record)} differ from the history's {self.tags}")
+        new = [t for t in record if t not in self.tags]
+        if new:  # new columns, NaN in the rows before (a new buffer: views handed out stay as they were)
+            pad = torch.full((self._store.shape[0], len(new)), float("nan"), dtype=torch.float64)
+            self._store = torch.cat([self._store, pad], dim=1)
+            self.tags += new
         index = self._offered
         self._offered += 1
         if index % self.stride:
@@ -148,10 +153,11 @@ class ScalarHistory:
                 thinned[:half] = self._store[0 : self._n : 2]
                 self._store, self._n, self.stride = thinned, half, 2 * self.stride
             else:
-                grown = torch.empty(2 * self._n, len(self.tags), dtype=torch.float64)
+                grown = torch.full((2 * self._n, len(self.tags)), float("nan"), dtype=torch.float64)
                 grown[: self._n] = self._store
                 self._store = grown
-        self._store[self._n] = torch.tensor([float(record[t]) for t in self.tags], dtype=torch.float64)
+        self._store[self._n] = torch.tensor([float(record.get(t, float("nan"))) for t in self.tags],
+                                            dtype=torch.float64)
         self._n += 1
 
     def __len__(self) -> int:

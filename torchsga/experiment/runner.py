@@ -67,12 +67,17 @@ class Runner:
         self.device = torch.device("cpu") if config.gymnasium else resolve_device(config.run.device)
         n = config.run.trials if self.mode == "trials" else config.shared.num_envs
         self.env = make_env(config, self.device) if env is None else env
-        if self.env.num_envs != n:
-            what = "trials" if self.mode == "trials" else "num_envs"
-            raise ConfigError(f"Invalid {what} value: {n} (the environment has num_envs={self.env.num_envs})")
-        if env is not None:
-            self.device = torch.device(env.device)
-        self.learner = make_learner(config, self.env, self.device)
+        try:
+            if self.env.num_envs != n:
+                what = "trials" if self.mode == "trials" else "num_envs"
+                raise ConfigError(f"Invalid {what} value: {n} (the environment has num_envs={self.env.num_envs})")
+            if env is not None:
+                self.device = torch.device(env.device)
+            self.learner = make_learner(config, self.env, self.device)
+        except BaseException:
+            if env is None:  # ours to close
+                self.env.close()
+            raise
         self.obs, _ = self.env.reset()
         self.step = 0  # vector steps: every environment steps once in each
         N = self.env.num_envs
@@ -212,6 +217,7 @@ class RunResult:
     history: ScalarHistory = field(default_factory=ScalarHistory)  # logged scalars, thinned past HISTORY_RECORDS
     files: dict[str, Path] = field(default_factory=dict)
     episodic: bool = False
+    window: int = 0  # continuing tasks: the run steps the final figure averages
     first_hit: int | None = None  # shared mode: the step at which the mean of 100 episodes reached target_return
     trials_reaching: int | None = None  # trials mode: how many trials' mean of 100 reached target_return
 
@@ -228,7 +234,7 @@ class RunResult:
         if not self.episodic:
             across = "" if r.mode == "trials" else " across envs"
             return (f"{c.run.learner} on {on}, {size}: final mean reward per step {self.final_mean:.3f} +- "
-                    f"{self.final_ci:.3f} (95% CI{across}, last {min(c.log.summary_window, r.steps_done):,} steps)"
+                    f"{self.final_ci:.3f} (95% CI{across}, last {self.window:,} steps)"
                     f"{tail}")
         what = "return" if c.log.report == "return" else "episode length"
         target = c.log.target_return
@@ -250,8 +256,11 @@ def _result(config: Config, runner: Runner, wall: float, run_dir: Path | None, h
     steps = steps * runner.unit
     episodic = len(runner.episodes) > 0
     first_hit = reaching = None
+    bins = max(1, config.log.summary_window // runner.unit // runner.bin)  # whole bins, as window_mean takes them
+    whole = runner.step // runner.bin  # without a whole bin, window_mean averages the partial one: the whole run
+    window = (min(bins, whole) * runner.bin if whole else runner.step) * runner.unit
     if not episodic:
-        final = runner.curve.window_mean(max(runner.bin, config.log.summary_window // runner.unit))
+        final = runner.curve.window_mean(bins * runner.bin)
         mean, half = mean_ci(final)
     elif runner.mode == "shared":
         final = runner.episodes.recent(config.log.report)
@@ -266,7 +275,7 @@ def _result(config: Config, runner: Runner, wall: float, run_dir: Path | None, h
             reached = per_env_curve(runner.episodes, config.log.report, steps.double()) >= config.log.target_return
             reaching = int(reached.any(0).sum())
     return RunResult(config, runner, steps, curve, final, mean, half, wall, run_dir, history, episodic=episodic,
-                     first_hit=first_hit, trials_reaching=reaching)
+                     window=window, first_hit=first_hit, trials_reaching=reaching)
 
 
 def run(
@@ -283,12 +292,23 @@ def run(
     checkpoint (``checkpoint.pt``), the learning curve (``learning_curve.png``), the per-bin curve
     (``curve.csv``) and, for episodic tasks, ``episodes.csv``. Every check happens before anything
     is written. Ctrl-C saves a checkpoint and raises :class:`RunInterrupted`. ``env``: a ready
-    environment to train on instead of ``config.env.id`` (see :class:`Runner`).
+    environment to train on instead of ``config.env.id`` (see :class:`Runner`); an environment that
+    ``run`` built itself is closed when it returns (``result.runner.env`` keeps its final state).
     """
     config.validate()
     resume = config.run.resume
     ckpt = load_checkpoint(resume, config) if resume else None
     runner = Runner(config, env)
+    try:
+        return _run(config, runner, ckpt, log, progress, on_interval)
+    finally:
+        if env is None:
+            runner.env.close()
+
+
+def _run(config: Config, runner: Runner, ckpt: dict[str, Any] | None, log: bool, progress: bool | None,
+         on_interval: Callable[[Runner, dict[str, float]], None] | None) -> RunResult:
+    resume = config.run.resume
     history = ScalarHistory(max_records=HISTORY_RECORDS)
     if ckpt is not None:
         try:

@@ -9,7 +9,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchsga.plots.figures import agg_figure
+from torchsga.plots.figures import agg_figure, finish_axes
 from torchsga.stats import t_quantile
 
 __all__ = ["curve_band", "plot_learning_curves"]
@@ -67,13 +67,4 @@ def plot_learning_curves(
         line = ax.plot(x, mean, label=f"{label} ({curve.shape[1]} trials)", lw=1.6)[0]
         ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.25, lw=0)
     ax.axhline(0.0, color="0.5", lw=0.8, ls=":")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    if title:
-        ax.set_title(title)
-    ax.legend(loc="lower right", fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    if path is not None:
-        fig.savefig(path)
-    return fig
+    return finish_axes(fig, ax, xlabel=xlabel, ylabel=ylabel, title=title, path=path)

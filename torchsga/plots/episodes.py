@@ -15,7 +15,7 @@ def plot_episodes(episodes: Any, path: str | Path | None = None, *, column: str 
     :class:`~torchsga.experiment.curve.ScalarHistory` of ``{"step", column}`` records. Draws on a
     ``matplotlib.figure.Figure`` with an Agg canvas (no pyplot state, no backend switch)."""
     from torchsga.experiment.episodes import moving_mean
-    from torchsga.plots.figures import agg_figure
+    from torchsga.plots.figures import agg_figure, finish_axes
 
     fig = agg_figure((7, 4.2), dpi=110)
     ax = fig.add_subplot()
@@ -26,13 +26,5 @@ def plot_episodes(episodes: Any, path: str | Path | None = None, *, column: str 
         ax.plot(*(t.numpy() for t in moving_mean(episodes, column, w)), lw=1.8, label=f"mean of the last {w}")
     if target:
         ax.axhline(target, color="0.4", ls=":", lw=1)
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("episodic return" if column == "return" else "episode length")
-    if title:
-        ax.set_title(title)
-    ax.legend(loc="lower right", fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    if path is not None:
-        fig.savefig(path)
-    return fig
+    ylabel = "episodic return" if column == "return" else "episode length"
+    return finish_axes(fig, ax, xlabel="environment steps", ylabel=ylabel, title=title, path=path)

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["agg_figure", "figure_rgb"]
+__all__ = ["agg_figure", "figure_rgb", "finish_axes"]
 
 
 def agg_figure(figsize: tuple[float, float], dpi: float = 100, **kwargs: Any) -> Any:
@@ -37,3 +37,17 @@ def figure_rgb(fig: Any) -> np.ndarray:
     finally:
         if canvas is not previous:
             fig.set_canvas(previous)
+
+
+def finish_axes(fig: Any, ax: Any, *, xlabel: str, ylabel: str, title: str = "", path: Any = None) -> Any:
+    """Label ``ax``, title it, add the legend and grid, lay ``fig`` out and save it to ``path`` if given."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path)
+    return fig
