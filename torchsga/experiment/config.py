@@ -388,7 +388,8 @@ PRESETS: dict[tuple[str, str], dict[str, Any]] = {
     ("CartPole-v1", "shared"): dict(num_envs=32, hidden_sizes="32", optimizer="adam", optim_kwargs="betas=(0.9, 0.99)",
                                     lr=0.01, gamma=0.99, baseline=0.0, env_kwargs="sutton_barto_reward=True",
                                     steps=300_000, target_return=475.0, report="length", log_interval=2_000),
-    ("CartPole-v1", "trials"): dict(trials=20, gamma=0.99, baseline=0.0, env_kwargs="sutton_barto_reward=True",
+    # lr and gamma chosen on seed 1 (10 trials x 10,000 steps, lr 0.4-20, gamma 0.8-0.99; README.md)
+    ("CartPole-v1", "trials"): dict(trials=20, lr=8.0, gamma=0.9, baseline=0.0, env_kwargs="sutton_barto_reward=True",
                                     steps=20_000, target_return=475.0, report="length", log_interval=1_000),
     ("Pendulum-v1", "shared"): dict(num_envs=16, hidden_sizes="32", optimizer="sga", lr=0.003, gamma=0.95,
                                     baseline="running", init_log_std=0.0, steps=500_000, log_interval=4_000),
