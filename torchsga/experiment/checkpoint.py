@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -21,14 +22,20 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
-    """Write ``payload`` to ``path`` atomically: a temporary file in the same folder, then rename."""
+    """Write ``payload`` to ``path`` atomically: a temporary file of a unique name in the same folder
+    (``.checkpoint.pt.<pid>.<random>.tmp``), then a rename over ``path``. A failed or interrupted
+    write (a full disk, say: an OSError naming ``path``) leaves ``path`` as it was and no temporary file."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
     try:
-        torch.save({"format": FORMAT, "version": VERSION, **payload}, tmp)
+        with open(tmp, "xb") as fh:
+            torch.save({"format": FORMAT, "version": VERSION, **payload}, fh)
         os.replace(tmp, path)
-    except BaseException:  # a failed or interrupted write leaves neither a temporary file nor a partial checkpoint
+    except BaseException as e:
         tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError):
+            why = f"Could not write the checkpoint {path} ({e.strerror or e}); the previous checkpoint, if any, is intact"
+            raise (OSError(e.errno, why) if e.errno else OSError(why)) from e
         raise
     return path
 
