@@ -125,9 +125,10 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         result = run(config)
-    except RunInterrupted as e:
-        print(f"\n{e}; resume with: python train.py --resume {e.checkpoint}", file=sys.stderr)  # its settings come from the checkpoint
-        return 130
+    except RunInterrupted as e:  # the resumed run's settings come from the checkpoint
+        resume = f"; resume with: python train.py --resume {e.checkpoint}" if e.checkpoint is not None else ""
+        print(f"\n{e}{resume}", file=sys.stderr)
+        return e.exit_status  # 128 + the signal's number, as if the signal had ended the process
     except (ConfigError, CheckpointError) as e:
         print(f"{parser.prog}: error: {e}", file=sys.stderr)
         return 2

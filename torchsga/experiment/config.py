@@ -160,7 +160,11 @@ class LogConfig:
                        "crawler__<learner>__<obs>__<mode>__...)")
     log_interval: int = _f(100, "steps between TensorBoard scalar records", "int>=1")
     hist_interval: int = _f(2_000, "steps between weight histograms (0: none)", "int>=0")
-    checkpoint_interval: int = _f(0, "steps between checkpoints (0: only at the end and on Ctrl-C)", "int>=0")
+    checkpoint_interval: int = _f(0, "steps between checkpoints (0: none by step count; see --checkpoint-seconds)",
+                                  "int>=0")
+    checkpoint_seconds: float = _f(60.0, "wall-clock seconds between checkpoints, so that a kill -9 loses at most "
+                                   "this much work (0: none by time); checkpoints are also written at the end and "
+                                   "on SIGINT, SIGTERM and SIGHUP", "finite>=0")
     curve_bin: int = _f(100, "steps per bin of the stored per-trial (per-env) learning curves", "int>=1")
     summary_window: int = _f(1_000, "final steps averaged for the summary of continuing tasks", "int>=1")
     target_return: float = _f(0.0, "episodic tasks: report the step at which the mean of the last 100 episodes' "
@@ -396,7 +400,7 @@ PRESETS: dict[tuple[str, str], dict[str, Any]] = {
 
 #: flat settings that may differ between a checkpoint and the run resuming it (they do not change the numbers)
 RESUMABLE = frozenset({"steps", "logdir", "run_name", "log_interval", "hist_interval", "checkpoint_interval",
-                       "progress", "resume", "threads"})
+                       "checkpoint_seconds", "progress", "resume", "threads"})
 
 
 # ---- types and values ---------------------------------------------------------------------------------

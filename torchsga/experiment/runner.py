@@ -1,5 +1,5 @@
 """The run loop: any learner (trials or shared mode) on any environment of :mod:`envs`, with curves,
-TensorBoard, checkpoints, Ctrl-C handling and the final files, written once.
+TensorBoard, checkpoints, signal handling and the final files, written once.
 
 From Python::
 
@@ -35,6 +35,7 @@ from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.curve import BinnedCurve, ScalarHistory
 from torchsga.experiment.episodes import EpisodeLog, first_step_reaching, per_env_curve
 from torchsga.experiment.factory import make_env, make_learner, resolve_device, seeds
+from torchsga.experiment.rundir import RunLock, claim_run_dir
 from torchsga.stats import mean_ci
 
 __all__ = ["Runner", "RunResult", "RunInterrupted", "run", "HISTORY_RECORDS"]
@@ -45,11 +46,25 @@ HISTORY_RECORDS = 1024
 
 
 class RunInterrupted(KeyboardInterrupt):
-    """Ctrl-C during :func:`run`: a checkpoint was saved at ``step`` to ``checkpoint``."""
+    """A signal during :func:`run` (SIGINT: Ctrl-C, SIGTERM, SIGHUP; or a KeyboardInterrupt raised
+    by ``on_interval``): the run stopped at the next step boundary, ``step`` (run-step units), and
+    saved a checkpoint there to ``checkpoint`` (``saved``). A second signal stops it at once and
+    saves nothing (``saved`` False): ``checkpoint`` is then the run's last checkpoint, or None if it
+    has none (as without a run folder). ``exit_status``: 128 + the signal's number, the status of a
+    process that the signal ended (130 for SIGINT, 143 for SIGTERM, 129 for SIGHUP)."""
 
-    def __init__(self, step: int, checkpoint: Path) -> None:
-        super().__init__(f"interrupted at step {step}; checkpoint saved to {checkpoint}")
-        self.step, self.checkpoint = step, checkpoint
+    def __init__(self, step: int, checkpoint: Path | None, signum: int = signal.SIGINT, *, saved: bool = True,
+                 hard: bool = False) -> None:
+        name = signal.Signals(signum).name
+        if saved:
+            text = f"interrupted by {name} at step {step:,}; checkpoint saved to {checkpoint}"
+        else:
+            at_once = " and at once by a second signal" if hard else ""
+            last = f"; the last checkpoint is {checkpoint}" if checkpoint is not None else ""
+            text = f"interrupted by {name}{at_once} at step {step:,}: no checkpoint saved{last}"
+        super().__init__(text)
+        self.step, self.checkpoint, self.signum, self.saved = step, checkpoint, signum, saved
+        self.exit_status = 128 + signum
 
 
 class Runner:
@@ -291,7 +306,11 @@ def run(
     With ``log=True`` a folder ``<logdir>/<run name>`` receives the TensorBoard events, the
     checkpoint (``checkpoint.pt``), the learning curve (``learning_curve.png``), the per-bin curve
     (``curve.csv``) and, for episodic tasks, ``episodes.csv``. Every check happens before anything
-    is written. Ctrl-C saves a checkpoint and raises :class:`RunInterrupted`. ``env``: a ready
+    is written; the folder is then claimed atomically and locked while the run writes it (see
+    :mod:`~torchsga.experiment.rundir`). A checkpoint is written every ``log.checkpoint_seconds`` of
+    wall time and ``log.checkpoint_interval`` steps; SIGINT (Ctrl-C), SIGTERM or SIGHUP saves one at
+    the next step boundary and raises :class:`RunInterrupted` (a second signal: at once, saving
+    nothing). ``env``: a ready
     environment to train on instead of ``config.env.id`` (see :class:`Runner`); an environment that
     ``run`` built itself is closed when it returns (``result.runner.env`` keeps its final state).
     """
@@ -316,23 +335,39 @@ def _run(config: Config, runner: Runner, ckpt: dict[str, Any] | None, log: bool,
             history.load_state_dict(ckpt["history"])
         except (KeyError, TypeError, ValueError, RuntimeError) as e:
             raise CheckpointError(f"Checkpoint {resume} does not fit this run ({type(e).__name__}: {e})") from None
-    run_dir = None
-    if log:
-        run_dir = Path(resume).resolve().parent if ckpt is not None else _new_run_dir(config)
+    resumed = ckpt is not None
+    if not log:
+        return _loop(config, runner, history, None, resumed, progress, on_interval)
+    if ckpt is None:  # every check is done: claim the folder (atomically; locked while the run writes it)
+        run_dir, lock = claim_run_dir(config)
+    else:
+        run_dir = Path(resume).resolve().parent
+        lock = RunLock(run_dir)
+        lock.acquire()
+    try:
+        return _loop(config, runner, history, run_dir, resumed, progress, on_interval)
+    finally:
+        lock.release()
+
+
+def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path | None, resumed: bool,
+          progress: bool | None, on_interval: Callable[[Runner, dict[str, float]], None] | None) -> RunResult:
     logger = None
     episodic_tag = f"final/mean_{config.log.report}_100"  # episodic tasks: the mean of 100 episodes' figure
     final_tags = ["final/mean_reward", "final/mean_reward_ci95", episodic_tag]
     if run_dir is not None:
         from torchsga.logging import TensorBoardLogger
 
-        run_dir.mkdir(parents=True, exist_ok=True)
-        logger = TensorBoardLogger(run_dir)
-        if ckpt is None:
+        # resumed: the events a killed run wrote after its checkpoint are hidden (the checkpoint's
+        # own step was logged before it was saved)
+        logger = TensorBoardLogger(run_dir, purge_step=runner.steps_done + 1 if resumed else None)
+        if not resumed:
             logger.config(config.flat(), final_tags)
     ckpt_path = run_dir / "checkpoint.pt" if run_dir is not None else None
 
     def checkpoint() -> None:
         if ckpt_path is not None:
+            logger.flush()  # the events up to the checkpoint are on disk before it is
             save_checkpoint(ckpt_path, {"config": config.to_dict(), "history": history.state_dict(), **runner.state_dict()})
 
     lg = config.log
@@ -341,18 +376,23 @@ def _run(config: Config, runner: Runner, ckpt: dict[str, Any] | None, log: bool,
     hist_every = runner.vector_steps(lg.hist_interval) if lg.hist_interval and logger is not None else 0
     show = lg.progress if progress is None else progress
     bar = _progress_bar(show, config.run.steps, runner.steps_done)
+    ckpt_seconds = lg.checkpoint_seconds if ckpt_path is not None else 0.0
+    chunks = _Chunks()
     t_start = time.perf_counter()
-    t_last, step_last = t_start, runner.steps_done
-    sigint = _DeferredSigint()
-    try:
-        with sigint:
+    t_last, step_last, t_saved = t_start, runner.steps_done, t_start
+    signals = _DeferredSignals()
+    with signals:
+        try:
             while runner.step < runner.target:
                 stops = [runner.target, _next_multiple(runner.step, log_every)]
                 stops += [_next_multiple(runner.step, k) for k in (ckpt_every, hist_every) if k]
-                runner.advance(min(stops) - runner.step)
+                n = min(min(stops) - runner.step, chunks.size)
+                t0 = time.perf_counter()
+                runner.advance(n)
+                now = time.perf_counter()
+                chunks.took(n, now - t0)
                 step, done = runner.step, runner.steps_done
                 if step % log_every == 0 or step == runner.target:
-                    now = time.perf_counter()
                     rec = runner.interval_record()
                     rec["charts/steps_per_second"] = (done - step_last) / max(now - t_last, 1e-9)
                     if runner.mode == "trials":
@@ -369,12 +409,14 @@ def _run(config: Config, runner: Runner, ckpt: dict[str, Any] | None, log: bool,
                         on_interval(runner, rec)
                 if hist_every and step % hist_every == 0:
                     logger.histograms(done, {f"weights/{k}": v for k, v in runner.learner.parameters_per_trial().items()})
-                if ckpt_every and step % ckpt_every == 0 and step < runner.target:
+                due = (ckpt_every and step % ckpt_every == 0) or (ckpt_seconds and now - t_saved >= ckpt_seconds)
+                if due and step < runner.target:
                     checkpoint()
-                if sigint.requested:
+                    t_saved = time.perf_counter()
+                if signals.requested:
                     raise KeyboardInterrupt
-    except KeyboardInterrupt:
-        _interrupted(runner.steps_done, ckpt_path, sigint, checkpoint, bar, logger)
+        except KeyboardInterrupt:  # a signal at a step boundary, a second one at once, or on_interval's
+            _interrupted(runner.steps_done, ckpt_path, signals, checkpoint, bar, logger)
     wall = time.perf_counter() - t_start
     if bar is not None:
         bar.close()
@@ -390,63 +432,80 @@ def _run(config: Config, runner: Runner, ckpt: dict[str, Any] | None, log: bool,
     return result
 
 
-class _DeferredSigint:
-    """Turn Ctrl-C into a request honoured between chunks of steps, so a checkpoint never catches
-    the learner, the env and the curves in the middle of a step. A second Ctrl-C interrupts at once
-    (and saves nothing)."""
+#: the signals that :func:`run` turns into a checkpoint and :class:`RunInterrupted` (SIGHUP where it exists)
+STOP_SIGNALS: tuple[int, ...] = tuple(s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None))
+                                      if s is not None)
+
+
+class _DeferredSignals:
+    """Turn SIGINT, SIGTERM and SIGHUP into a request honoured between chunks of steps, so a
+    checkpoint never catches the learner, the env and the curves in the middle of a step. A second
+    signal interrupts at once (and saves nothing). Installed in the main thread only, over the
+    handlers Python knows (a signal ignored, as SIGHUP under nohup, stays ignored), restored on exit."""
 
     def __init__(self) -> None:
-        self.requested = self.hard = False
-        self._previous: Any = None
+        self.signum: int | None = None
+        self.hard = False
+        self._previous: dict[int, Any] = {}
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
 
     def _handler(self, signum: int, frame: Any) -> None:
-        if self.requested:
+        if self.signum is not None:
             self.hard = True
             raise KeyboardInterrupt
-        self.requested = True
+        self.signum = signum
 
-    def __enter__(self) -> _DeferredSigint:
+    def __enter__(self) -> _DeferredSignals:
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handler)
+            for s in STOP_SIGNALS:
+                previous = signal.getsignal(s)
+                if previous is not None and previous != signal.SIG_IGN:  # None: not installed from Python
+                    self._previous[s] = signal.signal(s, self._handler)
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for s, previous in self._previous.items():
+            signal.signal(s, previous)
+        self._previous.clear()
 
 
-def _interrupted(step: int, ckpt_path: Path | None, sigint: _DeferredSigint, checkpoint: Callable[[], None],
+class _Chunks:
+    """The most vector steps one call of :meth:`Runner.advance` takes between the loop's stops:
+    about ``seconds`` of wall time at the rate of the chunks so far (from 1, growing at most twofold
+    a chunk), so that the loop looks at the clock and at signals at least that often."""
+
+    def __init__(self, seconds: float = 0.2) -> None:
+        self.seconds, self.size = seconds, 1
+
+    def took(self, n: int, elapsed: float) -> None:
+        self.size = max(1, min(2 * self.size, int(n * self.seconds / max(elapsed, 1e-9))))
+
+
+def _interrupted(step: int, ckpt_path: Path | None, signals: _DeferredSignals, checkpoint: Callable[[], None],
                  bar: Any, logger: Any) -> NoReturn:
-    """Called while a KeyboardInterrupt is handled: close the progress bar; without a run folder, or
-    on a second Ctrl-C, let the interrupt through; otherwise save a checkpoint, close the logger
-    and raise RunInterrupted."""
+    """Called while a KeyboardInterrupt is handled, the signal handlers still installed: close the
+    progress bar; save a checkpoint (unless there is no run folder, or a second signal came before
+    or during the save) and close the logger; raise RunInterrupted."""
     if bar is not None:
         bar.close()
-    if ckpt_path is None or sigint.hard:
-        raise  # the KeyboardInterrupt being handled
-    checkpoint()
-    if logger is not None:
-        logger.close()
-    raise RunInterrupted(step, ckpt_path) from None
+    saved = False
+    try:
+        if ckpt_path is not None and not signals.hard:
+            checkpoint()
+            saved = True
+        if logger is not None:
+            logger.close()
+    except KeyboardInterrupt:  # a second signal during the save: at once
+        signals.hard = True
+    last = ckpt_path if ckpt_path is not None and ckpt_path.is_file() else None
+    raise RunInterrupted(step, last, signals.signum or signal.SIGINT, saved=saved, hard=signals.hard) from None
 
 
 def _next_multiple(step: int, k: int) -> int:
     return (step // k + 1) * k
-
-
-def _new_run_dir(config: Config) -> Path:
-    root = Path(config.log.logdir)
-    if config.log.run_name:
-        path = root / config.log.run_name
-        if path.exists():
-            raise ConfigError(f"Run folder {path} already exists: choose another --run-name, or --resume {path}/checkpoint.pt")
-        return path
-    base = config.default_run_name()
-    path, i = root / base, 1
-    while path.exists():
-        i += 1
-        path = root / f"{base}-{i}"
-    return path
 
 
 def _progress_bar(show: bool, total: int, initial: int) -> Any:

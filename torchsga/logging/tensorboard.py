@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+import time
 from pathlib import Path
 from typing import Any
 
@@ -11,12 +13,19 @@ __all__ = ["TensorBoardLogger"]
 
 
 class TensorBoardLogger:
-    """Writes one run's event file under ``log_dir`` (``runs/<run name>``)."""
+    """Writes one run's event file under ``log_dir`` (``runs/<run name>``).
 
-    def __init__(self, log_dir: str | Path) -> None:
+    ``purge_step``: a resumed run's first step after its checkpoint; TensorBoard then hides the
+    events of earlier files at that step and after (those a killed run wrote after its checkpoint),
+    so each step of a tag is shown once.
+    """
+
+    def __init__(self, log_dir: str | Path, purge_step: int | None = None) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
-        self.writer = SummaryWriter(log_dir=str(log_dir))
+        if purge_step is not None:
+            _after_earlier_event_files(Path(log_dir))
+        self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
 
     def config(self, config: dict[str, Any], metric_tags: list[str]) -> None:
         """The configuration as a markdown table (``config``) and as TensorBoard hparams."""
@@ -43,6 +52,20 @@ class TensorBoardLogger:
 
         self.writer.add_image(tag, figure_rgb(figure), step, dataformats="HWC")
 
+    def flush(self) -> None:
+        """Write every event so far to disk (before a checkpoint: the events up to it survive a kill)."""
+        self.writer.flush()
+
     def close(self) -> None:
         self.writer.flush()
         self.writer.close()
+
+
+def _after_earlier_event_files(log_dir: Path) -> None:
+    """Wait (at most a second) until a new event file's name sorts after those in ``log_dir``:
+    TensorBoard reads a folder's files in name order, and a name starts with the second at which
+    the file was made, so a purge in a file of the same second may be read before what it purges."""
+    seconds = [int(m.group(1)) for p in log_dir.glob("events.out.tfevents.*")
+               if (m := re.match(r"events\.out\.tfevents\.(\d+)\.", p.name))]
+    if seconds:
+        time.sleep(max(0.0, min(1.0, max(seconds) + 1 - time.time())))
