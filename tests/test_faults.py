@@ -129,7 +129,10 @@ def _tiny(tmp_path: Path, **kw) -> Config:
 
 
 def test_runs_started_together_with_one_default_name_get_folders_of_their_own(tmp_path, monkeypatch):
+    import torchsga.experiment.runner as runner
+
     monkeypatch.setattr(Config, "default_run_name", lambda self: "same")
+    monkeypatch.setattr(runner, "_write_files", lambda *a: None)  # no figures: this is about the folders
     for attempt in range(3):
         logdir = tmp_path / str(attempt)
         barrier, results, errors = threading.Barrier(2), {}, []

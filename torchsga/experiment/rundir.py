@@ -35,6 +35,7 @@ def claim_run_dir(config: Config) -> tuple[Path, RunLock]:
     root.mkdir(parents=True, exist_ok=True)
     if config.log.run_name:
         path = root / config.log.run_name
+        path.parent.mkdir(parents=True, exist_ok=True)
         try:
             path.mkdir()
         except FileExistsError:
