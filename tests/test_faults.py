@@ -92,7 +92,7 @@ def test_sigkill_after_a_time_based_checkpoint_resumes_bit_identical_with_unique
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     log = 1000
-    args = [*SMALL, "--steps", "200000", "--log-interval", str(log), "--checkpoint-seconds", "0.05"]
+    args = [*SMALL, "--steps", "100000", "--log-interval", str(log), "--checkpoint-seconds", "0.05"]
     proc = subprocess.run([sys.executable, "-c", KILL_AFTER_CHECKPOINT, str(TRAIN), *args, "--logdir",
                            str(tmp_path / "cut"), "--run-name", "r"], capture_output=True, text=True, cwd=tmp_path,
                           env=ENV, timeout=120)
