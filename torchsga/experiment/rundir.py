@@ -91,7 +91,7 @@ class RunLock:
     def acquire(self) -> None:
         """Take the lock; RunFolderError if a live process holds it (a dead one's is taken over)."""
         folder = self.path.parent
-        for attempt in range(5):
+        for _ in range(5):
             try:
                 fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
             except FileExistsError:
@@ -112,9 +112,9 @@ class RunLock:
                                          f"if no run is using the folder, remove {self.path}")
             pid, host = holder
             if _alive(pid, host):
-                here = "" if host == socket.gethostname() else f" (if that run is over, remove {self.path})"
-                raise RunFolderError(f"Run folder {folder} is in use by process {pid} on {host}{here}: wait for it "
-                                     "to end, or stop it (it saves a checkpoint on SIGTERM) and resume then")
+                raise RunFolderError(f"Run folder {folder} is in use by process {pid} on {host}: wait for it to end, "
+                                     "or stop it (it saves a checkpoint on SIGTERM) and resume then; if no run uses "
+                                     f"the folder (the process is another program now), remove {self.path}")
             self._take_over(pid, host)
         raise RunFolderError(f"Run folder {folder}: could not take {self.path} (other processes keep taking it)")
 
