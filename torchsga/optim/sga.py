@@ -13,9 +13,17 @@ from torch.optim import Optimizer
 from torchsga._primitives import is_real
 from torchsga.optim._core import advantage, agent_view, running_advantage, sga_direction
 
-__all__ = ["SGAOptimizer", "sga"]
+__all__ = ["SGAOptimizer", "sga", "NonFiniteRewardError"]
 
 Reward = float | int | Tensor
+
+#: what the finite-reward check of SGAOptimizer and sga() suggests
+_SKIP_HINT = "pass allow_nonfinite=True to the optimizer to skip this check"
+
+
+class NonFiniteRewardError(ValueError):
+    """A reward holding NaN or infinity, refused before it reaches the weights (in a training run:
+    usually a sign that the policy diverged, its weights or actions overflowed)."""
 
 
 class SGAOptimizer(Optimizer):
@@ -85,6 +93,9 @@ class SGAOptimizer(Optimizer):
           trace still decays (:math:`D \leftarrow \gamma D`) and its update along the decayed
           trace is still applied. Call ``zero_grad()`` before each ``backward()``, as with any
           torch optimizer; gradients that accumulate over steps are read as one eligibility.
+        * Each parameter may appear once (``ValueError`` otherwise, naming the group and index);
+          :meth:`load_state_dict` refuses the state of another optimizer, or groups without
+          ``lr`` and ``gamma``, before anything changes.
         * ``step(closure)`` returns what the closure returns, as :class:`torch.optim.Optimizer`
           prescribes; the closure runs with gradients enabled before the update.
         * Differences from the paper: none in the update. The running baseline and per-group
@@ -127,7 +138,18 @@ class SGAOptimizer(Optimizer):
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
         _check_hyperparameters(**{k: v for k, v in param_group.items() if k in _HYPERPARAMETERS})
+        params = param_group.get("params") if isinstance(param_group, dict) else None
+        if params is not None and not isinstance(params, set):  # a set: torch's TypeError
+            param_group["params"] = params = [params] if isinstance(params, Tensor) else list(params)  # read once
+            _check_unique(self.param_groups, params)
         super().add_param_group(param_group)
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Load :meth:`state_dict`'s output; a state of another optimizer (Adam's ``exp_avg``, ...),
+        groups without SGA's hyperparameters or traces of the wrong shape raise ``ValueError`` here,
+        before anything changes, not at the next step."""
+        _check_sga_state(state_dict, self.param_groups)
+        super().load_state_dict(state_dict)
 
     @torch.no_grad()
     def step(self, closure: Callable[[], Any] | None = None, *, reward: Reward | None = None) -> Any:
@@ -283,6 +305,59 @@ def _single_tensor_sga(
 
 
 _HYPERPARAMETERS = ("lr", "gamma", "baseline", "allow_nonfinite", "flush_subnormals")
+_STATE_KEYS = frozenset({"trace", "reward_mean", "reward_count"})
+
+
+def _check_unique(groups: list[dict[str, Any]], params: list[Any]) -> None:
+    """Refuse a parameter given twice (in this new group, or in an earlier one): SGA would fold its
+    eligibility into its trace and step it once per appearance."""
+    gi = len(groups)
+    seen = {id(p): (g, i) for g, group in enumerate(groups) for i, p in enumerate(group["params"])}
+    for i, p in enumerate(params):
+        tensor = p[1] if isinstance(p, tuple) and len(p) == 2 else p  # (name, tensor) pairs
+        if id(tensor) in seen:
+            g, j = seen[id(tensor)]
+            raise ValueError(f"Invalid params: parameter {i} of group {gi} is the same tensor as parameter {j} of "
+                             f"group {g} (each parameter may appear once, or SGA steps it once per appearance)")
+        seen[id(tensor)] = (gi, i)
+
+
+def _check_sga_state(state_dict: Any, groups: list[dict[str, Any]]) -> None:
+    if not isinstance(state_dict, dict) or not {"state", "param_groups"} <= set(state_dict):
+        got = sorted(state_dict) if isinstance(state_dict, dict) else type(state_dict).__name__
+        raise ValueError(f"Invalid state_dict: expected an optimizer state with 'state' and 'param_groups', got {got}")
+    saved = state_dict["param_groups"]
+    if not isinstance(saved, list) or len(saved) != len(groups):
+        n = len(saved) if isinstance(saved, list) else type(saved).__name__
+        raise ValueError(f"Invalid state_dict: {n} parameter groups, this SGAOptimizer has {len(groups)}")
+    shapes = {}
+    for gi, (group, mine) in enumerate(zip(saved, groups)):
+        missing = [k for k in ("lr", "gamma") if not isinstance(group, dict) or k not in group]
+        if missing:
+            keys = ", ".join(sorted(group)) if isinstance(group, dict) else type(group).__name__
+            raise ValueError(f"Invalid state_dict: parameter group {gi} has no {' or '.join(map(repr, missing))} "
+                             f"(its keys: {keys}): not the state of an SGAOptimizer")
+        try:
+            _check_hyperparameters(**{k: v for k, v in group.items() if k in _HYPERPARAMETERS})
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"Invalid state_dict: parameter group {gi}: {e}") from None
+        ids = group.get("params", [])
+        if len(ids) != len(mine["params"]):
+            raise ValueError(f"Invalid state_dict: parameter group {gi} has {len(ids)} parameters, this "
+                             f"SGAOptimizer's has {len(mine['params'])}")
+        shapes.update({pid: p.shape for pid, p in zip(ids, mine["params"])})
+    if not isinstance(state_dict["state"], dict):
+        raise ValueError(f"Invalid state_dict: 'state' is a {type(state_dict['state']).__name__}, expected a dict")
+    for pid, state in state_dict["state"].items():
+        foreign = sorted(set(state) - _STATE_KEYS) if isinstance(state, dict) else [type(state).__name__]
+        if foreign:
+            raise ValueError(f"Invalid state_dict: the state of parameter {pid} holds {', '.join(map(str, foreign))}, "
+                             f"not SGA's {', '.join(sorted(_STATE_KEYS))}: the state of another optimizer")
+        trace = state.get("trace")
+        if trace is not None and (not isinstance(trace, Tensor) or trace.shape != shapes.get(pid, trace.shape)):
+            got = tuple(trace.shape) if isinstance(trace, Tensor) else type(trace).__name__
+            raise ValueError(f"Invalid state_dict: the trace of parameter {pid} has shape {got}, expected "
+                             f"{tuple(shapes[pid])} like the parameter")
 
 
 def _check_hyperparameters(**kwargs: Any) -> None:
@@ -306,7 +381,7 @@ def _check_hyperparameters(**kwargs: Any) -> None:
             raise TypeError(f"Invalid {flag} value: {kwargs[flag]!r} (expected True or False)")
 
 
-def _check_reward(reward: Any, *, check_finite: bool) -> Reward:
+def _check_reward(reward: Any, *, check_finite: bool, hint: str = _SKIP_HINT) -> Reward:
     if isinstance(reward, Tensor):
         if reward.ndim > 1:
             raise ValueError(
@@ -318,10 +393,7 @@ def _check_reward(reward: Any, *, check_finite: bool) -> Reward:
         if not reward.is_floating_point():
             reward = reward.to(torch.get_default_dtype())
         if check_finite and not bool(torch.isfinite(reward).all()):
-            raise ValueError(
-                f"Invalid reward value: {reward} is not finite; pass allow_nonfinite=True to the "
-                "optimizer to skip this check"
-            )
+            raise NonFiniteRewardError(f"Invalid reward value: {reward} is not finite; {hint}")
         return reward
     if not is_real(reward):
         raise TypeError(
@@ -330,10 +402,7 @@ def _check_reward(reward: Any, *, check_finite: bool) -> Reward:
         )
     reward = float(reward)
     if check_finite and not math.isfinite(reward):
-        raise ValueError(
-            f"Invalid reward value: {reward} is not finite; pass allow_nonfinite=True to the "
-            "optimizer to skip this check"
-        )
+        raise NonFiniteRewardError(f"Invalid reward value: {reward} is not finite; {hint}")
     return reward
 
 

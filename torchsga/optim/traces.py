@@ -127,7 +127,8 @@ class EligibilityTraces:
             valid: ``[N]`` bool: ``False`` for a step that is not the environment's own (see the
                 class docstring). ``n_envs=N`` only.
         """
-        reward = _check_reward(reward, check_finite=True)
+        reward = _check_reward(reward, check_finite=True, hint="EligibilityTraces takes finite rewards only (in "
+                               "training, a sign that the policy diverged: lower the learning rate)")
         elig = self._eligibilities(eligibility)
         lead = self.n_envs
         if lead is not None:
