@@ -10,8 +10,8 @@ import types
 import typing
 from typing import Any
 
-from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint
-from torchsga.experiment.config import PRESETS, SECTIONS, Config, ConfigError, check_flat, flatten, read_toml
+from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint, saved_config
+from torchsga.experiment.config import PRESETS, SECTIONS, Config, ConfigError, check_flat, read_toml
 
 __all__ = ["build_parser", "parse_config", "main"]
 
@@ -93,11 +93,15 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namesp
     resume = merged.get("resume", "")
     if resume:  # a setting that conflicts with the checkpoint's is refused when it is loaded
         saved = load_checkpoint(resume)
-        try:
-            base = flatten(saved["config"], source=f"checkpoint {resume}")
-        except (KeyError, AttributeError) as e:
-            raise CheckpointError(f"Checkpoint {resume} holds no valid configuration ({e})") from None
+        base = saved_config(saved, resume)
         base.pop("resume", None)
+        was = base.get("env", Config().env.id)
+        env = merged.get("env", was)  # checked first: the other settings of another env would not apply
+        mode = _mode(env, merged.get("mode", base.get("mode", "auto")))
+        if env != was or mode != saved.get("mode", mode):
+            raise CheckpointError(f"Checkpoint {resume} is of env {was!r} in {saved.get('mode')} mode, "
+                                  f"not of env {env!r} in {mode} mode: it resumes only as the run that wrote it "
+                                  "(leave out --env and --mode)")
     else:
         defaults = Config()
         env = merged.get("env", defaults.env.id)
@@ -133,3 +137,4 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(result.summary())
     return 0
+

@@ -15,9 +15,10 @@ class BinnedCurve:
 
     Memory is ``O(steps / bin_size * K)``: a 1,000,000-step run of 100 trials with 100-step bins
     keeps 10,000 x 100 float64 values (8 MB), on the CPU, in one buffer of ``capacity`` bins (grown
-    by doubling if a run goes past it). :meth:`values` and :meth:`state_dict` return views of that
-    buffer, not copies, so saving a checkpoint does not double the memory. Sums are float64, in
-    step order, so a resumed run reproduces the uninterrupted one bit for bit.
+    by doubling if a run goes past it). :meth:`values` returns a view of that buffer, not a copy;
+    :meth:`state_dict` a compact copy of the bins completed so far (``torch.save`` of a view writes
+    its whole storage: the preallocated bins too). Sums are float64, in step order, so a resumed run
+    reproduces the uninterrupted one bit for bit.
     """
 
     def __init__(self, bin_size: int, n_trials: int, device: torch.device | str | None = None,
@@ -90,7 +91,7 @@ class BinnedCurve:
 
     def state_dict(self) -> dict[str, Any]:
         _, full = self.values(include_partial=False)
-        return {"bin_size": self.bin_size, "bins": full, "acc": self._acc.clone(), "count": self._count}
+        return {"bin_size": self.bin_size, "bins": full.clone(), "acc": self._acc.clone(), "count": self._count}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state["bin_size"] != self.bin_size or state["acc"].shape != self._acc.shape:
@@ -178,12 +179,10 @@ class ScalarHistory:
         return self._store[: self._n, self.tags.index(tag)].clone()
 
     def state_dict(self) -> dict[str, Any]:
-        """Bounded, ``values`` is a view of the buffer's first rows, which nothing writes again
-        (appends go past them; thinning moves to a new buffer), so a checkpoint copies nothing;
-        unbounded, a copy (the growing buffer's unused rows are not saved)."""
-        values = self._store[: self._n]
-        return {"tags": list(self.tags), "values": values if self.max_records is not None else values.clone(),
-                "stride": self.stride, "offered": self._offered}
+        """``values``: a compact copy of the rows stored (``torch.save`` of a view of the buffer
+        would write its unused rows too)."""
+        return {"tags": list(self.tags), "values": self._store[: self._n].clone(), "stride": self.stride,
+                "offered": self._offered}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`'s output. A bounded history given more than ``max_records``

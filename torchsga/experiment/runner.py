@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from envs.protocol import next_obs_seen
-from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchsga.experiment.checkpoint import CheckpointError, check_like, load_checkpoint, save_checkpoint
 from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.curve import BinnedCurve, ScalarHistory
 from torchsga.experiment.episodes import EpisodeLog, first_step_reaching, per_env_curve
@@ -178,6 +178,7 @@ class Runner:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        check_like(state, {k: v for k, v in self.state_dict().items() if k in ("learner", "env", "obs", "log_acc", "fast")})
         self.learner.load_state_dict(state["learner"])
         self.env.load_state_dict(state["env"])
         self.curve.load_state_dict(state["curve"])
