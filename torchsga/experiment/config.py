@@ -326,6 +326,10 @@ class Config:
         if self.log.summary_window % self.log.curve_bin:
             raise ConfigError(f"Invalid summary_window value: {self.log.summary_window!r} (expected a multiple of "
                               f"curve_bin={self.log.curve_bin})")
+        name = self.log.run_name
+        if name and (not name.strip() or name.strip() in (".", "..") or any(c in name for c in "/\\\0")):
+            raise ConfigError(f"Invalid run_name value: {name!r} (expected a folder name: no '/' or '\\', not blank, "
+                              "'.' or '..'; the run folder goes under --logdir)")
         d = self.run.device
         if not (d in ("cpu", "auto") or d.startswith("cuda")):
             raise ConfigError(f"Invalid device value: {d!r} (expected cpu, cuda, cuda:N or auto)")
