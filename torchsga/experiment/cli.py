@@ -123,9 +123,13 @@ def main(argv: list[str] | None = None) -> int:
     if ns.experiment == "paper":
         from torchsga.experiment.paper import run_paper
 
-        run_paper(ns.out, base=config)
+        try:
+            run_paper(ns.out, base=config)
+        except ConfigError as e:
+            parser.error(str(e))
         return 0
     from torchsga.experiment.runner import RunInterrupted, run
+    from torchsga.optim import NonFiniteRewardError
 
     try:
         result = run(config)
@@ -135,6 +139,16 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, CheckpointError) as e:
         print(f"{parser.prog}: error: {e}", file=sys.stderr)
         return 2
+    except NonFiniteRewardError:
+        print(f"{parser.prog}: error: the run diverged: a reward is NaN or infinite (the policy's weights or actions "
+              f"overflowed); lower {_step_size(config)}", file=sys.stderr)
+        return 2
     print(result.summary())
     return 0
 
+
+def _step_size(config: Config) -> str:
+    """The flag of the learner's step size, with its value: what to lower when a run diverges."""
+    flag, value = {"sga": ("lr", config.sga.lr), "q": ("q-alpha", config.q.alpha),
+                   "jsj": ("jsj-increment", config.jsj.increment)}[config.run.learner]
+    return f"--{flag} (now {value:g})"

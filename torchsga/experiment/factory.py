@@ -84,6 +84,7 @@ def make_env(config: Config, device: torch.device) -> Any:
         if config.gymnasium:
             import gymnasium as gym
 
+            _check_render_mode(config.env.id, kwargs)
             wrappers = [_GymWindow(config.env.history, config.env.history_action)] if window else None
             try:
                 return envs.make(config.env.id, n, seed=seeds(config)["env"], dtype=dtype, wrappers=wrappers, **kwargs)
@@ -99,6 +100,25 @@ def make_env(config: Config, device: torch.device) -> Any:
 
         env = HistoryWindow(env, config.env.history, include_action=config.env.history_action)
     return env
+
+
+def _check_render_mode(env_id: str, kwargs: dict[str, Any]) -> None:
+    """``render_mode="human"`` of a Gymnasium env drawn with pygame (classic control, Box2D, toy
+    text) needs pygame: refuse up front rather than fail in the first ``reset``."""
+    import importlib.util
+
+    import gymnasium as gym
+
+    if kwargs.get("render_mode") != "human" or importlib.util.find_spec("pygame") is not None:
+        return
+    try:
+        entry = str(gym.spec(env_id).entry_point)
+    except gym.error.Error:
+        return  # an unknown id: make reports it
+    if any(f"gymnasium.envs.{kind}" in entry for kind in ("classic_control", "box2d", "toy_text")):
+        raise ConfigError(f"Invalid env_kwargs value: render_mode='human' ({env_id} "
+                          "draws its window with pygame, which is not installed: pip install pygame, or leave "
+                          "render_mode out: training needs no window)")
 
 
 class _GymWindow:

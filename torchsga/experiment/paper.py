@@ -21,6 +21,7 @@ from torch import Tensor
 
 from torchsga._primitives import categorical_sample
 from torchsga.experiment.config import Config, ConfigError
+from torchsga.experiment.preflight import check_folder
 from torchsga.experiment.runner import Runner
 from torchsga.stats import mean_ci, welch_ci
 
@@ -387,8 +388,9 @@ def run_paper(
     discrete_steps = discrete_steps or base.run.steps
     continuous_steps = continuous_steps or 3 * discrete_steps
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     runs = runs or paper_runs(discrete_steps, continuous_steps)
+    _check_paper(out, runs, base.log.curve_bin)
+    out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
     results: dict[str, RunCurves] = {}
     kept: dict[str, Runner] = {}
@@ -423,6 +425,20 @@ def run_paper(
 
 def _has_all(results: dict[str, RunCurves]) -> bool:
     return all(r.key in results for r in paper_runs())
+
+
+def _check_paper(out: Path, runs: list[PaperRun], curve_bin: int) -> None:
+    """Before anything runs: ``out`` can be a folder, and with every run of the report (whose claims
+    are then evaluated) each is long enough for the report's windows."""
+    check_folder(out, "out")
+    if not _has_all({r.key: None for r in runs}):
+        return
+    least = max(EARLY_STEPS, FINAL_STEPS, 5 * curve_bin)  # 5 bins: the smoothing of the plateau claims
+    short = min(runs, key=lambda r: r.steps)
+    if short.steps < least:
+        raise ConfigError(f"Invalid steps value: {short.steps:,} (the paper report compares the first {EARLY_STEPS:,} "
+                          f"and the last {FINAL_STEPS:,} steps of each run, and smooths over 5 bins of {curve_bin}: "
+                          f"--steps must be at least {least:,})")
 
 
 def _plot(path: Path, title: str, rcs: list[RunCurves]) -> Path:

@@ -35,6 +35,7 @@ from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.curve import BinnedCurve, ScalarHistory
 from torchsga.experiment.episodes import EpisodeLog, first_step_reaching, per_env_curve
 from torchsga.experiment.factory import make_env, make_learner, resolve_device, seeds
+from torchsga.experiment.preflight import check_run
 from torchsga.stats import mean_ci
 
 __all__ = ["Runner", "RunResult", "RunInterrupted", "run", "HISTORY_RECORDS"]
@@ -297,6 +298,7 @@ def run(
     ``run`` built itself is closed when it returns (``result.runner.env`` keeps its final state).
     """
     config.validate()
+    check_run(config, log=log)  # the log folder can be written, the buffers fit in memory
     resume = config.run.resume
     ckpt = load_checkpoint(resume, config) if resume else None
     runner = Runner(config, env)
