@@ -46,6 +46,11 @@ def _spaces(env: Crawler, action_type: str) -> tuple[spaces.Space, spaces.Space]
     return obs_space, act_space
 
 
+def _check_open(env: Any, what: str) -> None:
+    if env.crawler.closed:
+        raise RuntimeError(f"{type(env).__name__}.{what}() called after close(): make a new env")
+
+
 class CrawlerGymEnv(gymnasium.Env):
     """One crawler as a Gymnasium env (float32, CPU).
 
@@ -71,11 +76,13 @@ class CrawlerGymEnv(gymnasium.Env):
         self.render_mode = render_mode
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        _check_open(self, "reset")
         super().reset(seed=seed)
         obs, _ = self.crawler.reset(seed=seed)
         return obs[0].numpy().copy(), {}
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+        _check_open(self, "step")
         if not self.action_space.contains(action):
             raise ValueError(f"Invalid action value: {action!r} (expected an element of {self.action_space})")
         if isinstance(self.action_space, spaces.Discrete):
@@ -84,6 +91,10 @@ class CrawlerGymEnv(gymnasium.Env):
             act = torch.as_tensor(np.asarray(action, dtype=np.int64)).reshape(1, 2)
         obs, reward, terminated, truncated, _ = self.crawler.step(act)
         return obs[0].numpy().copy(), float(reward[0]), bool(terminated[0]), bool(truncated[0]), {}
+
+    def close(self) -> None:
+        self.crawler.close()
+        super().close()
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
@@ -124,11 +135,13 @@ class CrawlerVectorEnv(gymnasium.vector.VectorEnv):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         if seed is not None and not isinstance(seed, numbers.Integral):
             raise ValueError(f"Invalid seed value: {seed!r} (expected an int or None: one generator drives all envs)")
+        _check_open(self, "reset")
         super().reset(seed=seed)
         obs, _ = self.crawler.reset(seed=seed)
         return obs.numpy().copy(), {}
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        _check_open(self, "step")
         a = np.asarray(actions)
         if a.shape != self.action_space.shape or a.dtype.kind not in "biu":
             raise ValueError(
@@ -146,6 +159,9 @@ class CrawlerVectorEnv(gymnasium.vector.VectorEnv):
                 final_obs[i], final_info[i] = info["final_obs"][i].numpy().copy(), {}
             infos = {"final_obs": final_obs, "_final_obs": done.copy(), "final_info": final_info, "_final_info": done.copy()}
         return obs.numpy().copy(), reward.numpy().astype(np.float64), terminated.numpy().copy(), done.copy(), infos
+
+    def close_extras(self, **kwargs: Any) -> None:
+        self.crawler.close()
 
 
 class HistoryWindowGym(gymnasium.Wrapper):
