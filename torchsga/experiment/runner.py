@@ -30,11 +30,12 @@ import torch
 from torch import Tensor
 
 from envs.protocol import next_obs_seen
-from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchsga.experiment.checkpoint import CheckpointError, check_like, load_checkpoint, save_checkpoint
 from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.curve import BinnedCurve, ScalarHistory
 from torchsga.experiment.episodes import EpisodeLog, first_step_reaching, per_env_curve
 from torchsga.experiment.factory import make_env, make_learner, resolve_device, seeds
+from torchsga.experiment.preflight import check_run
 from torchsga.experiment.rundir import RunLock, claim_run_dir
 from torchsga.stats import mean_ci
 
@@ -193,6 +194,7 @@ class Runner:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        check_like(state, {k: v for k, v in self.state_dict().items() if k in ("learner", "env", "obs", "log_acc", "fast")})
         self.learner.load_state_dict(state["learner"])
         self.env.load_state_dict(state["env"])
         self.curve.load_state_dict(state["curve"])
@@ -315,6 +317,7 @@ def run(
     ``run`` built itself is closed when it returns (``result.runner.env`` keeps its final state).
     """
     config.validate()
+    check_run(config, log=log)  # the log folder can be written, the buffers fit in memory
     resume = config.run.resume
     ckpt = load_checkpoint(resume, config) if resume else None
     runner = Runner(config, env)
