@@ -220,6 +220,19 @@ def test_resume_from_a_different_configuration_is_refused(tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "a" / "r").iterdir()) == before
 
 
+def test_resume_refuses_a_logdir_or_run_name_it_would_not_use(tmp_path, capsys):
+    assert main(["--logdir", str(tmp_path / "a"), "--run-name", "r", *FAST]) == 0
+    ckpt = str(tmp_path / "a" / "r" / "checkpoint.pt")
+    for extra in (["--logdir", str(tmp_path / "elsewhere")], ["--run-name", "other"]):
+        with pytest.raises(SystemExit) as info:
+            main(["--resume", ckpt, "--steps", "400", "--no-progress", *extra])
+        assert info.value.code == 2
+        assert re.search(r"continues the run in its own folder .*/a/r; --(logdir|run-name) .* would not be used",
+                         capsys.readouterr().err)
+    assert not (tmp_path / "elsewhere").exists()
+    assert main(["--resume", ckpt, "--steps", "400", "--no-progress", "--run-name", "r"]) == 0  # the same folder
+
+
 def test_corrupt_and_foreign_checkpoints_get_clear_errors(tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint at all")

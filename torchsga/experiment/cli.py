@@ -8,6 +8,7 @@ import dataclasses
 import sys
 import types
 import typing
+from pathlib import Path
 from typing import Any
 
 from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint, saved_config
@@ -102,12 +103,24 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namesp
             raise CheckpointError(f"Checkpoint {resume} is of env {was!r} in {saved.get('mode')} mode, "
                                   f"not of env {env!r} in {mode} mode: it resumes only as the run that wrote it "
                                   "(leave out --env and --mode)")
+        _check_resume_folder(resume, merged)
     else:
         defaults = Config()
         env = merged.get("env", defaults.env.id)
         mode = _mode(env, merged.get("mode", defaults.run.mode))
         base = {k: v for k, v in PRESETS.get((env, mode), {}).items() if k not in merged}
     return Config().replace(**{**base, **merged}), ns
+
+
+def _check_resume_folder(resume: str, merged: dict[str, Any]) -> None:
+    """A resumed run continues in its checkpoint's folder: a --logdir or --run-name naming another is an
+    error rather than silently ignored."""
+    folder = Path(resume).resolve().parent
+    logdir, name = merged.get("logdir"), merged.get("run_name")
+    if (logdir is not None and Path(logdir).resolve() != folder.parent) or (name and name != folder.name):
+        given = " and ".join(f"--{k.replace('_', '-')} {v!r}" for k, v in (("logdir", logdir), ("run_name", name)) if v)
+        raise ConfigError(f"Invalid resume value: {resume!r} continues the run in its own folder {folder}; {given} "
+                          "would not be used: leave it out")
 
 
 def main(argv: list[str] | None = None) -> int:
