@@ -94,6 +94,11 @@ def is_gymnasium_id(env_id: str) -> bool:
 def spec(env_id: str) -> EnvSpec:
     name = _split(env_id)
     if name not in _REGISTRY:
+        try:
+            import gymnasium  # noqa: F401
+        except ImportError:
+            raise ValueError(f"Invalid env value: {env_id!r} (not a registered tensor env: {', '.join(registered_ids())}; "
+                             "Gymnasium ids need gymnasium: pip install 'torchsga[gym]')") from None
         raise ValueError(f"Invalid env value: {env_id!r} (not a registered tensor env: {', '.join(registered_ids())}; "
                          "nor a Gymnasium id)")
     return _REGISTRY[name]

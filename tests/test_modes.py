@@ -111,3 +111,29 @@ def test_a_run_and_a_resume_leave_the_global_rngs_alone(tmp_path, flags):
     run(cfg.replace(resume=str(info.value.checkpoint)))
     assert torch.equal(torch.get_rng_state(), torch_before)
     assert np.array_equal(np.random.get_state()[1], np_before)
+
+
+def test_a_users_env_object_is_named_as_itself_and_not_run_as_the_crawler():
+    env = envs.make("aliased-cycle", 10, seed=0)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "fast path not used" warning: nothing asked for it
+        result = run(Config.from_flat(trials=10, steps=200, summary_window=100), env=env, log=False)
+    assert result.runner.path == "general" and "on POMDPEnv, 10 trials" in result.summary()
+
+
+def test_env_kwargs_may_not_shadow_the_crawler_settings():
+    with pytest.raises(ConfigError, match=r"Invalid env_kwargs value: 'observation=8' \(sets observation, which the "
+                                          r"crawler takes from --observation\)"):
+        run(Config.from_flat(env_kwargs="observation=8", steps=10), log=False)
+
+
+def test_a_trial_reaches_the_target_only_over_a_full_window_of_episodes():
+    from torchsga.experiment.episodes import EpisodeLog, per_env_curve
+
+    log = EpisodeLog(2)
+    log.add(torch.tensor([500.0, 1.0]), torch.tensor([True, False]), step=1)  # one 500-step-long episode
+    at = torch.tensor([1.0])
+    assert per_env_curve(log, "return", at)[0, 0] == 500.0  # the curve: the mean of the episodes so far
+    assert per_env_curve(log, "return", at, min_count=100)[0, 0].isnan()  # "reached": needs 100 of them

@@ -97,7 +97,7 @@ class RunConfig:
     dtype: str = _f("float32", "floating dtype: float32 or float64", choices=("float32", "float64"))
     fast: bool = _f(True, "trials mode on the crawler, CPU: step learner and crawler through the fused C kernel "
                     "(torchsga.fast) when it applies; --no-fast forces the general path", mode="trials")
-    threads: int = _f(0, "torch (and fused-kernel) threads for the run; 0 keeps torch's default", "int>=0")
+    threads: int = _f(0, "threads: train.py sets torch's thread count to it, run() passes it to the fused kernel; 0 keeps torch's default", "int>=0")
     resume: str = _f("", "checkpoint to resume from (same configuration; --steps may grow)")
 
 

@@ -87,10 +87,11 @@ def first_step_reaching(episodes: ScalarHistory, target: float, window: int = 10
     return None if hit.numel() == 0 else int(steps[int(hit[0])])
 
 
-def per_env_curve(log: EpisodeLog, column: str, at: Tensor, window: int = 100) -> Tensor:
-    """``[len(at), N]``: each environment's mean ``column`` over its last ``window`` episodes that had
-    ended by each step of ``at`` (NaN before its first) -- the per-trial learning curve of an
-    episodic task, whose mean and band across trials is the usual "N seeds" plot."""
+def per_env_curve(log: EpisodeLog, column: str, at: Tensor, window: int = 100, min_count: int = 1) -> Tensor:
+    """``[len(at), N]``: each environment's mean ``column`` over its last ``window`` episodes (fewer
+    early on) that had ended by each step of ``at``, NaN where fewer than ``min_count`` had -- the
+    per-trial learning curve of an episodic task, whose mean and band across trials is the usual
+    "N seeds" plot."""
     out = torch.full((at.numel(), log.num_envs), float("nan"), dtype=torch.float64)
     if not len(log):
         return out
@@ -103,6 +104,6 @@ def per_env_curve(log: EpisodeLog, column: str, at: Tensor, window: int = 100) -
         csum = torch.cat([torch.zeros(1, dtype=torch.float64), v.cumsum(0)])
         n = torch.searchsorted(s, at.double(), right=True)  # episodes ended by each step
         lo = (n - window).clamp(min=0)
-        ok = n > 0
+        ok = n >= max(1, min_count)
         out[ok, i] = ((csum[n] - csum[lo]) / (n - lo).clamp(min=1))[ok]
     return out

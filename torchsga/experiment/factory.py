@@ -8,12 +8,13 @@ paper report's streams); in shared mode three independent streams come from
 from __future__ import annotations
 
 import ast
+import dataclasses
 from typing import Any
 
 import numpy as np
 import torch
 
-from torchsga.experiment.config import Config, ConfigError
+from torchsga.experiment.config import Config, ConfigError, CrawlerConfig
 from torchsga.learners import Learner
 
 __all__ = ["resolve_device", "make_env", "make_learner", "parse_kwargs", "seeds"]
@@ -78,6 +79,11 @@ def make_env(config: Config, device: torch.device) -> Any:
     dtype = getattr(torch, config.run.dtype)
     window = config.env.history > 1 or config.env.history_action
     if config.env.id == "crawler":
+        shadowed = sorted(set(kwargs) & {f.name for f in dataclasses.fields(CrawlerConfig)})
+        if shadowed:
+            flags = ", ".join(f"--{k.replace('_', '-')}" for k in shadowed)
+            raise ConfigError(f"Invalid env_kwargs value: {config.env.kwargs!r} (sets {', '.join(shadowed)}, which the "
+                              f"crawler takes from {flags})")
         c = config.crawler
         kwargs = {"observation": c.observation, "noise_std": c.noise_std, "substeps": c.substeps, **kwargs}
     try:

@@ -83,17 +83,21 @@ class Runner:
         self.device = torch.device("cpu") if config.gymnasium else resolve_device(config.run.device)
         n = config.run.trials if self.mode == "trials" else config.shared.num_envs
         self.env = make_env(config, self.device) if env is None else env
+        self._given_env = env is not None
         try:
-            if self.env.num_envs != n:
-                what = "trials" if self.mode == "trials" else "num_envs"
-                raise ConfigError(f"Invalid {what} value: {n} (the environment has num_envs={self.env.num_envs})")
-            if env is not None:
-                self.device = torch.device(env.device)
-            self.learner = make_learner(config, self.env, self.device)
+            self._build(config, env, n)
         except BaseException:
             if env is None:  # ours to close
                 self.env.close()
             raise
+
+    def _build(self, config: Config, env: Any, n: int) -> None:
+        if self.env.num_envs != n:
+            what = "trials" if self.mode == "trials" else "num_envs"
+            raise ConfigError(f"Invalid {what} value: {n} (the environment has num_envs={self.env.num_envs})")
+        if env is not None:
+            self.device = torch.device(env.device)
+        self.learner = make_learner(config, self.env, self.device)
         self.obs, _ = self.env.reset()
         self.step = 0  # vector steps: every environment steps once in each
         N = self.env.num_envs
@@ -110,7 +114,7 @@ class Runner:
         self.engine = None
         self.path = "general"
         self.path_note = "autograd policy + SGAOptimizer" if config.run.learner == "sga" else "tensor ops"
-        if self.mode == "trials" and config.run.fast and config.env.id == "crawler":
+        if self.mode == "trials" and config.run.fast and self.crawler:
             from torchsga.fast import NotApplicable, fused_engine
 
             try:
@@ -119,6 +123,22 @@ class Runner:
             except NotApplicable as e:
                 self.path_note = f"fast path not used: {e}"
                 warnings.warn(f"torchsga: {self.path_note}; running the general path", stacklevel=2)
+
+    @property
+    def crawler(self) -> bool:
+        """Whether the environment is the crawler (or a history window over it)."""
+        from envs import Crawler
+
+        return isinstance(getattr(self.env, "env", self.env), Crawler)
+
+    @property
+    def label(self) -> str:
+        """What the summary calls the environment: ``the crawler, cells16``, an id, or a user env's class."""
+        if self.crawler:
+            return f"the crawler, {self.config.obs_label}"
+        if self._given_env:
+            return str(getattr(self.env, "id", None) or type(self.env).__name__)
+        return self.config.obs_label
 
     @property
     def steps_done(self) -> int:
@@ -243,7 +263,7 @@ class RunResult:
         where = f" | {self.run_dir}" if self.run_dir is not None else ""
         if self.files:
             where += " (" + ", ".join(p.name for p in self.files.values()) + ")"
-        on = f"the crawler, {c.obs_label}" if c.env.id == "crawler" else c.obs_label
+        on = r.label
         N = r.env.num_envs
         size = (f"{N} trials x {r.steps_done:,} steps" if r.mode == "trials"
                 else f"{N} envs x {r.steps_done:,} env steps (shared policy)")
@@ -289,7 +309,8 @@ def _result(config: Config, runner: Runner, wall: float, run_dir: Path | None, h
         seen = final[~final.isnan()]
         mean, half = mean_ci(seen) if seen.numel() else (float("nan"), float("nan"))
         if config.log.target_return:
-            reached = per_env_curve(runner.episodes, config.log.report, steps.double()) >= config.log.target_return
+            means = per_env_curve(runner.episodes, config.log.report, steps.double(), min_count=100)  # as shared mode
+            reached = means >= config.log.target_return
             reaching = int(reached.any(0).sum())
     return RunResult(config, runner, steps, curve, final, mean, half, wall, run_dir, history, episodic=episodic,
                      window=window, first_hit=first_hit, trials_reaching=reaching)
@@ -420,6 +441,12 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                     raise KeyboardInterrupt
         except KeyboardInterrupt:  # a signal at a step boundary, a second one at once, or on_interval's
             _interrupted(runner.steps_done, ckpt_path, signals, checkpoint, bar, logger)
+        except BaseException:  # any other error (a diverged run, an env's): what was logged is flushed and kept
+            if bar is not None:
+                bar.close()
+            if logger is not None:
+                logger.close()
+            raise
     wall = time.perf_counter() - t_start
     if bar is not None:
         bar.close()
@@ -530,7 +557,7 @@ def _write_files(result: RunResult, run_dir: Path, logger: Any) -> None:
         curve = per_env_curve(runner.episodes, c.log.report, result.steps.double())
         full = ~curve.isnan().any(1)  # the steps by which every trial has ended an episode
         steps, curve, column = result.steps[full], curve[full], f"mean_{c.log.report}_100"
-        ylabel = f"episode {c.log.report}, mean of each trial's last 100"
+        ylabel = f"episode {c.log.report}, mean of each trial's last (up to) 100"
     else:
         steps, curve, column, ylabel = result.steps, result.curve, "mean_reward", "mean reward per step"
     result.files["curve_csv"] = _write_curve_csv(run_dir / "curve.csv", steps, curve, column)
