@@ -22,11 +22,11 @@ class EpisodeLog:
         self._length = torch.zeros(num_envs, dtype=torch.int64, device=device)
         self.episodes = ScalarHistory(capacity=1024)
 
-    def add(self, reward: Tensor, done: Tensor, step: int) -> None:
-        """One step's rewards ``[N]`` and episode ends ``[N]`` bool."""
+    def add(self, reward: Tensor, done: Tensor | None, step: int) -> None:
+        """One step's rewards ``[N]`` and episode ends ``[N]`` bool (``None``: none ended)."""
         self._return += reward
         self._length += 1
-        if bool(done.any()):
+        if done is not None and bool(done.any()):
             for i in done.nonzero().flatten().tolist():
                 self.episodes.append({"step": float(step), "env": float(i), "return": float(self._return[i]),
                                       "length": float(self._length[i])})

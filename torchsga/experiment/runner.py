@@ -165,7 +165,8 @@ class Runner:
             curve.add(reward)
             acc.add_(reward)
             self.step += 1
-            episodes.add(reward, terminated | truncated, self.steps_done)
+            # the protocol puts final_obs in info whenever an episode ended: no device sync on other steps
+            episodes.add(reward, (terminated | truncated) if "final_obs" in info else None, self.steps_done)
             obs = next_obs
         self.obs = obs
         self._log_count += n
