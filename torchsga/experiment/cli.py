@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint, saved_config
-from torchsga.experiment.config import PRESETS, SECTIONS, Config, ConfigError, check_flat, read_toml
+from torchsga.experiment.config import PRESETS, SECTIONS, Config, ConfigError, check_flat, read_toml, resolve_mode
 
 __all__ = ["build_parser", "parse_config", "main"]
 
@@ -70,17 +70,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _mode(env: str, mode: str) -> str:
-    if mode != "auto":
-        return mode
-    from envs.registry import is_gymnasium_id
-
-    try:
-        return "shared" if is_gymnasium_id(env) else "trials"
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-
-
 def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namespace]:
     """Defaults (or, with ``--resume``, the checkpoint's settings), then the preset of the env and
     mode for the settings not given, then the TOML file, then the flags; raises ConfigError on a
@@ -98,7 +87,7 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namesp
         base.pop("resume", None)
         was = base.get("env", Config().env.id)
         env = merged.get("env", was)  # checked first: the other settings of another env would not apply
-        mode = _mode(env, merged.get("mode", base.get("mode", "auto")))
+        mode = resolve_mode(env, merged.get("mode", base.get("mode", "auto")))
         if env != was or mode != saved.get("mode", mode):
             raise CheckpointError(f"Checkpoint {resume} is of env {was!r} in {saved.get('mode')} mode, "
                                   f"not of env {env!r} in {mode} mode: it resumes only as the run that wrote it "
@@ -107,7 +96,7 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namesp
     else:
         defaults = Config()
         env = merged.get("env", defaults.env.id)
-        mode = _mode(env, merged.get("mode", defaults.run.mode))
+        mode = resolve_mode(env, merged.get("mode", defaults.run.mode))
         base = {k: v for k, v in PRESETS.get((env, mode), {}).items() if k not in merged}
     return Config().replace(**{**base, **merged}), ns
 

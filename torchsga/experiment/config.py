@@ -265,19 +265,12 @@ class Config:
     @property
     def gymnasium(self) -> bool:
         """Whether ``env.id`` is a Gymnasium id (not a registered tensor env)."""
-        from envs.registry import is_gymnasium_id
-
-        try:
-            return is_gymnasium_id(self.env.id)
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
+        return _is_gymnasium(self.env.id)
 
     @property
     def mode(self) -> str:
         """``trials`` or ``shared`` (``auto`` resolved: shared on Gymnasium ids, trials on tensor envs)."""
-        if self.run.mode != "auto":
-            return self.run.mode
-        return "shared" if self.gymnasium else "trials"
+        return resolve_mode(self.env.id, self.run.mode)
 
     @property
     def hidden(self) -> tuple[int, ...]:
@@ -359,6 +352,22 @@ class Config:
             value = getattr(getattr(self, section), f.name)
             if value != f.default:
                 raise ConfigError(f"Invalid {key} value: {value!r} ({why}: leave it at its default {f.default!r})")
+
+
+def _is_gymnasium(env_id: str) -> bool:
+    from envs.registry import is_gymnasium_id
+
+    try:
+        return is_gymnasium_id(env_id)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def resolve_mode(env_id: str, mode: str) -> str:
+    """``mode`` with ``auto`` resolved for ``env_id``: shared on Gymnasium ids, trials on tensor envs."""
+    if mode != "auto":
+        return mode
+    return "shared" if _is_gymnasium(env_id) else "trials"
 
 
 def _inapplicable(config: Config) -> list[tuple[str, tuple[str, dataclasses.Field], str]]:
