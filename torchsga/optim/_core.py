@@ -11,8 +11,13 @@ r"""The SGA update written once: trace decay, subnormal flush, baseline and dire
   float64 and rounded to the mean's dtype: the kernel's rule.
 * :func:`sga_direction`: :math:`D \leftarrow \gamma D` (entries below the dtype's smallest normal
   flushed to 0), :math:`D \leftarrow D + e`, and the direction :math:`D\,((1-\gamma)(r-b))`, formed
-  once; the optimizer ascends ``p.add_(d, alpha=lr)``, ``EligibilityTraces`` writes ``p.grad = -d``
-  and ``SGD(lr)`` does ``p.add_(-d, alpha=-lr)``: the same bits.
+  once; the optimizer ascends ``p.add_(d, alpha=lr)`` (:func:`ascend_`), ``EligibilityTraces``
+  writes ``p.grad = -d`` and ``SGD(lr)`` does ``p.add_(-d, alpha=-lr)``: the same bits.
+
+``lr``, ``gamma`` and a constant ``baseline`` are each a number or a float64 ``[K]`` tensor, one
+value per agent along the first dimension of every parameter (:mod:`torchsga._per_agent`); the
+same expressions serve both, and agent ``k`` of a ``[K]`` setting gets the bits of a run with the
+numbers ``lr[k]``, ``gamma[k]``, ``baseline[k]``.
 """
 
 from __future__ import annotations
@@ -21,6 +26,8 @@ from typing import Any
 
 import torch
 from torch import Tensor
+
+from torchsga._per_agent import PerAgent, add_scaled_, per_agent
 
 Reward = float | int | Tensor
 
@@ -35,10 +42,11 @@ def agent_view(x: Tensor, like: Tensor) -> Tensor:
     return x.view(x.shape[0], *([1] * (like.ndim - 1)))
 
 
-def advantage(reward: Reward, baseline: float | Tensor, like: Tensor, valid: Tensor | None = None) -> float | Tensor:
-    """``reward - baseline`` for a constant baseline: a Python float for numbers, else a tensor
-    shaped like the reward in ``like``'s dtype; 0 where ``valid`` is False."""
-    if not isinstance(reward, Tensor) and not isinstance(baseline, Tensor) and valid is None:
+def advantage(reward: Reward, baseline: PerAgent, like: Tensor, valid: Tensor | None = None) -> float | Tensor:
+    """``reward - baseline`` for a constant baseline: in float64 for a number reward (a Python float,
+    or a float64 ``[K]`` tensor for a ``[K]`` baseline), else a tensor shaped like the reward (and
+    the baseline) in ``like``'s dtype; 0 where ``valid`` is False."""
+    if not isinstance(reward, Tensor) and valid is None:
         return reward - baseline
     adv = torch.as_tensor(reward, dtype=like.dtype, device=like.device) - torch.as_tensor(
         baseline, dtype=like.dtype, device=like.device
@@ -79,22 +87,29 @@ def running_advantage(state: dict[str, Any], reward: Reward, like: Tensor, valid
     return adv
 
 
-def sga_direction(trace: Tensor, eligibility: Tensor | None, adv: float | Tensor, *, gamma: float,
+def sga_direction(trace: Tensor, eligibility: Tensor | None, adv: float | Tensor, *, gamma: PerAgent,
                   flush_subnormals: bool = True, valid: Tensor | None = None) -> Tensor:
     r"""Fold one eligibility into ``trace`` in place and return the ascent direction
-    :math:`D\,((1-\gamma)\,\mathrm{adv})` (without ``lr``); a ``[K]`` ``adv`` scales the trace's first
-    dimension (agents or environments), in the trace's dtype.
+    :math:`D\,((1-\gamma)\,\mathrm{adv})` (without ``lr``); a ``[K]`` ``adv`` or ``gamma`` scales the
+    trace's first dimension (agents or environments). The factor :math:`(1-\gamma)\,\mathrm{adv}` is
+    formed in ``adv``'s dtype (float64 for numbers), then rounded to the trace's.
 
     :math:`D \leftarrow \gamma D`, flushed where subnormal (float32/16, bfloat16; NaN and inf pass
     through); then :math:`D \leftarrow D + e`, with ``e`` 0 where it is ``None`` and, with ``valid``
     (a bool tensor along the trace's first dimension), 0 in the entries that are not valid.
     """
-    trace.mul_(gamma)
+    trace.mul_(per_agent(gamma, trace))
     if flush_subnormals and trace.dtype in FLUSHED:
         # |D| <= smallest normal -> 0, in place and in one pass
         torch.hardshrink(trace, torch.finfo(trace.dtype).tiny, out=trace)
     if eligibility is not None:
         trace.add_(eligibility if valid is None else eligibility * agent_view(valid.to(eligibility.dtype), eligibility))
-    if isinstance(adv, Tensor):
-        adv = agent_view(adv.to(trace.dtype), trace)
-    return trace * ((1.0 - gamma) * adv)
+    factor = (1.0 - gamma) * adv if not isinstance(adv, Tensor) else adv * per_agent(1.0 - gamma, adv)
+    if isinstance(factor, Tensor):
+        factor = agent_view(factor.to(trace.dtype), trace)
+    return trace * factor
+
+
+def ascend_(p: Tensor, direction: Tensor, lr: PerAgent) -> None:
+    """``p += lr * direction`` in place, ``lr`` a number or ``[K]`` (:func:`torchsga._per_agent.add_scaled_`)."""
+    add_scaled_(p, direction, lr)

@@ -10,8 +10,9 @@ import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
+from torchsga._per_agent import PerAgent, check_agent_dim, check_per_agent
 from torchsga._primitives import is_real
-from torchsga.optim._core import advantage, agent_view, running_advantage, sga_direction
+from torchsga.optim._core import advantage, agent_view, ascend_, running_advantage, sga_direction
 
 __all__ = ["SGAOptimizer", "sga", "NonFiniteRewardError"]
 
@@ -60,11 +61,13 @@ class SGAOptimizer(Optimizer):
     Args:
         params: iterable of parameters or of dicts defining parameter groups; ``lr``, ``gamma``,
             ``baseline`` and ``allow_nonfinite`` may differ per group.
-        lr: learning rate :math:`\alpha \ge 0` (the paper's 0.4).
+        lr: learning rate :math:`\alpha \ge 0` (the paper's 0.4); a number, or a ``[K]`` tensor
+            for ``K`` agents stacked on the first dimension of every parameter of the group (agent
+            ``k`` uses ``lr[k]``: a whole sweep of settings as one batch).
         gamma: trace discount :math:`0 \le \gamma < 1`; also the discount of the values whose
-            gradient the update follows (Theorem 1).
-        baseline: the reinforcement baseline :math:`b`, a finite number (the paper's 0.01), or
-            ``"running"``: :math:`b` is then the mean of the rewards of all *earlier* steps
+            gradient the update follows (Theorem 1). A number or a ``[K]`` tensor, as ``lr``.
+        baseline: the reinforcement baseline :math:`b`, a finite number (the paper's 0.01), a
+            ``[K]`` tensor of them (one per agent, as ``lr``), or ``"running"``: :math:`b` is then the mean of the rewards of all *earlier* steps
             (0 before the first reward), one mean per agent when rewards come as a ``[K]`` tensor.
             It lives in ``self.state[p]["reward_mean"]`` (in the parameter's dtype) and
             ``["reward_count"]`` (an ``int``); the rule, shared with
@@ -88,6 +91,19 @@ class SGAOptimizer(Optimizer):
           every parameter (e.g. :class:`torchsga.policies.BernoulliPolicy` with ``n_agents=K``);
           agent ``k``'s slice of every parameter is scaled by ``reward[k]``.
 
+    Per-agent hyperparameters (``[K]`` tensors):
+        * each entry is checked like a number (the message names the index: ``Invalid lr value:
+          lr[3] = -0.1 (expected a finite number >= 0)``); the tensor must be 1-d and floating, on
+          the device of the group's parameters, and every parameter of the group must have ``K``
+          on its first dimension. The group keeps a float64 copy, so ``state_dict()`` holds
+          tensors (``torch.load(weights_only=True)`` reads it) and :meth:`load_state_dict` checks
+          them again and moves them to the parameters' device.
+        * agent ``k`` of a ``[K]`` setting computes the same bits as agent ``k`` of a run whose
+          setting is the number ``lr[k]`` (``gamma[k]``, ``baseline[k]``): the entries are rounded
+          to the parameter's dtype as torch rounds a number (:mod:`torchsga._per_agent`).
+        * a tensor written into ``param_groups`` later is checked at :meth:`step` for its shape and
+          device, not entry by entry (numbers are checked at every step, as before).
+
     Notes:
         * A parameter whose ``grad`` is ``None`` contributes zero eligibility at that step: its
           trace still decays (:math:`D \leftarrow \gamma D`) and its update along the decayed
@@ -105,15 +121,16 @@ class SGAOptimizer(Optimizer):
     def __init__(
         self,
         params: Iterable[Tensor] | Iterable[dict[str, Any]],
-        lr: float = 0.4,
-        gamma: float = 0.9,
-        baseline: float | str = 0.01,
+        lr: PerAgent = 0.4,
+        gamma: PerAgent = 0.9,
+        baseline: PerAgent | str = 0.01,
         *,
         allow_nonfinite: bool = False,
         flush_subnormals: bool = True,
     ) -> None:
-        _check_hyperparameters(lr=lr, gamma=gamma, baseline=baseline, allow_nonfinite=allow_nonfinite,
-                               flush_subnormals=flush_subnormals)
+        checked = _check_hyperparameters(lr=lr, gamma=gamma, baseline=baseline, allow_nonfinite=allow_nonfinite,
+                                         flush_subnormals=flush_subnormals)
+        lr, gamma, baseline = checked["lr"], checked["gamma"], checked["baseline"]
         if isinstance(params, Tensor):
             raise TypeError(
                 "params argument given to SGAOptimizer should be an iterable of Tensors or dicts, "
@@ -124,7 +141,7 @@ class SGAOptimizer(Optimizer):
             raise ValueError("SGAOptimizer got an empty parameter list (params=[]): pass module.parameters()")
         for group in params:
             if isinstance(group, dict):
-                _check_hyperparameters(**{k: v for k, v in group.items() if k in _HYPERPARAMETERS})
+                group.update(_check_hyperparameters(**{k: v for k, v in group.items() if k in _HYPERPARAMETERS}))
         defaults = dict(lr=lr, gamma=gamma, baseline=baseline, allow_nonfinite=allow_nonfinite,
                         flush_subnormals=flush_subnormals)
         super().__init__(params, defaults)
@@ -137,11 +154,19 @@ class SGAOptimizer(Optimizer):
             group.setdefault("flush_subnormals", True)
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
-        _check_hyperparameters(**{k: v for k, v in param_group.items() if k in _HYPERPARAMETERS})
+        if isinstance(param_group, dict):
+            param_group.update(_check_hyperparameters(**{k: v for k, v in param_group.items() if k in _HYPERPARAMETERS}))
         params = param_group.get("params") if isinstance(param_group, dict) else None
         if params is not None and not isinstance(params, set):  # a set: torch's TypeError
             param_group["params"] = params = [params] if isinstance(params, Tensor) else list(params)  # read once
             _check_unique(self.param_groups, params)
+            gi = len(self.param_groups)
+            for arg in ("lr", "gamma", "baseline"):
+                value = param_group.get(arg, self.defaults.get(arg))
+                for pi, p in enumerate(params):
+                    tensor = p[1] if isinstance(p, tuple) and len(p) == 2 else p  # (name, tensor) pairs
+                    if isinstance(tensor, Tensor):
+                        check_agent_dim(arg, value, tensor, f"parameter {pi} of group {gi}")
         super().add_param_group(param_group)
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -150,6 +175,11 @@ class SGAOptimizer(Optimizer):
         before anything changes, not at the next step."""
         _check_sga_state(state_dict, self.param_groups)
         super().load_state_dict(state_dict)
+        for group in self.param_groups:  # tensor hyperparameters: float64 copies on the parameters' device
+            device = group["params"][0].device if group["params"] else None
+            for arg in ("lr", "gamma", "baseline"):
+                if isinstance(group.get(arg), Tensor):
+                    group[arg] = group[arg].to(device=device, dtype=torch.float64, copy=True)
 
     @torch.no_grad()
     def step(self, closure: Callable[[], Any] | None = None, *, reward: Reward | None = None) -> Any:
@@ -186,8 +216,9 @@ class SGAOptimizer(Optimizer):
                 if p.grad is not None and p.grad.is_sparse:
                     raise RuntimeError("SGAOptimizer does not support sparse gradients")
                 _check_agent_dim(reward, p, f"parameter {pi} of group {gi}")
+                _check_per_agent_fits(group, p, f"parameter {pi} of group {gi}")
                 state = self.state[p]
-                if group["baseline"] == "running":
+                if isinstance(group["baseline"], str):  # "running"
                     mean = state.get("reward_mean")
                     shape = reward.shape if isinstance(reward, Tensor) else torch.Size()
                     if mean is not None and mean.shape != shape:
@@ -206,11 +237,13 @@ class SGAOptimizer(Optimizer):
             for i, p in enumerate(params):
                 if traces[i] is None:
                     traces[i] = self.state[p]["trace"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-            running = group["baseline"] == "running"
-            # the reward was checked for every group above, before any state changed
-            sga(params, grads, traces, reward=reward, lr=group["lr"], gamma=group["gamma"],
-                baseline=group["baseline"], running_states=stats if running else None,
-                flush_subnormals=group["flush_subnormals"], allow_nonfinite=True)
+            running = isinstance(group["baseline"], str)  # "running"
+            # the reward was checked for every group above, before any state changed; the group's
+            # numbers are checked again (cheap), its tensors were checked entry by entry on entry
+            _sga(params, grads, traces, reward=reward, lr=group["lr"], gamma=group["gamma"],
+                 baseline=group["baseline"], running_states=stats if running else None,
+                 flush_subnormals=group["flush_subnormals"], allow_nonfinite=True,
+                 check_entries=False)
 
     @torch.no_grad()
     def reset_traces(self, mask: Tensor | None = None) -> None:
@@ -246,9 +279,9 @@ def sga(
     traces: Sequence[Tensor],
     *,
     reward: Reward,
-    lr: float,
-    gamma: float,
-    baseline: float | Tensor | str = 0.0,
+    lr: PerAgent,
+    gamma: PerAgent,
+    baseline: PerAgent | str = 0.0,
     running_states: Sequence[dict[str, Any]] | None = None,
     flush_subnormals: bool = True,
     allow_nonfinite: bool = False,
@@ -256,9 +289,11 @@ def sga(
     r"""Functional form of :class:`SGAOptimizer`: one in-place step on ``params`` and ``traces``.
 
     For each tensor, :math:`D \leftarrow g + \gamma D` (``g`` = 0 where the grad is ``None``) and
-    :math:`W \leftarrow W + \mathrm{lr}(1-\gamma)(r - b) D`. ``reward`` (and a tensor ``baseline``)
-    may be a ``[K]`` tensor applied along the first dimension of every parameter. ``traces``
-    must be tensors shaped like ``params`` (start from ``torch.zeros_like``).
+    :math:`W \leftarrow W + \mathrm{lr}(1-\gamma)(r - b) D`. ``reward`` may be a ``[K]`` tensor
+    applied along the first dimension of every parameter, and so may ``lr``, ``gamma`` and a
+    constant ``baseline`` (one value per agent; each entry is checked, every parameter must have
+    ``K`` on its first dimension). ``traces`` must be tensors shaped like ``params`` (start from
+    ``torch.zeros_like``).
 
     ``baseline="running"``: :math:`b` is the mean of the earlier rewards, kept in
     ``running_states``, one dict per parameter (``SGAOptimizer`` passes ``self.state[p]``; start
@@ -266,7 +301,21 @@ def sga(
     parameter's dtype, and ``"reward_count"``, an ``int``. ``allow_nonfinite`` skips the check that
     the reward is finite (and its device synchronization).
     """
-    _check_hyperparameters(lr=lr, gamma=gamma, baseline=baseline if not isinstance(baseline, Tensor) else 0.0)
+    _sga(params, grads, traces, reward=reward, lr=lr, gamma=gamma, baseline=baseline, running_states=running_states,
+         flush_subnormals=flush_subnormals, allow_nonfinite=allow_nonfinite, check_entries=True)
+
+
+def _sga(params: Sequence[Tensor], grads: Sequence[Tensor | None], traces: Sequence[Tensor], *, reward: Reward,
+         lr: PerAgent, gamma: PerAgent, baseline: PerAgent | str, running_states: Sequence[dict[str, Any]] | None,
+         flush_subnormals: bool, allow_nonfinite: bool, check_entries: bool) -> None:
+    """:func:`sga`; ``check_entries=False`` (the optimizer's groups, checked when they were set) checks
+    the numbers and the tensors' shapes and devices, not each tensor's entries."""
+    if check_entries:
+        checked = _check_hyperparameters(lr=lr, gamma=gamma, baseline=baseline)
+        lr, gamma, baseline = checked["lr"], checked["gamma"], checked["baseline"]
+    else:
+        _check_hyperparameters(**{k: v for k, v in (("lr", lr), ("gamma", gamma), ("baseline", baseline))
+                                  if not isinstance(v, Tensor)})
     if not (len(params) == len(grads) == len(traces)):
         raise ValueError(
             f"params, grads and traces must have equal lengths, got {len(params)}, {len(grads)}, {len(traces)}"
@@ -277,8 +326,10 @@ def sga(
         raise ValueError(f"Invalid running_states: baseline='running' needs one dict per parameter "
                          f"({len(params)}), got {got}")
     reward = _check_reward(reward, check_finite=not allow_nonfinite)
+    hyper = {"lr": lr, "gamma": gamma, "baseline": baseline}
     for i, (p, trace) in enumerate(zip(params, traces)):
         _check_agent_dim(reward, p, f"params[{i}]")
+        _check_per_agent_fits(hyper, p, f"params[{i}]")
         if trace.shape != p.shape:
             raise ValueError(f"traces[{i}] has shape {tuple(trace.shape)}, expected {tuple(p.shape)} like params[{i}]")
     with torch.no_grad():
@@ -296,12 +347,24 @@ def _single_tensor_sga(
     traces: list[Tensor],
     advantages: list[float | Tensor],
     *,
-    lr: float,
-    gamma: float,
+    lr: PerAgent,
+    gamma: PerAgent,
     flush_subnormals: bool = True,
 ) -> None:
     for p, grad, trace, adv in zip(params, grads, traces, advantages):
-        p.add_(sga_direction(trace, grad, adv, gamma=gamma, flush_subnormals=flush_subnormals), alpha=lr)
+        ascend_(p, sga_direction(trace, grad, adv, gamma=gamma, flush_subnormals=flush_subnormals), lr)
+
+
+def _check_per_agent_fits(hyper: dict[str, Any], p: Tensor, name: str) -> None:
+    """The ``[K]`` values among ``hyper``'s lr, gamma and baseline fit parameter ``p``: 1-d floating
+    tensors, ``K`` on its first dimension, on its device (no entry is read: no device sync)."""
+    for arg in ("lr", "gamma", "baseline"):
+        value = hyper.get(arg)
+        if isinstance(value, Tensor):
+            if value.ndim != 1 or not value.is_floating_point():
+                raise ValueError(f"Invalid {arg} value: a {value.dtype} tensor of shape {tuple(value.shape)} (expected "
+                                 "a number or a 1-d floating tensor [K] with one value per agent)")
+            check_agent_dim(arg, value, p, name)
 
 
 _HYPERPARAMETERS = ("lr", "gamma", "baseline", "allow_nonfinite", "flush_subnormals")
@@ -360,25 +423,25 @@ def _check_sga_state(state_dict: Any, groups: list[dict[str, Any]]) -> None:
                              f"{tuple(shapes[pid])} like the parameter")
 
 
-def _check_hyperparameters(**kwargs: Any) -> None:
+def _check_hyperparameters(**kwargs: Any) -> dict[str, Any]:
+    """Check the hyperparameters given; return them, each ``[K]`` tensor as a checked float64 copy."""
+    out = dict(kwargs)
     if "lr" in kwargs:
-        lr = kwargs["lr"]
-        if not is_real(lr) or not math.isfinite(lr) or lr < 0.0:
-            raise ValueError(f"Invalid lr value: {lr!r} (expected a finite number >= 0)")
+        out["lr"] = check_per_agent("lr", kwargs["lr"], lambda v: v.isfinite() & (v >= 0), "a finite number >= 0")
     if "gamma" in kwargs:
-        gamma = kwargs["gamma"]
-        if not is_real(gamma) or not 0.0 <= gamma < 1.0:
-            raise ValueError(f"Invalid gamma value: {gamma!r} (expected a number in [0, 1))")
+        out["gamma"] = check_per_agent("gamma", kwargs["gamma"], lambda v: (v >= 0) & (v < 1), "a number in [0, 1)")
     if "baseline" in kwargs:
         b = kwargs["baseline"]
         if isinstance(b, str):
             if b != "running":
                 raise ValueError(f"Invalid baseline value: {b!r} (expected a finite number or 'running')")
-        elif not is_real(b) or not math.isfinite(b):
-            raise ValueError(f"Invalid baseline value: {b!r} (expected a finite number or 'running')")
+        else:
+            out["baseline"] = check_per_agent("baseline", b, lambda v: v.isfinite(),
+                                              "a finite number or 'running'")
     for flag in ("allow_nonfinite", "flush_subnormals"):
         if flag in kwargs and not isinstance(kwargs[flag], bool):
             raise TypeError(f"Invalid {flag} value: {kwargs[flag]!r} (expected True or False)")
+    return out
 
 
 def _check_reward(reward: Any, *, check_finite: bool, hint: str = _SKIP_HINT) -> Reward:

@@ -75,6 +75,10 @@ class EligibilityTraces:
         baseline: float | str = 0.0,
         flush_subnormals: bool = True,
     ) -> None:
+        for arg, value in (("gamma", gamma), ("baseline", baseline)):
+            if isinstance(value, Tensor):  # per-agent [K] values are SGAOptimizer's (and sga()'s)
+                raise TypeError(f"Invalid {arg} value: a tensor; EligibilityTraces takes a number (for one value per "
+                                "agent, use torchsga.SGAOptimizer)")
         _check_hyperparameters(gamma=gamma, baseline=baseline, flush_subnormals=flush_subnormals)
         if n_envs is not None and (not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1):
             raise ValueError(f"Invalid n_envs value: {n_envs!r} (expected None or an integer >= 1)")

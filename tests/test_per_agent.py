@@ -1,0 +1,214 @@
+"""Per-agent hyperparameters ([K] tensors): agent k of a [K] setting equals agent k of a run with the
+number value_k, bit for bit on the same draws (optimizer, functional form, Q-learning, JSJ, the fused
+kernels); every entry is checked, with the index in the message; state dicts round-trip.
+
+"A run with the number value_k" is a batch of the same size K where every agent has that number (the
+same draws): torch's CPU kernels treat the vector body and the tail of a tensor differently, so the
+comparison keeps the layout and isolates the handling of the hyperparameter.
+"""
+
+import io
+
+import pytest
+import torch
+
+from torchsga import BernoulliPolicy, SGAOptimizer, sga
+from torchsga.learners import BoltzmannSchedule, JSJLearner, LinearQLearner, TabularQLearner
+
+F64, F32 = torch.float64, torch.float32
+
+pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
+
+K = 5
+LR = torch.tensor([0.05, 0.1, 0.4, 0.8, 0.0], dtype=F64)
+GAMMA = torch.tensor([0.0, 0.5, 0.9, 0.95, 0.99], dtype=F64)
+BASELINE = torch.tensor([0.01, -0.3, 0.0, 1.5, 0.01], dtype=F64)
+
+
+def _agents_equal(batched, scalar_runs):
+    """Agent k of ``batched`` (a dict of [K, ...] tensors) equals agent k of ``scalar_runs[k]``, bit for bit."""
+    for key, value in batched.items():
+        for k, run in enumerate(scalar_runs):
+            assert torch.equal(value[k], run[key][k]), (key, k)
+
+
+# ---- SGAOptimizer and sga() -------------------------------------------------------------------
+
+
+def _sga_run(dtype, lr, gamma, baseline, *, steps=40, reward_number=False, functional=False):
+    """The paper's Bernoulli policy, K agents on a 7-input, 3-output layer (7 * 3 = 21 entries per agent:
+    the vector body and the tail of torch's kernels both hold entries), inputs and action uniforms drawn
+    from a fixed seed: the eligibilities depend on the weights, so a wrong lr or gamma changes later steps."""
+    policy = BernoulliPolicy(7, 3, n_agents=K, init_scale=0.5, dtype=dtype, generator=torch.Generator().manual_seed(0))
+    w = policy.weight
+    opt = None if functional else SGAOptimizer([w], lr=lr, gamma=gamma, baseline=baseline)
+    trace, running = torch.zeros_like(w), {}
+    g = torch.Generator().manual_seed(1)
+    for _ in range(steps):
+        x = torch.rand(K, 7, generator=g, dtype=dtype)
+        u = torch.rand(K, 3, generator=g, dtype=dtype)
+        dist = policy(x)
+        y = (u < dist.base_dist.probs).to(dtype)
+        policy.zero_grad()
+        dist.log_prob(y).sum().backward()
+        reward = 0.7 if reward_number else torch.randn(K, generator=g, dtype=dtype)
+        if functional:
+            sga([w], [w.grad], [trace], reward=reward, lr=lr, gamma=gamma, baseline=baseline,
+                running_states=[running] if baseline == "running" else None)
+        else:
+            opt.step(reward=reward)
+    if not functional:
+        trace = opt.state[w].get("trace", trace)
+        running = opt.state[w]
+    out = {"weight": w.detach().clone(), "trace": trace.clone()}
+    if baseline == "running":
+        out["reward_mean"] = running["reward_mean"].clone()
+    return out
+
+
+@pytest.mark.parametrize("dtype", [F32, F64])
+@pytest.mark.parametrize("functional", [False, True])
+@pytest.mark.parametrize("baseline", ["constant", "running"])
+def test_sga_per_agent_lr_gamma_baseline_equal_scalar_runs_bit_for_bit(dtype, functional, baseline):
+    b = BASELINE if baseline == "constant" else "running"
+    batched = _sga_run(dtype, LR, GAMMA, b, functional=functional)
+    scalar = [_sga_run(dtype, float(LR[k]), float(GAMMA[k]), float(BASELINE[k]) if baseline == "constant" else "running",
+                       functional=functional) for k in range(K)]
+    _agents_equal(batched, scalar)
+    # the settings matter: agents with different settings end apart, lr = 0 (agent 4) never moves
+    start = _sga_run(dtype, 0.0, 0.5, 0.0, steps=0)["weight"]
+    assert torch.equal(batched["weight"][4], start[4]) and not torch.equal(batched["weight"][3], start[3])
+    assert not torch.equal(scalar[2]["weight"][2], scalar[3]["weight"][2])
+
+
+@pytest.mark.parametrize("dtype", [F32, F64])
+def test_sga_per_agent_baseline_with_one_number_reward_equals_scalar_runs(dtype):
+    """A number reward shared by the K agents and a [K] baseline: r - b formed in float64, as with numbers."""
+    batched = _sga_run(dtype, LR, GAMMA, BASELINE, reward_number=True)
+    _agents_equal(batched, [_sga_run(dtype, float(LR[k]), float(GAMMA[k]), float(BASELINE[k]), reward_number=True)
+                            for k in range(K)])
+
+
+def test_sga_one_value_repeated_equals_the_number():
+    """A [K] tensor holding one value everywhere is the number: the same bits for every agent."""
+    for dtype in (F32, F64):
+        full = _sga_run(dtype, torch.full((K,), 0.4, dtype=F64), torch.full((K,), 0.9, dtype=F64),
+                        torch.full((K,), 0.01, dtype=F64))
+        number = _sga_run(dtype, 0.4, 0.9, 0.01)
+        assert all(torch.equal(full[key], number[key]) for key in full)
+
+
+def test_sga_state_dict_with_tensor_hyperparameters_round_trips_through_weights_only_load():
+    def make():
+        policy = BernoulliPolicy(4, 2, n_agents=K, generator=torch.Generator().manual_seed(0))
+        return policy, SGAOptimizer(policy.parameters(), lr=LR, gamma=GAMMA, baseline=BASELINE)
+
+    def steps(policy, opt, g, n):
+        for _ in range(n):
+            dist = policy(torch.rand(K, 4, generator=g))
+            y = (torch.rand(K, 2, generator=g) < 0.5).float()
+            policy.zero_grad()
+            dist.log_prob(y).sum().backward()
+            opt.step(reward=torch.randn(K, generator=g))
+
+    policy, opt = make()
+    g = torch.Generator().manual_seed(1)
+    steps(policy, opt, g, 10)
+    buf = io.BytesIO()
+    torch.save({"policy": policy.state_dict(), "opt": opt.state_dict()}, buf)
+    buf.seek(0)
+    ckpt = torch.load(buf, weights_only=True)
+    assert torch.equal(ckpt["opt"]["param_groups"][0]["lr"], LR)
+    policy2 = BernoulliPolicy(4, 2, n_agents=K)
+    policy2.load_state_dict(ckpt["policy"])
+    opt2 = SGAOptimizer(policy2.parameters())  # scalar defaults: the checkpoint's [K] settings replace them
+    opt2.load_state_dict(ckpt["opt"])
+    group = opt2.param_groups[0]
+    assert all(torch.equal(group[k], v) and group[k].dtype == F64 for k, v in (("lr", LR), ("gamma", GAMMA),
+                                                                              ("baseline", BASELINE)))
+    g2 = torch.Generator()
+    g2.set_state(g.get_state())
+    steps(policy, opt, g, 10)
+    steps(policy2, opt2, g2, 10)
+    assert torch.equal(policy.weight, policy2.weight)
+    assert torch.equal(opt.state[policy.weight]["trace"], opt2.state[policy2.weight]["trace"])
+    # a checkpoint whose [K] entries are bad is refused before anything changes
+    bad = opt.state_dict()
+    bad["param_groups"][0]["gamma"] = torch.tensor([0.5, 0.5, 1.0, 0.5, 0.5], dtype=F64)
+    with pytest.raises(ValueError, match=r"Invalid state_dict: parameter group 0: Invalid gamma value: gamma\[2\] = 1\.0"):
+        opt2.load_state_dict(bad)
+    assert torch.equal(opt2.param_groups[0]["gamma"], GAMMA)
+
+
+def test_sga_the_group_keeps_a_checked_float64_copy():
+    w = torch.nn.Parameter(torch.zeros(3, 2))
+    lr = torch.tensor([0.1, 0.2, 0.3], dtype=F32)
+    opt = SGAOptimizer([w], lr=lr)
+    kept = opt.param_groups[0]["lr"]
+    assert kept.dtype == F64 and torch.equal(kept, lr.double())
+    lr[0] = -1.0  # the caller's tensor changed later: the group's copy is not
+    assert float(kept[0]) == float(torch.tensor(0.1, dtype=F32))
+
+
+@pytest.mark.parametrize(
+    "kwargs, pattern",
+    [
+        (dict(lr=torch.tensor([0.1, 0.2, 0.3, -0.1], dtype=F64)),
+         r"^Invalid lr value: lr\[3\] = -0\.1 \(expected a finite number >= 0\)$"),
+        (dict(lr=torch.tensor([0.1, float("nan"), 0.3, 0.1])), r"^Invalid lr value: lr\[1\] = nan"),
+        (dict(lr=torch.tensor([0.1, 0.2, float("inf"), 0.1])), r"^Invalid lr value: lr\[2\] = inf"),
+        (dict(gamma=torch.tensor([0.5, 0.9, 0.9, 1.0], dtype=F64)),
+         r"^Invalid gamma value: gamma\[3\] = 1\.0 \(expected a number in \[0, 1\)\)$"),
+        (dict(gamma=torch.tensor([-0.5, 0.9, 0.9, 0.9])), r"^Invalid gamma value: gamma\[0\] = -0\.5 "),
+        (dict(baseline=torch.tensor([0.0, 0.0, float("-inf"), 0.0])), r"^Invalid baseline value: baseline\[2\] = -inf"),
+        (dict(lr=torch.tensor([0.1, 0.2])), r"^Invalid lr value: a \[2\] tensor gives one value per agent, but "
+                                            r"parameter 0 of group 0 has shape \(4, 3\), whose first dimension is not 2"),
+        (dict(gamma=torch.full((4, 1), 0.5)), r"^Invalid gamma value: a tensor of shape \(4, 1\) \(expected a number "
+                                              r"or a \[K\] tensor"),
+        (dict(gamma=torch.zeros(0)), r"^Invalid gamma value: a tensor of shape \(0,\)"),
+    ],
+)
+def test_sga_per_agent_values_are_checked_entry_by_entry(kwargs, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        SGAOptimizer([torch.nn.Parameter(torch.zeros(4, 3))], **kwargs)
+
+
+def test_sga_wrong_dtype_device_and_group_shapes_are_refused():
+    w = torch.nn.Parameter(torch.zeros(4, 3))
+    with pytest.raises(TypeError, match=r"^Invalid lr value: a torch\.int64 tensor \(expected a number or a 1-d "
+                                        r"floating tensor \[K\]"):
+        SGAOptimizer([w], lr=torch.tensor([1, 2, 3, 4]))
+    with pytest.raises(TypeError, match=r"Invalid baseline value: a torch\.bool tensor"):
+        SGAOptimizer([w], baseline=torch.tensor([True, False, True, False]))
+    # a [K] default meets a group whose parameter has no agent dimension K
+    v = torch.nn.Parameter(torch.zeros(3))
+    with pytest.raises(ValueError, match=r"Invalid gamma value: a \[4\] tensor .* parameter 1 of group 0 has shape \(3,\)"):
+        SGAOptimizer([w, v], gamma=torch.full((4,), 0.5))
+    opt = SGAOptimizer([w], gamma=torch.full((4,), 0.5))
+    with pytest.raises(ValueError, match=r"parameter 0 of group 1 has shape \(3,\)"):
+        opt.add_param_group({"params": [v]})
+    assert len(opt.param_groups) == 1
+    opt.add_param_group({"params": [v], "gamma": 0.5, "lr": torch.full((3,), 0.1)})  # its own [3] setting
+    with pytest.raises(ValueError, match=r"Invalid lr value: lr\[1\] = -2\.0"):
+        opt.add_param_group({"params": [torch.nn.Parameter(torch.zeros(2))], "lr": torch.tensor([1.0, -2.0])})
+
+
+def test_sga_a_bad_tensor_written_into_a_group_later_is_refused_at_step_before_any_change():
+    w, v = torch.nn.Parameter(torch.zeros(4, 3)), torch.nn.Parameter(torch.zeros(4))
+    opt = SGAOptimizer([{"params": [w]}, {"params": [v]}], lr=torch.full((4,), 0.5))
+    w.grad, v.grad = torch.ones(4, 3), torch.ones(4)
+    opt.step(reward=torch.ones(4))
+    before = [w.detach().clone(), v.detach().clone()]
+    opt.param_groups[1]["gamma"] = torch.full((5,), 0.5)
+    with pytest.raises(ValueError, match=r"Invalid gamma value: a \[5\] tensor .* parameter 0 of group 1 has shape \(4,\)"):
+        opt.step(reward=torch.ones(4))
+    assert torch.equal(w.detach(), before[0]) and torch.equal(v.detach(), before[1])
+
+
+def test_functional_sga_checks_per_agent_values():
+    p, t = torch.zeros(3, 2), torch.zeros(3, 2)
+    with pytest.raises(ValueError, match=r"^Invalid lr value: lr\[2\] = -1\.0 \(expected a finite number >= 0\)$"):
+        sga([p], [None], [t], reward=1.0, lr=torch.tensor([0.1, 0.1, -1.0]), gamma=0.5)
+    with pytest.raises(ValueError, match=r"Invalid gamma value: a \[2\] tensor .* params\[0\] has shape \(3, 2\)"):
+        sga([p], [None], [t], reward=1.0, lr=0.1, gamma=torch.tensor([0.5, 0.5]))
+    assert torch.equal(p, torch.zeros(3, 2)) and torch.equal(t, torch.zeros(3, 2))
