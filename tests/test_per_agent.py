@@ -212,3 +212,150 @@ def test_functional_sga_checks_per_agent_values():
     with pytest.raises(ValueError, match=r"Invalid gamma value: a \[2\] tensor .* params\[0\] has shape \(3, 2\)"):
         sga([p], [None], [t], reward=1.0, lr=0.1, gamma=torch.tensor([0.5, 0.5]))
     assert torch.equal(p, torch.zeros(3, 2)) and torch.equal(t, torch.zeros(3, 2))
+
+
+# ---- Q-learning and JSJ -----------------------------------------------------------------------
+
+
+class _Uniforms:
+    """A draw source (torchsga._primitives.DrawSource): step t's uniforms [K, 1] from fixed draws."""
+
+    def __init__(self, u):
+        self.u, self.t = u, 0
+
+    def uniform(self, shape):
+        out = self.u[self.t].reshape(shape)
+        self.t += 1
+        return out
+
+    def normal(self, shape):
+        raise AssertionError("the learners draw no normals")
+
+
+def _learner_run(learner, *, cells, steps=60, seed=3):
+    """``learner`` (K trials) on a small task whose next observation and reward depend on the action:
+    cell' = (cell + a + noise) mod X, r = R[cell, a] + noise (``cells``), or continuous features
+    (x1, x2, 1) with r = x . c_a + noise; every random number from ``seed``, the action uniforms
+    replayed through a draw source, so two learners see the same draws."""
+    g = torch.Generator().manual_seed(seed)
+    dtype, X, A = learner.table.dtype if hasattr(learner, "table") else learner.q.dtype, learner.obs_dim, learner.n_actions
+    learner.draws = _Uniforms(torch.rand(steps, K, 1, generator=g, dtype=dtype))
+    R = torch.randn(X, A, generator=g, dtype=dtype)
+    cell = torch.randint(0, X, (K,), generator=g)
+
+    def observe(c):
+        if cells:
+            return torch.nn.functional.one_hot(c, X).to(dtype)
+        return torch.cat([torch.rand(K, X - 1, generator=g, dtype=dtype), torch.ones(K, 1, dtype=dtype)], -1)
+
+    obs = observe(cell)
+    for _ in range(steps):
+        a = learner.act(obs)
+        noise = torch.randn(K, generator=g, dtype=dtype)
+        if cells:
+            reward = R[cell, a] + 0.1 * noise
+            cell = (cell + a + torch.randint(0, 2, (K,), generator=g)) % X
+        else:
+            reward = (obs[:, :, None] * R[None]).sum(1).gather(1, a[:, None]).squeeze(1) + 0.1 * noise
+        obs = observe(cell)
+        learner.learn(reward, obs)
+    return learner
+
+
+NUMERATOR = torch.tensor([1.0, 5.0, 20.0, 100.0, 1000.0], dtype=F64)
+ALPHA = torch.tensor([0.05, 0.2, 0.4, 0.9, 0.4], dtype=F64)
+Q_GAMMA = torch.tensor([0.0, 0.5, 0.9, 0.99, 0.9], dtype=F64)
+
+
+def _q(cls, dtype, alpha, gamma, numerator):
+    return cls(6, K, alpha=alpha, gamma=gamma, temperature=BoltzmannSchedule(numerator, 10.0), dtype=dtype)
+
+
+@pytest.mark.parametrize("dtype", [F32, F64])
+@pytest.mark.parametrize("cls", [TabularQLearner, LinearQLearner])
+def test_q_learning_per_trial_alpha_gamma_and_temperature_scale_equal_scalar_runs_bit_for_bit(cls, dtype):
+    cells = cls is TabularQLearner
+    batched = _learner_run(_q(cls, dtype, ALPHA, Q_GAMMA, NUMERATOR), cells=cells)
+    scalar = [_learner_run(_q(cls, dtype, float(ALPHA[k]), float(Q_GAMMA[k]), float(NUMERATOR[k])), cells=cells)
+              for k in range(K)]
+    _agents_equal({"table": batched.table}, [{"table": s.table} for s in scalar])
+    temp = batched.metrics(torch.eye(6, dtype=dtype)[:K] if cells else torch.ones(K, 6, dtype=dtype))["temperature"]
+    assert torch.equal(temp, (NUMERATOR / (10.0 + 60)).to(dtype))
+    # the settings matter: trial 2 of the run with trial 3's setting learned something else
+    assert not torch.equal(scalar[3].table[2], batched.table[2])
+
+
+@pytest.mark.parametrize("dtype", [F32, F64])
+def test_jsj_per_trial_gamma_t_and_increment_equal_scalar_runs_bit_for_bit(dtype):
+    gamma_t = torch.tensor([0.0, 0.5, 0.95, 1.0, 0.95], dtype=F64)
+    increment = torch.tensor([0.005, 0.05, 0.001, 0.01, 0.2], dtype=F64)
+
+    def run(g, inc):
+        learner = _learner_run(JSJLearner(6, K, gamma_t=g, increment=inc, dtype=dtype), cells=True)
+        return {key: getattr(learner, key) for key in ("q", "v", "beta_xa", "beta_x", "weights", "reward_mean")}
+
+    batched = run(gamma_t, increment)
+    scalar = [run(float(gamma_t[k]), float(increment[k])) for k in range(K)]
+    _agents_equal(batched, scalar)
+    assert not torch.equal(scalar[0]["weights"][4], batched["weights"][4])
+
+
+def test_q_and_jsj_state_dicts_with_per_trial_settings_round_trip():
+    for make in (lambda: _q(TabularQLearner, F64, ALPHA, Q_GAMMA, NUMERATOR),
+                 lambda: JSJLearner(6, K, gamma_t=Q_GAMMA, increment=ALPHA / 10, dtype=F64)):
+        a = _learner_run(make(), cells=True, steps=20)
+        buf = io.BytesIO()
+        torch.save(a.state_dict(), buf)
+        buf.seek(0)
+        b = make()
+        b.load_state_dict(torch.load(buf, weights_only=True))
+        _learner_run(a, cells=True, steps=20, seed=4)
+        _learner_run(b, cells=True, steps=20, seed=4)
+        for key, value in a.parameters_per_trial().items():
+            assert torch.equal(value, b.parameters_per_trial()[key]), key
+        assert a.step == b.step == 40
+
+
+@pytest.mark.parametrize(
+    "make, exc, pattern",
+    [
+        (lambda: TabularQLearner(4, 3, alpha=torch.tensor([0.4, 0.0, 0.4])), ValueError,
+         r"^Invalid alpha value: alpha\[1\] = 0\.0 \(expected a finite number > 0\)$"),
+        (lambda: LinearQLearner(4, 3, gamma=torch.tensor([0.9, 0.9, 1.0])), ValueError,
+         r"^Invalid gamma value: gamma\[2\] = 1\.0 \(expected a number in \[0, 1\)\)$"),
+        (lambda: TabularQLearner(4, 3, alpha=torch.tensor([0.4, 0.4])), ValueError,
+         r"^Invalid alpha value: a tensor of shape \(2,\) \(expected a number or a \[3\] tensor with one value per trial\)$"),
+        (lambda: TabularQLearner(4, 3, gamma=torch.tensor([1, 0, 0])), TypeError, r"^Invalid gamma value: a torch\.int64 tensor"),
+        (lambda: TabularQLearner(4, 3, alpha=torch.full((3,), 0.4, device="meta")), ValueError,
+         r"^Invalid alpha value: a tensor on meta \(expected one on cpu"),
+        (lambda: BoltzmannSchedule(numerator=torch.tensor([1.0, -2.0])), ValueError,
+         r"^Invalid numerator value: numerator\[1\] = -2\.0 \(expected a finite number > 0\)$"),
+        (lambda: BoltzmannSchedule(numerator=torch.tensor([1.0, float("inf")])), ValueError,
+         r"^Invalid numerator value: numerator\[1\] = inf"),
+        (lambda: BoltzmannSchedule(offset=torch.tensor([1.0, 2.0])), ValueError, r"^Invalid offset value: tensor"),
+        (lambda: TabularQLearner(4, 3, temperature=BoltzmannSchedule(torch.ones(2))), ValueError,
+         r"^Invalid numerator value: a tensor of shape \(2,\) \(expected a number or a \[3\] tensor"),
+        (lambda: JSJLearner(4, 3, gamma_t=torch.tensor([0.9, 1.5, 0.9])), ValueError,
+         r"^Invalid gamma_t value: gamma_t\[1\] = 1\.5 \(expected a number in \[0, 1\]\)$"),
+        (lambda: JSJLearner(4, 3, increment=torch.tensor([0.0, 0.1, 0.1])), ValueError,
+         r"^Invalid increment value: increment\[0\] = 0\.0 \(expected a finite number > 0\)$"),
+        (lambda: JSJLearner(4, 3, increment=torch.full((3, 1), 0.1)), ValueError,
+         r"^Invalid increment value: a tensor of shape \(3, 1\)"),
+    ],
+)
+def test_learner_per_trial_values_are_checked_entry_by_entry(make, exc, pattern):
+    with pytest.raises(exc, match=pattern):
+        make()
+
+
+def test_a_schedule_giving_a_bad_per_trial_temperature_is_refused_at_act():
+    learner = TabularQLearner(4, 3, temperature=lambda step: torch.tensor([1.0, 0.0, 1.0], dtype=F64))
+    with pytest.raises(ValueError, match=r"Invalid temperature value: temperature\[1\] = 0\.0 .*at step 0"):
+        learner.act(torch.eye(4)[:3])
+
+
+def test_boltzmann_schedules_compare_by_value():
+    assert BoltzmannSchedule(torch.tensor([1.0, 2.0]), 5.0) == BoltzmannSchedule(torch.tensor([1.0, 2.0], dtype=F64), 5.0)
+    assert BoltzmannSchedule(torch.tensor([1.0, 2.0])) != BoltzmannSchedule(torch.tensor([1.0, 3.0]))
+    assert BoltzmannSchedule(2.0) == BoltzmannSchedule(2.0) and BoltzmannSchedule(2.0) != BoltzmannSchedule(torch.full((2,), 2.0))
+    assert len({BoltzmannSchedule(2.0), BoltzmannSchedule(2.0)}) == 1

@@ -3,14 +3,14 @@ r"""The JSJ method: Monte-Carlo policy evaluation and incremental policy improve
 
 from __future__ import annotations
 
-import math
 import numbers
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from torchsga._primitives import DrawSource, categorical_sample, is_real
+from torchsga._per_agent import PerAgent, check_per_agent, per_agent
+from torchsga._primitives import DrawSource, categorical_sample
 from torchsga.learners.base import Learner, check_draws, make_generator
 from torchsga.learners.qlearning import _check_per_trial, one_hot_index
 
@@ -72,8 +72,11 @@ class JSJLearner(Learner):
         obs_dim: number of cells ``X``.
         n_trials: ``K``.
         n_actions: ``A`` (4: the crawler's ``(y1, y2)`` pairs, ``a = 2 y1 + y2``).
-        gamma_t: the trace discount :math:`\gamma_t`, fixed, in ``[0, 1]`` (the paper's 0.95).
-        increment: added to the best action's weight each step, a finite number > 0 (0.005).
+        gamma_t: the trace discount :math:`\gamma_t`, fixed, in ``[0, 1]`` (the paper's 0.95), or a
+            ``[K]`` tensor of them, one per trial (on the estimates' device; trial ``k`` uses
+            ``gamma_t[k]``, with the bits a run with the number ``gamma_t[k]`` gives).
+        increment: added to the best action's weight each step, a finite number > 0 (0.005), or a
+            ``[K]`` tensor of them, as ``gamma_t``.
         seed: seeds the learner's own generator (action draws); ``None`` draws fresh entropy.
         device, dtype: of the estimates (default CPU and the default dtype).
         draws: ``None``, or a draw source that replaces the generator for the action draws
@@ -104,23 +107,24 @@ class JSJLearner(Learner):
     name = "jsj"
 
     def __init__(
-        self, obs_dim: int, n_trials: int, *, n_actions: int = 4, gamma_t: float = 0.95, increment: float = 0.005,
+        self, obs_dim: int, n_trials: int, *, n_actions: int = 4, gamma_t: PerAgent = 0.95, increment: PerAgent = 0.005,
         seed: int | None = None, device: torch.device | str | None = None, dtype: torch.dtype | None = None,
         draws: DrawSource | None = None,
     ) -> None:
         for arg, x in (("obs_dim", obs_dim), ("n_trials", n_trials), ("n_actions", n_actions)):
             if not isinstance(x, numbers.Integral) or isinstance(x, bool) or x < 1:
                 raise ValueError(f"Invalid {arg} value: {x!r} (expected an int >= 1) for JSJLearner")
-        if not is_real(gamma_t) or not 0.0 <= gamma_t <= 1.0:
-            raise ValueError(f"Invalid gamma_t value: {gamma_t!r} (expected a number in [0, 1])")
-        if not is_real(increment) or not math.isfinite(increment) or increment <= 0:
-            raise ValueError(f"Invalid increment value: {increment!r} (expected a finite number > 0)")
+        per_trial = dict(n=int(n_trials), device=torch.device(device) if device is not None else torch.device("cpu"),
+                         what="trial")
+        gamma_t = check_per_agent("gamma_t", gamma_t, lambda v: (v >= 0) & (v <= 1), "a number in [0, 1]", **per_trial)
+        increment = check_per_agent("increment", increment, lambda v: v.isfinite() & (v > 0), "a finite number > 0",
+                                    **per_trial)
         dtype = torch.get_default_dtype() if dtype is None else dtype
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"Invalid dtype value: {dtype!r} (expected a floating dtype)")
         K, X, A = int(n_trials), int(obs_dim), int(n_actions)
         self.obs_dim, self.n_trials, self.n_actions = X, K, A
-        self.gamma_t, self.increment = float(gamma_t), float(increment)
+        self.gamma_t, self.increment = (x if isinstance(x, Tensor) else float(x) for x in (gamma_t, increment))
         self.generator = make_generator(seed, device)
         self.draws = check_draws(draws, "JSJLearner")
         kw = dict(device=device, dtype=dtype)
@@ -132,7 +136,7 @@ class JSJLearner(Learner):
         self.v = torch.zeros(K, X, **kw)
         self.weights = torch.full((K, X, A), 1.0 / A, **kw)
         self.reward_mean = torch.zeros(K, **kw)
-        self._increment = torch.full((K, 1), self.increment, **kw)
+        self._increment = torch.as_tensor(self.increment, **kw).expand(K).reshape(K, 1).clone()
         self.step = 0
         self._rows = torch.arange(K, device=self.q.device)
         self._row_offset = self._rows * X  # row k * X + X_t of the [K * X, A] views
@@ -191,14 +195,15 @@ class JSJLearner(Learner):
         self._last = None
 
     @staticmethod
-    def _evaluate(k: Tensor, beta: Tensor, est: Tensor, i: Tensor, delta: Tensor, gamma: float) -> None:
-        """The two branches on ``[K, N]`` tensors, in place; ``i`` ``[K, 1]`` the visited entry."""
+    def _evaluate(k: Tensor, beta: Tensor, est: Tensor, i: Tensor, delta: Tensor, gamma: PerAgent) -> None:
+        """The two branches on ``[K, N]`` tensors, in place; ``i`` ``[K, 1]`` the visited entry;
+        ``gamma`` a number or ``[K]``."""
         k.scatter_add_(1, i, torch.ones_like(i))
         c = k.gather(1, i).to(beta.dtype).reciprocal_()  # 1 / k_t at the visited entry
         keep = 1.0 - c  # 1 - 1/k_t
         est_prev = est.gather(1, i)
         # every other entry: beta = gamma beta_prev; est = est_prev + beta (r - rbar)
-        beta.mul_(gamma)
+        beta.mul_(per_agent(gamma, beta))
         est.addcmul_(beta, delta)
         # the visited entry: beta = (1 - 1/k) (gamma beta_prev) + 1/k; est = (1 - 1/k) est_prev + beta (r - rbar)
         beta_vis = beta.gather(1, i).mul_(keep).add_(c)

@@ -17,38 +17,61 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchsga._per_agent import PerAgent, add_scaled_, check_per_agent, per_agent
 from torchsga._primitives import DrawSource, categorical_sample, is_real
 from torchsga.learners.base import Learner, check_draws, check_obs, make_generator
 
 __all__ = ["BoltzmannSchedule", "boltzmann_probs", "TabularQLearner", "LinearQLearner"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class BoltzmannSchedule:
     r"""The temperature schedule :math:`\mathrm{temp}(step) = \mathrm{numerator} / (\mathrm{offset} + step)`.
 
     The paper's default is ``BoltzmannSchedule(1000, 100)``; its other try (section 4.3 (2)) is
     ``BoltzmannSchedule(10000, 1000)``. ``step`` is the learner's count of ``learn`` calls, so the
     first action is drawn at ``temp = numerator / offset`` (10 by default).
+
+    Args:
+        numerator: the scale, a finite number > 0, or a ``[K]`` tensor of them, one per trial
+            (kept as a checked float64 copy; the schedule then gives a float64 ``[K]`` temperature,
+            entry ``k`` the number ``numerator[k] / (offset + step)`` would give).
+        offset: a finite number > 0, shared by all trials.
     """
 
-    numerator: float = 1000.0
+    numerator: PerAgent = 1000.0
     offset: float = 100.0
 
     def __post_init__(self) -> None:
-        for arg in ("numerator", "offset"):
-            x = getattr(self, arg)
-            if not is_real(x) or not math.isfinite(x) or x <= 0:
-                raise ValueError(f"Invalid {arg} value: {x!r} (expected a finite number > 0)")
+        finite_positive = "a finite number > 0"
+        object.__setattr__(self, "numerator", check_per_agent("numerator", self.numerator,
+                                                              lambda v: v.isfinite() & (v > 0), finite_positive,
+                                                              what="trial"))
+        x = self.offset
+        if not is_real(x) or not math.isfinite(x) or x <= 0:
+            raise ValueError(f"Invalid offset value: {x!r} (expected {finite_positive})")
 
-    def __call__(self, step: int) -> float:
+    def __call__(self, step: int) -> PerAgent:
         return self.numerator / (self.offset + step)
 
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, BoltzmannSchedule):
+            return NotImplemented
+        a, b = self.numerator, other.numerator
+        same = torch.equal(a, b) if isinstance(a, Tensor) and isinstance(b, Tensor) else (
+            not isinstance(a, Tensor) and not isinstance(b, Tensor) and a == b)
+        return same and self.offset == other.offset
 
-def boltzmann_probs(q: Tensor, temp: float) -> Tensor:
+    def __hash__(self) -> int:
+        a = self.numerator
+        return hash((tuple(a.tolist()) if isinstance(a, Tensor) else a, self.offset))
+
+
+def boltzmann_probs(q: Tensor, temp: PerAgent) -> Tensor:
     r"""``softmax(q / temp)`` over the last dimension, computed as ``softmax((q - max q) / temp)``
-    so that large values of ``q`` or a small ``temp`` never overflow (``q / temp`` alone can)."""
-    return torch.softmax((q - q.amax(-1, keepdim=True)).div_(temp), -1)
+    so that large values of ``q`` or a small ``temp`` never overflow (``q / temp`` alone can).
+    ``temp`` is a number, or a ``[K]`` tensor along ``q``'s first dimension (one per trial)."""
+    return torch.softmax((q - q.amax(-1, keepdim=True)).div_(per_agent(temp, q)), -1)
 
 
 class _BoltzmannQLearner(Learner):
@@ -62,7 +85,7 @@ class _BoltzmannQLearner(Learner):
     _table_key: str
 
     def __init__(
-        self, obs_dim: int, n_trials: int, *, n_actions: int = 4, alpha: float = 0.4, gamma: float = 0.9,
+        self, obs_dim: int, n_trials: int, *, n_actions: int = 4, alpha: PerAgent = 0.4, gamma: PerAgent = 0.9,
         temperature: BoltzmannSchedule | Callable[[int], float] | float = BoltzmannSchedule(),
         seed: int | None = None, device: torch.device | str | None = None, dtype: torch.dtype | None = None,
         draws: DrawSource | None = None,
@@ -71,10 +94,12 @@ class _BoltzmannQLearner(Learner):
         for arg, x in (("obs_dim", obs_dim), ("n_trials", n_trials), ("n_actions", n_actions)):
             if not isinstance(x, numbers.Integral) or isinstance(x, bool) or x < 1:
                 raise ValueError(f"Invalid {arg} value: {x!r} (expected an int >= 1) for {who}")
-        if not is_real(alpha) or not math.isfinite(alpha) or alpha <= 0:
-            raise ValueError(f"Invalid alpha value: {alpha!r} (expected a finite number > 0)")
-        if not is_real(gamma) or not 0.0 <= gamma < 1.0:
-            raise ValueError(f"Invalid gamma value: {gamma!r} (expected a number in [0, 1))")
+        where = torch.device(device) if device is not None else torch.device("cpu")
+        per_trial = dict(n=int(n_trials), device=where, what="trial")
+        alpha = check_per_agent("alpha", alpha, lambda v: v.isfinite() & (v > 0), "a finite number > 0", **per_trial)
+        gamma = check_per_agent("gamma", gamma, lambda v: (v >= 0) & (v < 1), "a number in [0, 1)", **per_trial)
+        if isinstance(temperature, BoltzmannSchedule) and isinstance(temperature.numerator, Tensor):
+            check_per_agent("numerator", temperature.numerator, lambda v: v > 0, "a finite number > 0", **per_trial)
         if is_real(temperature):
             if not math.isfinite(temperature) or temperature <= 0:
                 raise ValueError(
@@ -91,7 +116,8 @@ class _BoltzmannQLearner(Learner):
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"Invalid dtype value: {dtype!r} (expected a floating dtype)")
         self.obs_dim, self.n_trials, self.n_actions = int(obs_dim), int(n_trials), int(n_actions)
-        self.alpha, self.gamma, self.temperature = float(alpha), float(gamma), temperature
+        self.alpha, self.gamma = (x if isinstance(x, Tensor) else float(x) for x in (alpha, gamma))
+        self.temperature = temperature
         self.generator = make_generator(seed, device)
         self.draws = check_draws(draws, who)
         self.table = torch.zeros(self.n_trials, self.obs_dim, self.n_actions, device=device, dtype=dtype)
@@ -118,13 +144,20 @@ class _BoltzmannQLearner(Learner):
 
     # ---- the learner interface ----------------------------------------------------------------
 
-    def current_temperature(self) -> float:
-        """``temperature(step)`` for the next action; checked to be a finite number > 0."""
+    def current_temperature(self) -> PerAgent:
+        """``temperature(step)`` for the next action: a finite number > 0, or a ``[K]`` tensor of
+        them (one per trial, e.g. a :class:`BoltzmannSchedule` with a ``[K]`` numerator); checked."""
         temp = self.temperature(self.step)
+        if isinstance(temp, Tensor) and temp.ndim == 1:
+            try:
+                return check_per_agent("temperature", temp, lambda v: v.isfinite() & (v > 0), "a finite number > 0",
+                                       n=self.n_trials, device=self.table.device, what="trial")
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"{e}: the schedule gave it at step {self.step}") from None
         if not is_real(temp) or not math.isfinite(temp) or temp <= 0:
             raise ValueError(
                 f"Invalid temperature value: the schedule gave {temp!r} at step {self.step} "
-                "(expected a finite number > 0)"
+                "(expected a finite number > 0, or a [K] tensor of them)"
             )
         return float(temp)
 
@@ -158,8 +191,8 @@ class _BoltzmannQLearner(Learner):
             terminated = _check_per_trial(terminated, self.n_trials, "terminated", type(self).__name__)
             next_max = next_max.masked_fill(terminated.to(torch.bool), 0.0)
         q_taken = self._q(feats).gather(-1, action[:, None]).squeeze(-1)
-        delta = torch.add(reward, next_max, alpha=self.gamma).sub_(q_taken)
-        self._add(feats, action, delta.mul_(self.alpha))
+        delta = add_scaled_(reward.clone(), next_max, self.gamma).sub_(q_taken)  # r + gamma max Q' - Q
+        self._add(feats, action, delta.mul_(per_agent(self.alpha, delta)))
         self._last = None
         self._next = (next_obs.clone(), next_feats)
         self.step += 1
@@ -170,7 +203,8 @@ class _BoltzmannQLearner(Learner):
             "entropy": -(p * p.clamp_min(1e-30).log()).sum(-1),
             "q_norm": self.table.reshape(self.n_trials, -1).norm(dim=-1),
             "q_max": self._q(self._features(obs)).amax(-1),
-            "temperature": p.new_full((self.n_trials,), self.current_temperature()),
+            "temperature": torch.as_tensor(self.current_temperature(), dtype=p.dtype, device=p.device)
+            .expand(self.n_trials).clone(),
         }
 
     def parameters_per_trial(self) -> dict[str, Tensor]:
@@ -229,10 +263,13 @@ class TabularQLearner(_BoltzmannQLearner):
         obs_dim: number of cells.
         n_trials: ``K``.
         n_actions: ``A`` (4: the crawler's ``(y1, y2)`` pairs).
-        alpha: learning rate, a finite number > 0 (the paper's 0.4).
-        gamma: discount in ``[0, 1)`` (the paper's 0.9).
-        temperature: a :class:`BoltzmannSchedule` (default ``1000 / (100 + step)``), any callable
-            ``step -> temp``, or a constant number > 0. ``step`` counts ``learn`` calls from 0.
+        alpha: learning rate, a finite number > 0 (the paper's 0.4), or a ``[K]`` tensor of them,
+            one per trial (on the table's device; trial ``k`` uses ``alpha[k]``, with the bits a
+            run with the number ``alpha[k]`` gives).
+        gamma: discount in ``[0, 1)`` (the paper's 0.9), or a ``[K]`` tensor of them, as ``alpha``.
+        temperature: a :class:`BoltzmannSchedule` (default ``1000 / (100 + step)``; its numerator
+            may be a ``[K]`` tensor, one scale per trial), any callable ``step -> temp`` (a number,
+            or a ``[K]`` tensor), or a constant number > 0. ``step`` counts ``learn`` calls from 0.
         seed: seeds the learner's own generator (action draws); ``None`` draws fresh entropy.
         device, dtype: of the table (default CPU and the default dtype).
         draws: ``None``, or a draw source that replaces the generator for the action draws
