@@ -359,3 +359,121 @@ def test_boltzmann_schedules_compare_by_value():
     assert BoltzmannSchedule(torch.tensor([1.0, 2.0])) != BoltzmannSchedule(torch.tensor([1.0, 3.0]))
     assert BoltzmannSchedule(2.0) == BoltzmannSchedule(2.0) and BoltzmannSchedule(2.0) != BoltzmannSchedule(torch.full((2,), 2.0))
     assert len({BoltzmannSchedule(2.0), BoltzmannSchedule(2.0)}) == 1
+
+
+# ---- the fused kernels ------------------------------------------------------------------------
+
+
+def _fused_run(kind, observation, dtype, settings, *, n=300):
+    """One fused-kernel run of K trials on the crawler, on fixed caller draws [n, K, 6]; returns every
+    learned quantity, the rewards and the crawler's state, per trial (trial first)."""
+    from envs import Crawler
+    from torchsga.experiment.curve import BinnedCurve
+    from torchsga.fast import fused_engine
+    from torchsga.learners import SGALearner
+
+    env = Crawler(K, observation=observation, dtype=dtype, seed=3)
+    obs, _ = env.reset()
+    X = env.obs_dim
+    if kind == "sga":
+        learner = SGALearner.bernoulli(X, K, init_scale=1.0, seed=2, dtype=dtype, **settings)
+    elif kind == "q":
+        cls = LinearQLearner if observation == "continuous" else TabularQLearner
+        learner = cls(X, K, alpha=settings["alpha"], gamma=settings["gamma"],
+                      temperature=BoltzmannSchedule(settings["numerator"], 100.0), dtype=dtype)
+    else:
+        learner = JSJLearner(X, K, dtype=dtype, **settings)
+    engine = fused_engine(env, learner)
+    g = torch.Generator().manual_seed(5)
+    draws = torch.cat([torch.rand(n, K, 4, generator=g, dtype=dtype), torch.randn(n, K, 2, generator=g, dtype=dtype)], -1)
+    rewards = engine.advance(n, obs, BinnedCurve(50, K), torch.zeros(K, dtype=F64), draws=draws, return_rewards=True)
+    out = {"rewards": rewards.T.contiguous(), "theta": env.state.theta, "body_x": env.state.body_x, "obs": obs}
+    if kind == "sga":
+        w = learner.policy.weight
+        out.update(weight=w.detach(), **{k: v for k, v in learner.optimizer.state[w].items() if isinstance(v, torch.Tensor)})
+    else:
+        out.update(learner.parameters_per_trial())
+        out.update({key: getattr(learner, key) for key in ("k_xa", "beta_xa", "reward_mean") if hasattr(learner, key)})
+    return {k: v.clone() for k, v in out.items()}
+
+
+FUSED = {
+    "sga": dict(lr=LR, gamma=GAMMA, baseline=BASELINE),
+    "sga-running": dict(lr=LR, gamma=GAMMA, baseline="running"),
+    "q": dict(alpha=ALPHA, gamma=Q_GAMMA, numerator=NUMERATOR),
+    "jsj": dict(gamma_t=torch.tensor([0.0, 0.5, 0.95, 1.0, 0.95], dtype=F64),
+                increment=torch.tensor([0.005, 0.05, 0.001, 0.01, 0.2], dtype=F64)),
+}
+
+
+@pytest.mark.parametrize("dtype", [F32, F64])
+@pytest.mark.parametrize("case, observation", [("sga", 4), ("sga-running", "continuous"), ("sga", "continuous"),
+                                               ("q", 4), ("q", "continuous"), ("jsj", 3)])
+def test_fused_kernels_per_trial_settings_equal_scalar_runs_bit_for_bit(case, observation, dtype):
+    kind = case.split("-")[0]
+    settings = FUSED[case]
+    batched = _fused_run(kind, observation, dtype, settings)
+    scalar = [_fused_run(kind, observation, dtype,
+                         {k: float(v[t]) if isinstance(v, torch.Tensor) else v for k, v in settings.items()})
+              for t in range(K)]
+    _agents_equal(batched, scalar)
+    assert (batched["rewards"] != 0).float().mean() > 0.02, "the trajectories include contact"
+    first = next(k for k in ("weight", "q", "weights") if k in batched)
+    assert not torch.equal(scalar[0][first][1], batched[first][1]), "the settings matter"
+
+
+class _PolicyUniforms:
+    """Step t's policy uniforms (columns 0..w-1) of the kernel's draws [n, K, 6], for a [K, w] request."""
+
+    def __init__(self, draws):
+        self.draws, self.t = draws, 0
+
+    def uniform(self, shape):
+        u = self.draws[self.t, :, : shape[-1]]
+        self.t += 1
+        return u.reshape(shape)
+
+    def normal(self, shape):
+        raise AssertionError("the learners draw no normals")
+
+
+@pytest.mark.parametrize("case, observation", [("sga", 4), ("sga-running", "continuous"), ("q", 4), ("jsj", 3)])
+def test_fused_kernels_with_per_trial_settings_equal_the_librarys_learners_in_float64(case, observation):
+    """The [K] settings reach the kernel as the library's learners read them: the library's own act /
+    learn (its action draws and the crawler's core fed the kernel's draws) against the kernel, to 1e-9."""
+    from envs import Crawler
+    from envs._crawler_core import env_step
+    from torchsga._primitives import index_to_bits
+
+    kind, n = case.split("-")[0], 300
+    fused = _fused_run(kind, observation, F64, FUSED[case], n=n)
+    env = Crawler(K, observation=observation, dtype=F64, seed=3)
+    obs, _ = env.reset()
+    g = torch.Generator().manual_seed(5)  # the draws of _fused_run
+    draws = torch.cat([torch.rand(n, K, 4, generator=g, dtype=F64), torch.randn(n, K, 2, generator=g, dtype=F64)], -1)
+    if kind == "sga":
+        from torchsga.learners import SGALearner
+
+        learner = SGALearner.bernoulli(env.obs_dim, K, init_scale=1.0, seed=2, dtype=F64, **FUSED[case])
+    elif kind == "q":
+        s = FUSED[case]
+        learner = TabularQLearner(env.obs_dim, K, alpha=s["alpha"], gamma=s["gamma"],
+                                  temperature=BoltzmannSchedule(s["numerator"], 100.0), dtype=F64)
+    else:
+        learner = JSJLearner(env.obs_dim, K, dtype=F64, **FUSED[case])
+    learner.draws = _PolicyUniforms(draws)
+    state, rewards = env.state, []
+    for t in range(n):
+        action = learner.act(obs)
+        bits = action if action.ndim == 2 else index_to_bits(action, 2)
+        state, obs, reward, terminated, truncated, _ = env_step(env.params, state, bits, draws[t, :, 2:4], draws[t, :, 4:6])
+        learner.learn(reward, obs, terminated, truncated)
+        rewards.append(reward)
+    general = {"rewards": torch.stack(rewards).T, "theta": state.theta, "body_x": state.body_x, "obs": obs}
+    if kind == "sga":
+        w = learner.policy.weight
+        general.update(weight=w.detach(), trace=learner.optimizer.state[w]["trace"])
+    else:
+        general.update(learner.parameters_per_trial())
+    for key, value in general.items():
+        assert torch.allclose(fused[key].to(F64), value.to(F64), atol=1e-9, rtol=0), key
