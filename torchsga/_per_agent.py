@@ -18,6 +18,7 @@ enters the arithmetic, in one way:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -26,13 +27,18 @@ from torch import Tensor
 
 from torchsga._primitives import is_real
 
-__all__ = ["PerAgent", "check_per_agent", "per_agent", "scaled", "add_scaled_", "check_agent_dim"]
+__all__ = ["PerAgent", "check_per_agent", "finite", "per_agent", "scaled", "add_scaled_", "check_agent_dim"]
 
 #: a hyperparameter: one number for all agents, or a float64 ``[K]`` tensor (entry k for agent k)
 PerAgent = float | Tensor
 
 
-def check_per_agent(arg: str, value: Any, ok: Callable[[Tensor], Tensor], expected: str, *, n: int | None = None,
+def finite(v: float | Tensor) -> bool | Tensor:
+    """``math.isfinite`` for a number, elementwise ``isfinite`` for a tensor (for the tests of :func:`check_per_agent`)."""
+    return v.isfinite() if isinstance(v, Tensor) else math.isfinite(v)
+
+
+def check_per_agent(arg: str, value: Any, ok: Callable[[Any], Any], expected: str, *, n: int | None = None,
                     device: torch.device | str | None = None, what: str = "agent") -> Any:
     """``value`` after checking it: a real number as given, or a ``[K]`` tensor as a float64 copy.
 
@@ -40,7 +46,8 @@ def check_per_agent(arg: str, value: Any, ok: Callable[[Tensor], Tensor], expect
         arg: the argument's name, for messages.
         value: a real number (or a 0-d floating tensor: its number), or a 1-d floating tensor with
             one entry per agent.
-        ok: the test of valid values, elementwise on a float64 tensor (e.g. ``lambda v: v.isfinite() & (v >= 0)``).
+        ok: the test of valid values, on a Python float and elementwise on a float64 tensor, e.g.
+            ``lambda v: finite(v) & (v >= 0)`` (numbers are checked in pure Python: no tensor op).
         expected: what a valid value is, for messages ("a finite number >= 0").
         n: the number of agents where it is known (then a tensor must have ``n`` entries).
         device: where a tensor must be, where it is known.
@@ -69,7 +76,7 @@ def check_per_agent(arg: str, value: Any, ok: Callable[[Tensor], Tensor], expect
             raise ValueError(f"Invalid {arg} value: {arg}[{i}] = {_shortest(float(v[i]), value.dtype)} "
                              f"(expected {expected})")
         return v
-    if not is_real(value) or not bool(ok(torch.tensor(float(value), dtype=torch.float64))):
+    if not is_real(value) or not ok(float(value)):
         raise ValueError(f"Invalid {arg} value: {value!r} (expected {expected})")
     return value
 

@@ -9,6 +9,11 @@ path computes (tested on identical draws), but draws its random numbers from per
 xoshiro256++ streams seeded from the learner's generator, so its runs are reproducible and
 resumable for a seed without being bit-identical to the general path's.
 
+The learners' hyperparameters reach the kernels per trial: each a number or a ``[K]`` tensor on the
+Python side (``SGAOptimizer``'s lr, gamma and constant baseline; Q-learning's alpha, gamma and
+``BoltzmannSchedule`` numerator; JSJ's gamma_t and increment), always a ``[K]`` float64 array
+(``Common.hp_*``) on the C side, so a sweep of settings runs as one batch.
+
 The kernel's argument structs are mirrored here in ctypes (:class:`_Params`, :class:`_Common`);
 on first use of each kernel variant the mirrors are compared with the layout the compiled kernel
 exports (:func:`check_struct_layout`), and a difference is a :class:`StructLayoutError` (a

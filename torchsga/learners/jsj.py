@@ -9,7 +9,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchsga._per_agent import PerAgent, check_per_agent, per_agent
+from torchsga._per_agent import PerAgent, check_per_agent, finite, per_agent
 from torchsga._primitives import DrawSource, categorical_sample
 from torchsga.learners.base import Learner, check_draws, make_generator
 from torchsga.learners.qlearning import _check_per_trial, one_hot_index
@@ -117,7 +117,7 @@ class JSJLearner(Learner):
         per_trial = dict(n=int(n_trials), device=torch.device(device) if device is not None else torch.device("cpu"),
                          what="trial")
         gamma_t = check_per_agent("gamma_t", gamma_t, lambda v: (v >= 0) & (v <= 1), "a number in [0, 1]", **per_trial)
-        increment = check_per_agent("increment", increment, lambda v: v.isfinite() & (v > 0), "a finite number > 0",
+        increment = check_per_agent("increment", increment, lambda v: finite(v) & (v > 0), "a finite number > 0",
                                     **per_trial)
         dtype = torch.get_default_dtype() if dtype is None else dtype
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:

@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchsga._per_agent import PerAgent, add_scaled_, check_per_agent, per_agent
+from torchsga._per_agent import PerAgent, add_scaled_, check_per_agent, finite, per_agent
 from torchsga._primitives import DrawSource, categorical_sample, is_real
 from torchsga.learners.base import Learner, check_draws, check_obs, make_generator
 
@@ -45,7 +45,7 @@ class BoltzmannSchedule:
     def __post_init__(self) -> None:
         finite_positive = "a finite number > 0"
         object.__setattr__(self, "numerator", check_per_agent("numerator", self.numerator,
-                                                              lambda v: v.isfinite() & (v > 0), finite_positive,
+                                                              lambda v: finite(v) & (v > 0), finite_positive,
                                                               what="trial"))
         x = self.offset
         if not is_real(x) or not math.isfinite(x) or x <= 0:
@@ -96,7 +96,7 @@ class _BoltzmannQLearner(Learner):
                 raise ValueError(f"Invalid {arg} value: {x!r} (expected an int >= 1) for {who}")
         where = torch.device(device) if device is not None else torch.device("cpu")
         per_trial = dict(n=int(n_trials), device=where, what="trial")
-        alpha = check_per_agent("alpha", alpha, lambda v: v.isfinite() & (v > 0), "a finite number > 0", **per_trial)
+        alpha = check_per_agent("alpha", alpha, lambda v: finite(v) & (v > 0), "a finite number > 0", **per_trial)
         gamma = check_per_agent("gamma", gamma, lambda v: (v >= 0) & (v < 1), "a number in [0, 1)", **per_trial)
         if isinstance(temperature, BoltzmannSchedule) and isinstance(temperature.numerator, Tensor):
             check_per_agent("numerator", temperature.numerator, lambda v: v > 0, "a finite number > 0", **per_trial)
@@ -148,9 +148,11 @@ class _BoltzmannQLearner(Learner):
         """``temperature(step)`` for the next action: a finite number > 0, or a ``[K]`` tensor of
         them (one per trial, e.g. a :class:`BoltzmannSchedule` with a ``[K]`` numerator); checked."""
         temp = self.temperature(self.step)
+        if isinstance(self.temperature, BoltzmannSchedule) and isinstance(temp, Tensor):
+            return temp  # numerator (checked, [K] on this device) / (offset + step): finite and > 0
         if isinstance(temp, Tensor) and temp.ndim == 1:
             try:
-                return check_per_agent("temperature", temp, lambda v: v.isfinite() & (v > 0), "a finite number > 0",
+                return check_per_agent("temperature", temp, lambda v: finite(v) & (v > 0), "a finite number > 0",
                                        n=self.n_trials, device=self.table.device, what="trial")
             except (TypeError, ValueError) as e:
                 raise ValueError(f"{e}: the schedule gave it at step {self.step}") from None

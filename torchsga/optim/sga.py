@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
-from torchsga._per_agent import PerAgent, check_agent_dim, check_per_agent
+from torchsga._per_agent import PerAgent, check_agent_dim, check_per_agent, finite
 from torchsga._primitives import is_real
 from torchsga.optim._core import advantage, agent_view, ascend_, running_advantage, sga_direction
 
@@ -114,8 +114,8 @@ class SGAOptimizer(Optimizer):
           ``lr`` and ``gamma``, before anything changes.
         * ``step(closure)`` returns what the closure returns, as :class:`torch.optim.Optimizer`
           prescribes; the closure runs with gradients enabled before the update.
-        * Differences from the paper: none in the update. The running baseline and per-group
-          hyperparameters are additions; the paper uses a constant :math:`b`.
+        * Differences from the paper: none in the update. The running baseline, per-group and
+          per-agent hyperparameters are additions; the paper uses a constant :math:`b`.
     """
 
     def __init__(
@@ -427,7 +427,7 @@ def _check_hyperparameters(**kwargs: Any) -> dict[str, Any]:
     """Check the hyperparameters given; return them, each ``[K]`` tensor as a checked float64 copy."""
     out = dict(kwargs)
     if "lr" in kwargs:
-        out["lr"] = check_per_agent("lr", kwargs["lr"], lambda v: v.isfinite() & (v >= 0), "a finite number >= 0")
+        out["lr"] = check_per_agent("lr", kwargs["lr"], lambda v: finite(v) & (v >= 0), "a finite number >= 0")
     if "gamma" in kwargs:
         out["gamma"] = check_per_agent("gamma", kwargs["gamma"], lambda v: (v >= 0) & (v < 1), "a number in [0, 1)")
     if "baseline" in kwargs:
@@ -436,7 +436,7 @@ def _check_hyperparameters(**kwargs: Any) -> dict[str, Any]:
             if b != "running":
                 raise ValueError(f"Invalid baseline value: {b!r} (expected a finite number or 'running')")
         else:
-            out["baseline"] = check_per_agent("baseline", b, lambda v: v.isfinite(),
+            out["baseline"] = check_per_agent("baseline", b, lambda v: finite(v),
                                               "a finite number or 'running'")
     for flag in ("allow_nonfinite", "flush_subnormals"):
         if flag in kwargs and not isinstance(kwargs[flag], bool):
