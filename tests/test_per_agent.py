@@ -138,6 +138,12 @@ def test_sga_state_dict_with_tensor_hyperparameters_round_trips_through_weights_
     with pytest.raises(ValueError, match=r"Invalid state_dict: parameter group 0: Invalid gamma value: gamma\[2\] = 1\.0"):
         opt2.load_state_dict(bad)
     assert torch.equal(opt2.param_groups[0]["gamma"], GAMMA)
+    # ... and so is one whose [K] settings do not fit this optimizer's agents
+    other = SGAOptimizer([torch.nn.Parameter(torch.zeros(3, 4, 2))])
+    with pytest.raises(ValueError, match=r"Invalid state_dict: parameter group 0: Invalid lr value: a \[5\] tensor .* "
+                                         r"parameter 0 of group 0 has shape \(3, 4, 2\)"):
+        other.load_state_dict(opt.state_dict())
+    assert other.param_groups[0]["lr"] == 0.4
 
 
 def test_sga_the_group_keeps_a_checked_float64_copy():

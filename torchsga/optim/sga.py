@@ -67,8 +67,9 @@ class SGAOptimizer(Optimizer):
         gamma: trace discount :math:`0 \le \gamma < 1`; also the discount of the values whose
             gradient the update follows (Theorem 1). A number or a ``[K]`` tensor, as ``lr``.
         baseline: the reinforcement baseline :math:`b`, a finite number (the paper's 0.01), a
-            ``[K]`` tensor of them (one per agent, as ``lr``), or ``"running"``: :math:`b` is then the mean of the rewards of all *earlier* steps
-            (0 before the first reward), one mean per agent when rewards come as a ``[K]`` tensor.
+            ``[K]`` tensor of them (one per agent, as ``lr``), or ``"running"``: :math:`b` is then
+            the mean of the rewards of all *earlier* steps (0 before the first reward), one mean
+            per agent when rewards come as a ``[K]`` tensor.
             It lives in ``self.state[p]["reward_mean"]`` (in the parameter's dtype) and
             ``["reward_count"]`` (an ``int``); the rule, shared with
             :class:`~torchsga.optim.EligibilityTraces` and the fused C kernel, is
@@ -211,6 +212,7 @@ class SGAOptimizer(Optimizer):
         # Gather and check everything first, so that a bad call changes no state.
         plans = []
         for gi, group in enumerate(self.param_groups):
+            _check_hyperparameters(**{k: group[k] for k in ("lr", "gamma", "baseline") if not isinstance(group[k], Tensor)})
             params, grads, traces, stats = [], [], [], []
             for pi, p in enumerate(group["params"]):
                 if p.grad is not None and p.grad.is_sparse:
@@ -402,6 +404,10 @@ def _check_sga_state(state_dict: Any, groups: list[dict[str, Any]]) -> None:
                              f"(its keys: {keys}): not the state of an SGAOptimizer")
         try:
             _check_hyperparameters(**{k: v for k, v in group.items() if k in _HYPERPARAMETERS})
+            for arg in ("lr", "gamma", "baseline"):  # [K] settings: K agents on every parameter's first dimension
+                value = group.get(arg)
+                for pi, p in enumerate(mine["params"] if isinstance(value, Tensor) else ()):
+                    check_agent_dim(arg, value.to(p.device), p, f"parameter {pi} of group {gi}")
         except (TypeError, ValueError) as e:
             raise ValueError(f"Invalid state_dict: parameter group {gi}: {e}") from None
         ids = group.get("params", [])
