@@ -112,9 +112,11 @@ def add_scaled_(x: Tensor, y: Tensor, h: PerAgent) -> Tensor:
     """``x += h * y`` in place (``h`` a number or ``[K]`` along the first dimension); returns ``x``.
 
     A number goes through ``x.add_(y, alpha=h)``, a ``[K]`` tensor through ``x.addcmul_(y, h)``:
-    torch's CPU kernels evaluate both as one fused multiply-add ``fma(y, h, x)`` in their vector
-    loops where the build contracts ``x + h * y`` (x86-64 wheels do; tests/test_per_agent.py checks
-    the bits on the machine it runs on).
+    torch's CPU kernels evaluate both as one fused multiply-add ``fma(y, h, x)`` where the build
+    contracts ``x + h * y`` to one (add's vector loop calls ``fmadd``; addcmul's is contracted by
+    the compiler: so in the torch 2.13 x86-64 CPU wheel this was written against). The equality is
+    a property of the build, not a promise of torch: tests/test_per_agent.py checks the bits on the
+    machine it runs on, and fails where a build rounds the two differently.
     """
     if isinstance(h, Tensor):
         return x.addcmul_(y, per_agent(h, y))

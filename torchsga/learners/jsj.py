@@ -114,8 +114,7 @@ class JSJLearner(Learner):
         for arg, x in (("obs_dim", obs_dim), ("n_trials", n_trials), ("n_actions", n_actions)):
             if not isinstance(x, numbers.Integral) or isinstance(x, bool) or x < 1:
                 raise ValueError(f"Invalid {arg} value: {x!r} (expected an int >= 1) for JSJLearner")
-        per_trial = dict(n=int(n_trials), device=torch.device(device) if device is not None else torch.device("cpu"),
-                         what="trial")
+        per_trial = dict(n=int(n_trials), device=torch.empty(0, device=device).device, what="trial")
         gamma_t = check_per_agent("gamma_t", gamma_t, lambda v: (v >= 0) & (v <= 1), "a number in [0, 1]", **per_trial)
         increment = check_per_agent("increment", increment, lambda v: finite(v) & (v > 0), "a finite number > 0",
                                     **per_trial)

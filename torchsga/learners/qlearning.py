@@ -94,7 +94,7 @@ class _BoltzmannQLearner(Learner):
         for arg, x in (("obs_dim", obs_dim), ("n_trials", n_trials), ("n_actions", n_actions)):
             if not isinstance(x, numbers.Integral) or isinstance(x, bool) or x < 1:
                 raise ValueError(f"Invalid {arg} value: {x!r} (expected an int >= 1) for {who}")
-        where = torch.device(device) if device is not None else torch.device("cpu")
+        where = torch.empty(0, device=device).device  # "cuda" -> the concrete cuda:0 the table goes to
         per_trial = dict(n=int(n_trials), device=where, what="trial")
         alpha = check_per_agent("alpha", alpha, lambda v: finite(v) & (v > 0), "a finite number > 0", **per_trial)
         gamma = check_per_agent("gamma", gamma, lambda v: (v >= 0) & (v < 1), "a number in [0, 1)", **per_trial)
