@@ -274,7 +274,7 @@ Q_GAMMA = torch.tensor([0.0, 0.5, 0.9, 0.99, 0.9], dtype=F64)
 
 
 def _q(cls, dtype, alpha, gamma, numerator):
-    return cls(6, K, alpha=alpha, gamma=gamma, temperature=BoltzmannSchedule(numerator, 10.0), dtype=dtype)
+    return cls(6, K, alpha=alpha, gamma=gamma, temperature=BoltzmannSchedule(numerator, 10.0), dtype=dtype, seed=0)
 
 
 @pytest.mark.parametrize("dtype", [F32, F64])
@@ -308,7 +308,7 @@ def test_jsj_per_trial_gamma_t_and_increment_equal_scalar_runs_bit_for_bit(dtype
 
 def test_q_and_jsj_state_dicts_with_per_trial_settings_round_trip():
     for make in (lambda: _q(TabularQLearner, F64, ALPHA, Q_GAMMA, NUMERATOR),
-                 lambda: JSJLearner(6, K, gamma_t=Q_GAMMA, increment=ALPHA / 10, dtype=F64)):
+                 lambda: JSJLearner(6, K, gamma_t=Q_GAMMA, increment=ALPHA / 10, dtype=F64, seed=0)):
         a = _learner_run(make(), cells=True, steps=20)
         buf = io.BytesIO()
         torch.save(a.state_dict(), buf)
