@@ -22,7 +22,7 @@ from envs._crawler_core import (
     in_contact,
     tip_position,
 )
-from torchsga._primitives import index_to_bits
+from torchsga._primitives import TrialStreams, index_to_bits
 
 __all__ = ["Crawler", "scripted_gait"]
 
@@ -95,13 +95,18 @@ class Crawler(TensorEnv):
     - ``device``, ``dtype``: where and in which floating dtype the state lives (CPU, float32).
       ``device`` is a ``str``, ``torch.device`` or index; an unknown or unavailable one (e.g.
       ``"cuda"`` without CUDA) raises ``ValueError`` naming it.
-    - ``seed``: seeds the env's own ``torch.Generator``; ``None`` seeds it from the OS. The
-      global RNG is never used.
+    - ``seed``: seeds the env's random streams (:attr:`streams`); ``None`` seeds them from the OS.
+      The global RNG is never used.
+    - ``first_index``: the global index of env 0 (0). Env ``i`` draws its numbers from the stream of
+      index ``first_index + i`` (:class:`torchsga._primitives.TrialStreams`), so an env's
+      trajectory under given actions is fixed by ``(seed, first_index + i)`` alone: env ``i`` of a
+      batch of 100 equals env ``i`` of a batch of 50, and envs 50..99 equal a batch of 50 with
+      ``first_index=50``.
     - ``max_steps``: episode length for truncation; ``None`` (default) never truncates.
     - ``**model``: any other field of :class:`CrawlerParams` (``joint_x``, ``theta1_min``,
       ``motor_low``, ...). :meth:`from_params` takes a whole :class:`CrawlerParams`.
 
-    Random draws, in this order, from :attr:`generator`: ``reset`` draws ``theta_u =
+    Random draws, in this order, from each env's stream in :attr:`streams`: ``reset`` draws ``theta_u =
     rand([N, 2])`` then ``sensor_noise = randn([N, 2])``; ``step`` draws ``motor_u =
     rand([N, 2])``, ``sensor_noise = randn([N, 2])`` and, only with ``max_steps`` set, the
     autoreset draws ``reset_u = rand([N, 2])``, ``reset_noise = randn([N, 2])`` (for every env,
@@ -125,6 +130,7 @@ class Crawler(TensorEnv):
         dtype: torch.dtype | None = None,
         seed: int | None = None,
         max_steps: int | None = None,
+        first_index: int = 0,
         **model: Any,
     ) -> None:
         unknown = sorted(set(model) - set(_MODEL_FIELDS))
@@ -145,11 +151,10 @@ class Crawler(TensorEnv):
         self.num_envs = int(num_envs)
         self.dtype = dtype
         self.device = _check_device(device)
-        self.generator = torch.Generator(device=self.device)
-        if seed is None:
-            self.generator.seed()
-        else:
-            self.generator.manual_seed(seed)
+        if not isinstance(first_index, numbers.Integral) or isinstance(first_index, bool) or first_index < 0:
+            raise ValueError(f"Invalid first_index value: {first_index!r} (expected an int >= 0)")
+        self.first_index = int(first_index)
+        self.streams = self._streams(seed)
         self._state: CrawlerState | None = None
 
     @classmethod
@@ -161,11 +166,13 @@ class Crawler(TensorEnv):
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
         seed: int | None = None,
+        first_index: int = 0,
     ) -> Crawler:
         """A crawler with every model constant taken from ``params``."""
         if not isinstance(params, CrawlerParams):
             raise TypeError(f"Invalid params value: {params!r} (expected a CrawlerParams)")
-        return cls(num_envs, device=device, dtype=dtype, seed=seed, **dataclasses.asdict(params))
+        return cls(num_envs, device=device, dtype=dtype, seed=seed, first_index=first_index,
+                   **dataclasses.asdict(params))
 
     def __repr__(self) -> str:
         return f"Crawler(num_envs={self.num_envs}, params={self.params}, device={self.device}, dtype={self.dtype})"
@@ -173,11 +180,11 @@ class Crawler(TensorEnv):
     # ---- the Gymnasium-style API ---------------------------------------------------------------
 
     def reset(self, seed: int | None = None) -> tuple[Tensor, dict[str, Any]]:
-        """Start every env anew; ``seed`` reseeds the generator first. Returns ``(obs, {})``."""
+        """Start every env anew; ``seed`` reseeds the streams first. Returns ``(obs, {})``."""
         self._check_open("reset")
         _check_seed(seed)
         if seed is not None:
-            self.generator.manual_seed(seed)
+            self.streams = self._streams(seed)
         theta_u = self._rand()
         self._state, obs = env_reset(self.params, theta_u, self._randn())
         return obs, {}
@@ -267,14 +274,14 @@ class Crawler(TensorEnv):
     # ---- checkpoints ---------------------------------------------------------------------------
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to resume bit-identically: the state tensors, the generator state and
+        """Everything needed to resume bit-identically: the state tensors, the streams' state and
         the params (tensors, strings and numbers only: ``torch.load(weights_only=True)`` reads it)."""
         state = self.state
         return {
             "theta": state.theta.clone(),
             "body_x": state.body_x.clone(),
             "steps": state.steps.clone(),
-            "generator": self.generator.get_state(),
+            "streams": self.streams.state_dict(),
             "params": dataclasses.asdict(self.params),
         }
 
@@ -283,16 +290,21 @@ class Crawler(TensorEnv):
         params = CrawlerParams(**state_dict["params"])
         if params != self.params:
             raise ValueError(f"Invalid state_dict: saved params {params} differ from this env's {self.params}")
+        streams = self._streams(int(state_dict["streams"]["seed"]))
+        streams.load_state_dict(state_dict["streams"])
         self.state = CrawlerState(state_dict["theta"], state_dict["body_x"], state_dict["steps"])
-        self.generator.set_state(state_dict["generator"])
+        self.streams = streams
 
     # ---- internals -----------------------------------------------------------------------------
 
+    def _streams(self, seed: int | None) -> TrialStreams:
+        return TrialStreams(seed, self.num_envs, first=self.first_index, dtype=self.dtype, device=self.device)
+
     def _rand(self) -> Tensor:
-        return torch.rand(self.num_envs, 2, generator=self.generator, dtype=self.dtype, device=self.device)
+        return self.streams.uniform((self.num_envs, 2))
 
     def _randn(self) -> Tensor:
-        return torch.randn(self.num_envs, 2, generator=self.generator, dtype=self.dtype, device=self.device)
+        return self.streams.normal((self.num_envs, 2))
 
     def _action_bits(self, action: Tensor) -> Tensor:
         n = self.num_envs

@@ -44,13 +44,20 @@ class GymVectorEnv(TensorEnv):
         vec: the vector env (``SAME_STEP`` or ``DISABLED`` autoreset).
         seed: the seed of the first :meth:`reset` (``None``: the env's own entropy).
         dtype: floating dtype of observations and rewards.
+        first_index: the global index of sub-env 0: a reset with ``seed`` seeds sub-env ``i`` with
+            ``seed + first_index + i`` (Gymnasium's ``seed + i`` when 0), so a sub-env's episodes
+            are fixed by the seed and its global index, whatever the batch.
     """
 
     restores_state = False
 
-    def __init__(self, vec: Any, *, seed: int | None = None, dtype: torch.dtype = torch.float32) -> None:
+    def __init__(self, vec: Any, *, seed: int | None = None, dtype: torch.dtype = torch.float32,
+                 first_index: int = 0) -> None:
         from gymnasium import spaces
 
+        if not isinstance(first_index, int) or isinstance(first_index, bool) or first_index < 0:
+            raise ValueError(f"Invalid first_index value: {first_index!r} (expected an int >= 0)")
+        self.first_index = first_index
         self.vec = vec
         self.id = getattr(getattr(vec, "spec", None), "id", None) or type(vec).__name__
         obs_space, act_space = vec.single_observation_space, vec.single_action_space
@@ -80,7 +87,7 @@ class GymVectorEnv(TensorEnv):
 
     @classmethod
     def make(cls, env_id: str, num_envs: int = 1, *, seed: int | None = None, dtype: torch.dtype = torch.float32,
-             wrappers: list[Any] | None = None, **kwargs: Any) -> GymVectorEnv:
+             wrappers: list[Any] | None = None, first_index: int = 0, **kwargs: Any) -> GymVectorEnv:
         """``gymnasium.make_vec(env_id, num_envs, "sync", autoreset_mode=SAME_STEP, **kwargs)``, adapted."""
         import gymnasium as gym
         from gymnasium.vector import AutoresetMode
@@ -89,7 +96,7 @@ class GymVectorEnv(TensorEnv):
                            vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP}, wrappers=wrappers or None,
                            **kwargs)
         try:
-            return cls(vec, seed=seed, dtype=dtype)
+            return cls(vec, seed=seed, dtype=dtype, first_index=first_index)
         except ValueError:
             vec.close()
             raise
@@ -105,6 +112,8 @@ class GymVectorEnv(TensorEnv):
         if seed is None and not self._started:
             seed = self._seed
         self._started = True
+        if seed is not None and self.first_index:
+            seed = [seed + self.first_index + i for i in range(self.num_envs)]
         obs, _ = self.vec.reset(seed=seed)
         return self._obs(obs), {}
 

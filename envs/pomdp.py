@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from envs.protocol import TensorEnv
-from torchsga._primitives import bits_to_index, categorical_sample
+from torchsga._primitives import TrialStreams, bits_to_index, categorical_sample
 
 __all__ = ["POMDP", "POMDPEnv", "aliased_cycle", "random_pomdp", "two_state_switch"]
 
@@ -142,8 +142,10 @@ class POMDPEnv(TensorEnv):
     indices); actions are ``[num_envs]`` integer indices in ``0..A-1``, or, when ``A = 2**m``,
     ``[num_envs, m]`` bits with ``a = sum_j y_j 2**(m-1-j)`` (so ``(y1, y2)`` gives ``2*y1 + y2``,
     as for the crawler). The task is continuing: ``terminated`` and ``truncated`` are all False.
-    All randomness comes from the env's own ``torch.Generator``; per step it draws, in order, one
-    uniform per env for the next state and one for the next observation.
+    All randomness comes from the env's own per-env streams (:attr:`streams`, a
+    :class:`torchsga._primitives.TrialStreams`: env ``i`` draws from the stream of index
+    ``first_index + i`` under the seed, whatever the batch's size); per step it draws, in order,
+    one uniform per env for the next state and one for the next observation.
     """
 
     def __init__(
@@ -154,14 +156,17 @@ class POMDPEnv(TensorEnv):
         seed: int | None = None,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
+        first_index: int = 0,
     ) -> None:
         if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
             raise ValueError(f"Invalid num_envs value: {num_envs!r} (expected a positive integer)")
+        if not isinstance(first_index, int) or isinstance(first_index, bool) or first_index < 0:
+            raise ValueError(f"Invalid first_index value: {first_index!r} (expected an int >= 0)")
         self.dtype = dtype or torch.get_default_dtype()
         self.device = torch.device(device) if device is not None else pomdp.P.device
         self.pomdp = pomdp.to(dtype=self.dtype, device=self.device)
-        self.num_envs = num_envs
-        self.generator = torch.Generator(device=self.device)
+        self.num_envs, self.first_index = num_envs, first_index
+        self.streams: TrialStreams | None = None  # made by reset
         self._seed = seed
         self.state: Tensor | None = None
         self._P_cdf = self.pomdp.P.cumsum(-1)
@@ -187,7 +192,7 @@ class POMDPEnv(TensorEnv):
         return self.pomdp.n_actions
 
     def _draw(self, cdf: Tensor) -> Tensor:
-        return categorical_sample(cdf, self.generator, cumulative=True)
+        return categorical_sample(cdf, self.streams, cumulative=True)
 
     def _observe(self) -> tuple[Tensor, dict[str, Any]]:
         x = self._draw(self._O_cdf[self.state])
@@ -198,10 +203,9 @@ class POMDPEnv(TensorEnv):
         """Start every copy afresh: states from ``start`` (or the given ``[num_envs]`` ``state``)."""
         self._check_open("reset")
         seed = self._seed if seed is None and self.state is None else seed
-        if seed is not None:
-            self.generator.manual_seed(seed)
-        elif self.state is None:
-            self.generator.seed()
+        if seed is not None or self.state is None:  # None: fresh entropy
+            self.streams = TrialStreams(seed, self.num_envs, first=self.first_index, dtype=self.dtype,
+                                        device=self.device)
         if state is None:
             self.state = self._draw(self._start_cdf.expand(self.num_envs, -1))
         else:
@@ -243,10 +247,10 @@ class POMDPEnv(TensorEnv):
         return obs, reward, done, done.clone(), info
 
     def state_dict(self) -> dict[str, Any]:
-        """The hidden states, the observation indices last emitted and the generator state."""
+        """The hidden states and the streams' state."""
         if self.state is None:
             raise RuntimeError("POMDPEnv.state_dict() called before reset(): call env.reset(seed=...) first")
-        return {"state": self.state.clone(), "generator": self.generator.get_state(), "name": self.pomdp.name}
+        return {"state": self.state.clone(), "streams": self.streams.state_dict(), "name": self.pomdp.name}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state.get("name") != self.pomdp.name:
@@ -256,8 +260,10 @@ class POMDPEnv(TensorEnv):
             raise ValueError(f"Invalid state_dict: 'state' must be a [{self.num_envs}] long tensor")
         if ((s < 0) | (s >= self.pomdp.n_states)).any():
             raise ValueError(f"Invalid state_dict: states outside 0..{self.pomdp.n_states - 1}")
-        self.state = s.to(self.device).clone()
-        self.generator.set_state(state["generator"])
+        streams = TrialStreams(int(state["streams"]["seed"]), self.num_envs, first=self.first_index, dtype=self.dtype,
+                               device=self.device)
+        streams.load_state_dict(state["streams"])
+        self.state, self.streams = s.to(self.device).clone(), streams
 
 
 def aliased_cycle(dtype: torch.dtype = torch.float64) -> POMDP:

@@ -13,18 +13,23 @@ that an action index, a sampled index and a number check mean the same thing on 
   shape (tests replay fixed draws through one); never from the global RNG.
 * :func:`categorical_sample`: an index by inverse CDF, ``#{j : u >= p_0 + ... + p_j}`` clipped to
   ``A - 1``, from one uniform per row (the fused C kernel's ``inverse_cdf`` ports it).
+* :class:`TrialStreams`: a draw source whose row ``i`` draws from a stream fixed by ``(seed, first
+  + i)`` alone, so that trial (or environment) ``k`` of a batch sees the same numbers whatever the
+  batch's size and wherever in it the trial sits; :func:`row_seed` the 64-bit seed of one row.
 """
 
 from __future__ import annotations
 
+import math
 import numbers
+import os
 from typing import Any, Protocol, Union
 
 import torch
 from torch import Tensor
 
-__all__ = ["DrawSource", "Randomness", "is_real", "bits_to_index", "index_to_bits", "uniform", "normal",
-           "categorical_sample"]
+__all__ = ["DrawSource", "Randomness", "TrialStreams", "is_real", "bits_to_index", "index_to_bits", "uniform",
+           "normal", "categorical_sample", "row_seed"]
 
 
 def is_real(x: Any) -> bool:
@@ -103,3 +108,214 @@ def categorical_sample(probs: Tensor, source: Randomness | None = None, *, u: Te
         u = uniform(probs.shape[:-1] + (1,), source, dtype=probs.dtype, device=probs.device)
     cdf = probs if cumulative else probs.cumsum(-1)
     return (u >= cdf).sum(-1).clamp_(max=probs.shape[-1] - 1)
+
+
+# ---- per-trial random streams --------------------------------------------------------------------------
+
+_M64 = (1 << 64) - 1
+_GOLDEN = 0x9E3779B97F4A7C15
+
+
+def _mix64(z: int) -> int:
+    """SplitMix64's finalizer (Steele, Lea & Flood 2014) on a Python int, modulo 2**64."""
+    z &= _M64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+    return z ^ (z >> 31)
+
+
+def row_seed(seed: int, index: int, stream: int = 0) -> int:
+    """The 64-bit seed (in ``[0, 2**64)``) of stream ``stream`` of row ``index`` under ``seed``: two
+    rounds of SplitMix64 mixing, so nearby seeds and indices give unrelated seeds."""
+    return _mix64(_mix64(_mix64(seed + _GOLDEN) + (index + 1) * _GOLDEN) + (stream + 1) * _GOLDEN)
+
+
+def _check_stream_args(seed: object, n: object, first: object) -> None:
+    for name, value, low in (("n", n, 1), ("first", first, 0)):
+        if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < low:
+            raise ValueError(f"Invalid {name} value: {value!r} (expected an int >= {low})")
+    if not isinstance(seed, numbers.Integral) or isinstance(seed, bool) or not 0 <= seed < 2**64:
+        raise ValueError(f"Invalid seed value: {seed!r} (expected an int in [0, 2**64))")
+
+
+def _check_indices(indices: object) -> list[int]:
+    if isinstance(indices, Tensor):
+        indices = indices.tolist()
+    try:
+        out = [int(i) for i in indices]  # type: ignore[union-attr]
+    except (TypeError, ValueError):
+        raise ValueError(f"Invalid indices value: {indices!r} (expected a sequence of ints >= 0)") from None
+    bad = [i for i in out if i < 0]
+    if not out or bad or any(isinstance(i, bool) for i in indices):  # type: ignore[union-attr]
+        raise ValueError(f"Invalid indices value: {indices!r} (expected a non-empty sequence of ints >= 0)")
+    return out
+
+
+class TrialStreams:
+    r"""A draw source (``uniform(shape)``, ``normal(shape)``) with one random stream per row.
+
+    Row ``i`` of every draw (``shape[0] == n``: trials or environments first) comes from the streams
+    of global index ``first + i`` (or ``indices[i]``) under ``seed``, and from nothing else: the
+    numbers a row receives depend on ``(seed, its index)`` and on the shapes drawn before, never on
+    ``n`` or the other rows. So trials 0-49 of a 100-trial run see exactly the numbers of a 50-trial
+    run, and trials 50-99 those of a 50-trial run with ``first=50`` (a run split across processes
+    merges back exactly); a sweep whose rows repeat trial indices ``0..K-1`` once per setting gives
+    every setting the same random numbers (common random numbers).
+
+    Mechanism: blocks of :attr:`BLOCK` consecutive global indices share a pair of
+    ``torch.Generator`` s (one for uniforms, one for normals), seeded by :func:`row_seed` of
+    ``(seed, block)``; each refill draws ``[BLOCK, columns]`` from every block a batch touches
+    (whole blocks, so a row's numbers never depend on which other rows are drawn) and hands the
+    rows out column by column. A uniform is ``torch.rand``'s, a normal ``torch.randn``'s, in
+    ``dtype``. :meth:`state_dict` holds the generator states of the last refill and the position in
+    it, so a restored source continues bit-identically.
+
+    Args:
+        seed: an int in ``[0, 2**64)``; ``None`` takes one from the OS (``os.urandom``).
+        n: rows (trials, environments).
+        first: the global index of row 0 (rows ``first .. first + n - 1``).
+        indices: instead of ``n`` and ``first``, the global index of every row (may repeat).
+        dtype, device: of the numbers drawn (float32, CPU by default).
+        columns: numbers per row drawn at each refill (more: fewer refills, more memory).
+    """
+
+    #: consecutive global indices that share a generator
+    BLOCK = 64
+
+    def __init__(self, seed: int | None, n: int | None = None, *, first: int = 0, indices: Any = None,
+                 dtype: torch.dtype | None = None, device: torch.device | str | None = None,
+                 columns: int = 256) -> None:
+        if seed is None:
+            seed = int.from_bytes(os.urandom(8), "little")
+        if indices is not None:
+            idx = _check_indices(indices)
+            if n is not None and n != len(idx):
+                raise ValueError(f"Invalid n value: {n!r} (expected None or len(indices) = {len(idx)})")
+            n, first = len(idx), min(idx)
+        _check_stream_args(seed, n, first)
+        if indices is None:
+            idx = list(range(first, first + n))
+        if not isinstance(columns, numbers.Integral) or isinstance(columns, bool) or columns < 1:
+            raise ValueError(f"Invalid columns value: {columns!r} (expected an int >= 1)")
+        self.seed, self.n, self.first, self.columns = int(seed), int(n), int(first), int(columns)
+        self.dtype = torch.float32 if dtype is None else dtype
+        if not self.dtype.is_floating_point:
+            raise ValueError(f"Invalid dtype value: {self.dtype!r} (expected a floating dtype)")
+        self.device = torch.empty(0, device=device).device
+        self.indices = idx
+        B = self.BLOCK
+        blocks = sorted({i // B for i in idx})
+        contiguous = idx == list(range(first, first + self.n))
+        self._blocks = blocks
+        # rows of the drawn blocks [len(blocks) * B, width] that make the batch: a slice where contiguous
+        where = {b: j for j, b in enumerate(blocks)}
+        self._rows: slice | Tensor = (slice(first - blocks[0] * B, first - blocks[0] * B + self.n) if contiguous
+                                      else torch.tensor([where[i // B] * B + i % B for i in idx], device=self.device))
+        self._kinds: dict[str, _Buffer] = {}
+        for s, kind in enumerate(("uniform", "normal")):
+            gens = []
+            for b in self._blocks:
+                g = torch.Generator(device=self.device)
+                g.manual_seed(row_seed(self.seed, b, s))
+                gens.append(g)
+            self._kinds[kind] = _Buffer(gens)
+
+    def __repr__(self) -> str:
+        return f"TrialStreams(seed={self.seed}, n={self.n}, first={self.first}, dtype={self.dtype}, device={self.device})"
+
+    @property
+    def is_contiguous(self) -> bool:
+        """Whether the rows are the global indices ``first .. first + n - 1`` in order."""
+        return isinstance(self._rows, slice)
+
+    def uniform(self, shape: tuple[int, ...]) -> Tensor:
+        """U[0, 1) numbers of ``shape`` (``shape[0] == n``), the next ones of each row's stream."""
+        return self._take("uniform", shape)
+
+    def normal(self, shape: tuple[int, ...]) -> Tensor:
+        """N(0, 1) numbers of ``shape`` (``shape[0] == n``), the next ones of each row's stream."""
+        return self._take("normal", shape)
+
+    def row_seeds(self) -> Tensor:
+        """A 64-bit seed per row, fixed by ``(seed, first + i)`` (int64 ``[n]``, two's complement),
+        for code that keeps its own per-row generators (the fused C kernel's streams)."""
+        vals = [row_seed(self.seed, i, 2) for i in self.indices]
+        return torch.tensor([v - (1 << 64) if v >= 1 << 63 else v for v in vals], dtype=torch.int64)
+
+    def _take(self, kind: str, shape: tuple[int, ...]) -> Tensor:
+        shape = tuple(int(d) for d in shape)
+        if not shape or shape[0] != self.n:
+            raise ValueError(f"Invalid shape {shape} for TrialStreams.{kind}: expected the first dimension to be "
+                             f"the number of rows n = {self.n}")
+        d = math.prod(shape[1:])
+        buf = self._kinds[kind]
+        if buf.values is None or buf.pos + d > buf.values.shape[1]:
+            buf.refill(kind, max(self.columns, d), self)
+        out = buf.values[:, buf.pos:buf.pos + d]
+        buf.pos += d
+        return out.reshape(shape)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The streams' identity and position: seed, rows (``indices``, int64), and per kind the
+        generator states of the last refill (``uint8 [blocks, ...]``), its width and the columns
+        used of it."""
+        out: dict[str, Any] = {"seed": self.seed, "n": self.n, "first": self.first,
+                               "indices": torch.tensor(self.indices, dtype=torch.int64)}
+        for kind, buf in self._kinds.items():
+            out[kind] = buf.state_dict()
+        return out
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict` of streams with the same seed and rows."""
+        ours = (self.seed, self.n, self.first)
+        theirs = (int(state["seed"]), int(state["n"]), int(state["first"]))
+        if theirs != ours or state["indices"].tolist() != self.indices:
+            raise ValueError(f"Invalid state_dict: streams of (seed, n, first) = {theirs}, expected {ours} "
+                             "(or other row indices)")
+        for kind, buf in self._kinds.items():
+            buf.load_state_dict(state[kind], kind, self)
+
+
+class _Buffer:
+    """One kind of draws of a :class:`TrialStreams`: its generators and the rows of the last refill."""
+
+    def __init__(self, gens: list[torch.Generator]) -> None:
+        self.gens = gens
+        self.values: Tensor | None = None
+        self.pos = 0
+        self.width = 0
+        self.states: Tensor | None = None  # the generators' states before the last refill
+
+    def refill(self, kind: str, width: int, streams: TrialStreams) -> None:
+        self.states = torch.stack([g.get_state() for g in self.gens])
+        self._draw(kind, width, streams)
+
+    def _draw(self, kind: str, width: int, streams: TrialStreams) -> None:
+        fn = torch.rand if kind == "uniform" else torch.randn
+        B = streams.BLOCK
+        parts = [fn(B, width, generator=g, dtype=streams.dtype, device=streams.device) for g in self.gens]
+        block = parts[0] if len(parts) == 1 else torch.cat(parts)
+        rows = streams._rows
+        self.values = block[rows] if isinstance(rows, slice) else block.index_select(0, rows)
+        self.width, self.pos = width, 0
+
+    def state_dict(self) -> dict[str, Any]:
+        if self.values is None:
+            return {"states": torch.stack([g.get_state() for g in self.gens]), "width": 0, "pos": 0}
+        return {"states": self.states.clone(), "width": self.width, "pos": self.pos}
+
+    def load_state_dict(self, state: dict[str, Any], kind: str, streams: TrialStreams) -> None:
+        states = state["states"]
+        if not isinstance(states, Tensor) or states.shape[0] != len(self.gens):
+            raise ValueError(f"Invalid state_dict: {kind} generator states for {len(self.gens)} blocks expected")
+        for g, st in zip(self.gens, states):
+            g.set_state(st.clone())
+        width, pos = int(state["width"]), int(state["pos"])
+        if width == 0:
+            self.values, self.pos, self.width, self.states = None, 0, 0, None
+            return
+        self.states = states.clone()
+        self._draw(kind, width, streams)
+        if not 0 <= pos <= width:
+            raise ValueError(f"Invalid state_dict: {kind} position {pos} outside its refill of {width}")
+        self.pos = pos

@@ -89,6 +89,9 @@ class RunConfig:
                       "observations, linear otherwise) or jsj (Jaakkola-Singh-Jordan; trials mode)",
                       choices=("sga", "q", "jsj"))
     trials: int = _f(100, "independent trials, batched in one run (trials mode)", "int>=1", mode="trials")
+    first_trial: int = _f(0, "index of the run's first trial: trial k draws from the streams of (seed, first_trial + k) "
+                          "alone, so --first-trial 50 --trials 50 gives trials 50-99 of a --trials 100 run exactly",
+                          "int>=0", mode="trials")
     steps: int = _f(10_000, "steps per trial (trials mode); environment steps in total over all envs (shared mode)",
                     "int>=1")
     seed: int = _f(1, "seed of every random stream of the run (learner, policy, environments)", "int>=0")

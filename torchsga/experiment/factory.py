@@ -1,8 +1,10 @@
 """Build the environment and the learner that a :class:`Config` describes, for either mode.
 
-Seeds: in trials mode the learner's generator gets ``seed`` and the environment ``seed + 1`` (the
-paper report's streams); in shared mode three independent streams come from
-``numpy.random.SeedSequence(seed)``: policy initialization, actions, environments.
+Seeds: in trials mode the learner's streams get ``seed`` and the environment's ``seed + 1``; trial
+``k`` draws from the streams of global index ``first_trial + k`` of each
+(:class:`torchsga._primitives.TrialStreams`), so a trial's run depends on ``(seed, first_trial +
+k)`` alone. In shared mode three independent seeds come from ``numpy.random.SeedSequence(seed)``:
+policy initialization, actions (a stream per environment), environments.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import torch
 from torchsga.experiment.config import Config, ConfigError, CrawlerConfig
 from torchsga.learners import Learner
 
-__all__ = ["resolve_device", "make_env", "make_learner", "parse_kwargs", "seeds"]
+__all__ = ["resolve_device", "make_env", "make_learner", "parse_kwargs", "seeds", "first_index"]
 
 
 def parse_kwargs(text: str, name: str = "env_kwargs") -> dict[str, Any]:
@@ -69,12 +71,21 @@ def seeds(config: Config) -> dict[str, int]:
     return {"init": init, "action": action, "env": env}
 
 
-def make_env(config: Config, device: torch.device) -> Any:
+def first_index(config: Config) -> int:
+    """The global index of the run's first trial (trials mode: ``run.first_trial``) or environment (0)."""
+    return config.run.first_trial if config.mode == "trials" else 0
+
+
+def make_env(config: Config, device: torch.device, first: int | None = None) -> Any:
     """``envs.make(config.env.id, N, ...)`` (N: trials, or num_envs in shared mode), with the crawler's
-    settings and the history window; a bad id or kwargs is a ConfigError."""
+    settings and the history window; a bad id or kwargs is a ConfigError. Env ``i`` is global index
+    ``first + i`` (default :func:`first_index`)."""
     import envs
 
     kwargs = parse_kwargs(config.env.kwargs)
+    first = first_index(config) if first is None else first
+    if first:  # envs without per-env streams keep working at index 0
+        kwargs["first_index"] = first
     n = config.run.trials if config.mode == "trials" else config.shared.num_envs
     dtype = getattr(torch, config.run.dtype)
     window = config.env.history > 1 or config.env.history_action
@@ -139,15 +150,17 @@ class _GymWindow:
         return HistoryWindowGym(env, self.m, include_action=self.include_action)
 
 
-def make_learner(config: Config, env: Any, device: torch.device) -> Learner:
-    """The learner of ``config`` for ``env``: K trials (SGA, Q, JSJ) or one shared SGA policy."""
+def make_learner(config: Config, env: Any, device: torch.device, first: int | None = None) -> Learner:
+    """The learner of ``config`` for ``env``: K trials (SGA, Q, JSJ) or one shared SGA policy. Its
+    row ``i`` (trial, or environment) is global index ``first + i`` (default :func:`first_index`)."""
     dtype = getattr(torch, config.run.dtype)
     A, obs_dim = env.num_actions, env.obs_dim
     learner = config.run.learner
+    first = first_index(config) if first is None else first
     if config.mode == "shared":
-        return _shared(config, env, device, dtype)
+        return _shared(config, env, device, dtype, first)
     K = env.num_envs
-    common = dict(seed=seeds(config)["learner"], device=device, dtype=dtype)
+    common = dict(seed=seeds(config)["learner"], device=device, dtype=dtype, first_index=first)
     if learner in ("q", "jsj"):
         if A is None:
             raise ConfigError(f"Invalid learner value: {learner!r} needs discrete actions; {config.env.id} has "
@@ -172,7 +185,7 @@ def make_learner(config: Config, env: Any, device: torch.device) -> Learner:
 
 def _trials_sga(config: Config, env: Any, device: torch.device, dtype: torch.dtype, common: dict[str, Any]) -> Learner:
     from torchsga.learners import SGALearner
-    from torchsga.learners.base import make_generator
+    from torchsga.learners.base import make_streams
     from torchsga.optim import SGAOptimizer
     from torchsga.policies import CategoricalPolicy, GaussianPolicy
 
@@ -181,18 +194,17 @@ def _trials_sga(config: Config, env: Any, device: torch.device, dtype: torch.dty
     if A is not None and not hidden and A >= 2 and A & (A - 1) == 0:  # the paper's m Bernoulli units
         return SGALearner.bernoulli(env.obs_dim, K, n_outputs=A.bit_length() - 1, init_scale=s.init_scale, **opt,
                                     **common)
-    g = make_generator(common["seed"], device)
-    net = dict(n_agents=K, init_scale=s.init_scale, generator=g, device=device, dtype=dtype, validate_args=False)
+    streams = make_streams(common["seed"], K, common["first_index"], dtype=dtype, device=device)
+    net = dict(n_agents=K, init_scale=s.init_scale, generator=streams, device=device, dtype=dtype,
+               validate_args=False)
     if A is not None:
         policy = CategoricalPolicy(env.obs_dim, A, hidden, **net)
     else:
         policy = GaussianPolicy(env.obs_dim, env.action_dim, hidden, init_log_std=config.policy.init_log_std, **net)
-    learner = SGALearner(policy, SGAOptimizer(policy.parameters(), **opt), K)
-    learner.generator = g
-    return learner
+    return SGALearner(policy, SGAOptimizer(policy.parameters(), **opt), K, streams=streams)
 
 
-def _shared(config: Config, env: Any, device: torch.device, dtype: torch.dtype) -> Learner:
+def _shared(config: Config, env: Any, device: torch.device, dtype: torch.dtype, first: int) -> Learner:
     from torchsga.learners import SharedPolicyLearner
     from torchsga.policies import CategoricalPolicy, GaussianPolicy
 
@@ -204,7 +216,7 @@ def _shared(config: Config, env: Any, device: torch.device, dtype: torch.dtype) 
     else:
         policy = GaussianPolicy(env.obs_dim, env.action_dim, hidden, init_log_std=config.policy.init_log_std, **net)
     return SharedPolicyLearner(policy, _optimizer(config, policy), env.num_envs, gamma=s.gamma, baseline=s.baseline,
-                               max_grad_norm=config.shared.max_grad_norm, seed=streams["action"])
+                               max_grad_norm=config.shared.max_grad_norm, seed=streams["action"], first_index=first)
 
 
 def _optimizer(config: Config, policy: torch.nn.Module) -> torch.optim.Optimizer:

@@ -356,7 +356,7 @@ def _frozen_rollout(runner: Runner, steps: int, record: int = 0) -> tuple[Tensor
     for _ in range(steps):
         probs = learner.action_probs(obs)  # [K, 4] over a = 2*y1 + y2
         ent += -(probs * probs.clamp_min(1e-30).log()).sum(-1).double().cpu()
-        a = categorical_sample(probs, learner.generator)
+        a = categorical_sample(probs, learner.streams)
         low += (probs.gather(-1, a[:, None])[:, 0] < 0.9).double().cpu()
         obs, *_ = env.step(a)
         thetas.append(env.theta[record].double().cpu().numpy())
@@ -510,7 +510,7 @@ def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunC
         f"- Environment: crawler model v1 (docs/crawler.md): sensor noise {base.crawler.noise_std}°, {base.crawler.substeps} "
         "substeps, random start angles, continuing task.",
         f"- {trials} independent trials per curve, batched in one run; seed {base.run.seed} for every run "
-        f"(learner generator `seed`, environment `seed + 1`); dtype {base.run.dtype}, device {base.run.device}.",
+        f"(learner streams `seed`, environment streams `seed + 1`, one stream per trial); dtype {base.run.dtype}, device {base.run.device}.",
         f"- SGA: lr (alpha) {base.sga.lr}, gamma {base.sga.gamma}, baseline b {base.sga.baseline}, weights uniform in "
         f"±{base.sga.init_scale}. Q-learning: alpha {base.q.alpha}, gamma {base.q.gamma}, Boltzmann temperature "
         f"{base.q.temp_numerator:g}/({base.q.temp_offset:g} + step). JSJ: gamma_t {base.jsj.gamma}, "

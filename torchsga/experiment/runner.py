@@ -45,6 +45,12 @@ __all__ = ["Runner", "RunResult", "RunInterrupted", "run", "HISTORY_RECORDS"]
 #: thinned to every 2nd, 4th, ... record on longer runs, so memory stays flat); TensorBoard gets them all.
 HISTORY_RECORDS = 1024
 
+#: trials mode, general path, tensor envs the runner builds: the batch is padded to a multiple of this
+#: many rows (extra trials that are stepped but never reported), so that no trial's numbers fall in
+#: the scalar tail of a vectorized torch kernel, whose transcendental functions (exp, sin) can round
+#: differently from the vector body: a trial's run is then bit-identical whatever the batch's size.
+PAD_ROWS = 32
+
 
 class RunInterrupted(KeyboardInterrupt):
     """A signal during :func:`run` (SIGINT: Ctrl-C, SIGTERM, SIGHUP; or a KeyboardInterrupt raised
@@ -75,6 +81,11 @@ class Runner:
     episodes and the accumulators of the current logging interval; :meth:`state_dict` captures
     all of it. ``env``: a ready environment following :mod:`envs.protocol` to use instead of
     ``config.env.id`` (after :meth:`reset`; its ``num_envs`` must match the config).
+
+    :attr:`n` is the number of trials (environments) reported. In trials mode on the general path
+    with a tensor env the runner builds itself, env and learner hold ``n`` rounded up to a multiple
+    of :data:`PAD_ROWS` rows; the extra trials (the next global trial indices) are stepped and
+    never reported, so trial ``k`` computes exactly what it computes in a batch of any other size.
     """
 
     def __init__(self, config: Config, env: Any = None) -> None:
@@ -82,6 +93,7 @@ class Runner:
         self.config, self.mode = config, config.mode
         self.device = torch.device("cpu") if config.gymnasium else resolve_device(config.run.device)
         n = config.run.trials if self.mode == "trials" else config.shared.num_envs
+        self.n = n
         self.env = make_env(config, self.device) if env is None else env
         self._given_env = env is not None
         try:
@@ -98,19 +110,6 @@ class Runner:
         if env is not None:
             self.device = torch.device(env.device)
         self.learner = make_learner(config, self.env, self.device)
-        self.obs, _ = self.env.reset()
-        self.step = 0  # vector steps: every environment steps once in each
-        N = self.env.num_envs
-        #: run steps (config.run.steps units) per vector step
-        self.unit = 1 if self.mode == "trials" else N
-        self.target = -(-config.run.steps // self.unit)
-        self.bin = max(1, config.log.curve_bin // self.unit)
-        bins = min(self.target // self.bin + 1, max(64, 2**24 // N))  # room for the whole run (<= 2**24 values)
-        self.curve = BinnedCurve(self.bin, N, self.device, capacity=bins)
-        self.episodes = EpisodeLog(N, self.device)
-        self._log_acc = torch.zeros(N, dtype=torch.float64, device=self.device)
-        self._log_count = 0
-        self._episodes_logged = 0
         self.engine = None
         self.path = "general"
         self.path_note = "autograd policy + SGAOptimizer" if config.run.learner == "sga" else "tensor ops"
@@ -122,7 +121,25 @@ class Runner:
                 self.path, self.path_note = "fused", "C kernel" + (" + OpenMP" if self.engine.openmp else "")
             except NotApplicable as e:
                 self.path_note = f"fast path not used: {e}"
-                warnings.warn(f"torchsga: {self.path_note}; running the general path", stacklevel=2)
+                warnings.warn(f"torchsga: {self.path_note}; running the general path", stacklevel=3)
+        padded = -(-n // PAD_ROWS) * PAD_ROWS
+        if self.engine is None and self.mode == "trials" and env is None and not config.gymnasium and padded != n:
+            self.env.close()  # the same env and learner, with the extra rows
+            self.env = make_env(config.replace(trials=padded), self.device)
+            self.learner = make_learner(config.replace(trials=padded), self.env, self.device)
+        self.obs, _ = self.env.reset()
+        self.step = 0  # vector steps: every environment steps once in each
+        N = self.n
+        #: run steps (config.run.steps units) per vector step
+        self.unit = 1 if self.mode == "trials" else N
+        self.target = -(-config.run.steps // self.unit)
+        self.bin = max(1, config.log.curve_bin // self.unit)
+        bins = min(self.target // self.bin + 1, max(64, 2**24 // N))  # room for the whole run (<= 2**24 values)
+        self.curve = BinnedCurve(self.bin, N, self.device, capacity=bins)
+        self.episodes = EpisodeLog(N, self.device)
+        self._log_acc = torch.zeros(N, dtype=torch.float64, device=self.device)
+        self._log_count = 0
+        self._episodes_logged = 0
 
     @property
     def crawler(self) -> bool:
@@ -139,6 +156,16 @@ class Runner:
         if self._given_env:
             return str(getattr(self.env, "id", None) or type(self.env).__name__)
         return self.config.obs_label
+
+    @property
+    def padded(self) -> bool:
+        """Whether env and learner hold more rows than the :attr:`n` reported (see the class docs)."""
+        return self.env.num_envs != self.n
+
+    def parameters_per_trial(self) -> dict[str, Tensor]:
+        """The learner's :meth:`~torchsga.learners.Learner.parameters_per_trial`, of the reported trials."""
+        params = self.learner.parameters_per_trial()
+        return {k: v[:self.n] for k, v in params.items()} if self.padded and self.mode == "trials" else params
 
     @property
     def steps_done(self) -> int:
@@ -158,15 +185,19 @@ class Runner:
             return
         env, learner, curve, acc, episodes = self.env, self.learner, self.curve, self._log_acc, self.episodes
         obs = self.obs
+        K = self.n if self.padded else None  # the reported rows
         for _ in range(n):
             action = learner.act(obs)
             next_obs, reward, terminated, truncated, info = env.step(action)
             learner.learn(reward, next_obs_seen(next_obs, terminated, truncated, info), terminated, truncated)
+            # the protocol puts final_obs in info whenever an episode ended: no device sync on other steps
+            done = (terminated | truncated) if "final_obs" in info else None
+            if K is not None:
+                reward, done = reward[:K], None if done is None else done[:K]
             curve.add(reward)
             acc.add_(reward)
             self.step += 1
-            # the protocol puts final_obs in info whenever an episode ended: no device sync on other steps
-            episodes.add(reward, (terminated | truncated) if "final_obs" in info else None, self.steps_done)
+            episodes.add(reward, done, self.steps_done)
             obs = next_obs
         self.obs = obs
         self._log_count += n
@@ -178,7 +209,7 @@ class Runner:
         rec = {"charts/mean_reward": mean, "charts/mean_reward_ci95": half}
         body_x = getattr(self.env, "body_x", None)
         if isinstance(body_x, Tensor):
-            rec["charts/body_x_mean"] = float(body_x.double().mean())
+            rec["charts/body_x_mean"] = float(body_x[:self.n].double().mean())
         n = len(self.episodes)
         if n:
             rec["charts/episodes"] = float(n)
@@ -191,6 +222,7 @@ class Runner:
         self._episodes_logged = n
         for name, value in self.learner.metrics(self.obs).items():
             group = "losses" if name == "grad_norm" else "policy"
+            value = value[:self.n] if self.padded and value.ndim else value
             rec[f"{group}/{name}"] = float(value.double().mean())
         self._log_acc.zero_()
         self._log_count = 0
@@ -265,7 +297,7 @@ class RunResult:
         if self.files:
             where += " (" + ", ".join(p.name for p in self.files.values()) + ")"
         on = r.label
-        N = r.env.num_envs
+        N = r.n
         size = (f"{N} trials x {r.steps_done:,} steps" if r.mode == "trials"
                 else f"{N} envs x {r.steps_done:,} env steps (shared policy)")
         tail = f" | {self.wall_time:.1f} s, {r.path} path{where}"
@@ -421,7 +453,7 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                     rec = runner.interval_record()
                     rec["charts/steps_per_second"] = (done - step_last) / max(now - t_last, 1e-9)
                     if runner.mode == "trials":
-                        rec["charts/agent_steps_per_second"] = rec["charts/steps_per_second"] * runner.env.num_envs
+                        rec["charts/agent_steps_per_second"] = rec["charts/steps_per_second"] * runner.n
                     t_last, step_last = now, done
                     history.append({"step": done, **rec})
                     if logger is not None:
@@ -433,7 +465,7 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                     if on_interval is not None:
                         on_interval(runner, rec)
                 if hist_every and step % hist_every == 0:
-                    logger.histograms(done, {f"weights/{k}": v for k, v in runner.learner.parameters_per_trial().items()})
+                    logger.histograms(done, {f"weights/{k}": v for k, v in runner.parameters_per_trial().items()})
                 due = (ckpt_every and step % ckpt_every == 0) or (ckpt_seconds and now - t_saved >= ckpt_seconds)
                 if due and step < runner.target:
                     checkpoint()

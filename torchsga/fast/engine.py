@@ -6,7 +6,8 @@
 very tensors the general path uses (policy weights, optimizer traces and running baseline, env
 state), so checkpoints, metrics and TensorBoard work unchanged. It computes what the general
 path computes (tested on identical draws), but draws its random numbers from per-trial
-xoshiro256++ streams seeded from the learner's generator, so its runs are reproducible and
+xoshiro256++ streams seeded from the learner's per-trial streams (trial k's from ``(seed, first
+index + k)`` alone, :meth:`~torchsga._primitives.TrialStreams.row_seeds`), so its runs are reproducible and
 resumable for a seed without being bit-identical to the general path's.
 
 The kernel's argument structs are mirrored here in ctypes (:class:`_Params`, :class:`_Common`);
@@ -201,7 +202,7 @@ class _FusedCrawler:
         self.threads = threads
         self.flush_denormals = flush_denormals
         K = learner.n_trials
-        seeds = torch.randint(-(2**63), 2**63 - 1, (K,), generator=learner.generator, dtype=torch.int64)
+        seeds = learner.streams.row_seeds()  # trial k's stream: fixed by (seed, its global index) alone
         self.rng = torch.from_numpy(_splitmix64(seeds.numpy().view(np.uint64), 4).view(np.int64)).contiguous()
 
     def _check_learner(self, env: Any, learner: Any) -> None:

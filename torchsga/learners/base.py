@@ -8,9 +8,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchsga._primitives import DrawSource, Randomness
+from torchsga._primitives import DrawSource, Randomness, TrialStreams
 
-__all__ = ["Learner"]
+__all__ = ["Learner", "make_streams"]
 
 
 class Learner(ABC):
@@ -28,7 +28,8 @@ class Learner(ABC):
 
     ``next_obs`` given to :meth:`learn` is the observation that followed the action; where an
     episode ended and the environment reset itself, pass the final observation of the ended
-    episode (the runner does). Randomness comes from the learner's own ``generator``, or, where
+    episode (the runner does). Randomness comes from the learner's own ``streams`` (one stream per
+    trial, fixed by the seed and the trial's index, :class:`torchsga._primitives.TrialStreams`), or, where
     ``draws`` is set, from that draw source (an object with ``uniform(shape)`` and
     ``normal(shape)``, :class:`torchsga._primitives.DrawSource`): tests replay fixed draws through
     it, e.g. the fused kernel's, so that the library's own learner and the kernel see the same
@@ -51,14 +52,15 @@ class Learner(ABC):
     mode: str = "trials"
     #: the batch the learner acts on: K trials, or N environments of one shared policy
     n_trials: int
-    generator: torch.Generator
-    #: ``None`` (draw from ``generator``) or a draw source that replaces it for the action draws
+    #: the per-trial (shared mode: per-environment) random streams of the action draws
+    streams: TrialStreams
+    #: ``None`` (draw from ``streams``) or a draw source that replaces it for the action draws
     draws: DrawSource | None = None
 
     @property
     def randomness(self) -> Randomness:
-        """Where the next action's random numbers come from: ``draws`` if set, else ``generator``."""
-        return self.generator if self.draws is None else self.draws
+        """Where the next action's random numbers come from: ``draws`` if set, else ``streams``."""
+        return self.streams if self.draws is None else self.draws
 
     @property
     def num_envs(self) -> int:
@@ -122,6 +124,14 @@ def make_generator(seed: int | None, device: torch.device | str | None = None) -
     else:
         g.manual_seed(seed)
     return g
+
+
+def make_streams(seed: int | None, n: int, first_index: int = 0, *, dtype: torch.dtype | None = None,
+                 device: torch.device | str | None = None) -> TrialStreams:
+    """The learner's streams: row ``i`` (trial or environment ``first_index + i``) under ``seed``
+    (fresh entropy when ``None``), drawing in ``dtype`` (the default dtype if ``None``) on ``device``."""
+    dtype = torch.get_default_dtype() if dtype is None else dtype
+    return TrialStreams(seed, n, first=first_index, dtype=dtype, device=device)
 
 
 def check_draws(draws: object, who: str) -> DrawSource | None:

@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 from torchsga._primitives import DrawSource, categorical_sample, is_real
-from torchsga.learners.base import Learner, check_draws, make_generator
+from torchsga.learners.base import Learner, check_draws, make_streams
 from torchsga.learners.qlearning import _check_per_trial, one_hot_index
 
 __all__ = ["JSJLearner"]
@@ -74,9 +74,11 @@ class JSJLearner(Learner):
         n_actions: ``A`` (4: the crawler's ``(y1, y2)`` pairs, ``a = 2 y1 + y2``).
         gamma_t: the trace discount :math:`\gamma_t`, fixed, in ``[0, 1]`` (the paper's 0.95).
         increment: added to the best action's weight each step, a finite number > 0 (0.005).
-        seed: seeds the learner's own generator (action draws); ``None`` draws fresh entropy.
+        seed: seeds the learner's per-trial streams (action draws); ``None`` draws fresh entropy.
+        first_index: the global index of trial 0 (its stream is that index's, see
+            :class:`~torchsga._primitives.TrialStreams`).
         device, dtype: of the estimates (default CPU and the default dtype).
-        draws: ``None``, or a draw source that replaces the generator for the action draws
+        draws: ``None``, or a draw source that replaces the streams for the action draws
             (:class:`~torchsga.learners.Learner`).
 
     Notes (choices the paper leaves open):
@@ -106,7 +108,7 @@ class JSJLearner(Learner):
     def __init__(
         self, obs_dim: int, n_trials: int, *, n_actions: int = 4, gamma_t: float = 0.95, increment: float = 0.005,
         seed: int | None = None, device: torch.device | str | None = None, dtype: torch.dtype | None = None,
-        draws: DrawSource | None = None,
+        draws: DrawSource | None = None, first_index: int = 0,
     ) -> None:
         for arg, x in (("obs_dim", obs_dim), ("n_trials", n_trials), ("n_actions", n_actions)):
             if not isinstance(x, numbers.Integral) or isinstance(x, bool) or x < 1:
@@ -121,7 +123,7 @@ class JSJLearner(Learner):
         K, X, A = int(n_trials), int(obs_dim), int(n_actions)
         self.obs_dim, self.n_trials, self.n_actions = X, K, A
         self.gamma_t, self.increment = float(gamma_t), float(increment)
-        self.generator = make_generator(seed, device)
+        self.streams = make_streams(seed, K, first_index, dtype=dtype, device=device)
         self.draws = check_draws(draws, "JSJLearner")
         kw = dict(device=device, dtype=dtype)
         self.k_xa = torch.zeros(K, X, A, device=device, dtype=torch.long)
@@ -221,7 +223,7 @@ class JSJLearner(Learner):
     def state_dict(self) -> dict[str, Any]:
         state: dict[str, Any] = {key: getattr(self, key).clone() for key in _STATE_KEYS}
         state["step"] = self.step
-        state["generator"] = self.generator.get_state()
+        state["streams"] = self.streams.state_dict()
         if self._last is not None:  # a checkpoint taken between act and learn
             state["last_obs_index"], state["last_action"] = (t.clone() for t in self._last)
         return state
@@ -237,7 +239,7 @@ class JSJLearner(Learner):
         for key in _STATE_KEYS:
             getattr(self, key).copy_(state[key])
         self.step = int(state["step"])
-        self.generator.set_state(state["generator"])
+        self.streams.load_state_dict(state["streams"])
         self._last = None
         if "last_action" in state:
             self._last = (state["last_obs_index"].to(self.q.device), state["last_action"].to(self.q.device))

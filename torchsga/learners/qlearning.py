@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from torchsga._primitives import DrawSource, categorical_sample, is_real
-from torchsga.learners.base import Learner, check_draws, check_obs, make_generator
+from torchsga.learners.base import Learner, check_draws, check_obs, make_streams
 
 __all__ = ["BoltzmannSchedule", "boltzmann_probs", "TabularQLearner", "LinearQLearner"]
 
@@ -65,7 +65,7 @@ class _BoltzmannQLearner(Learner):
         self, obs_dim: int, n_trials: int, *, n_actions: int = 4, alpha: float = 0.4, gamma: float = 0.9,
         temperature: BoltzmannSchedule | Callable[[int], float] | float = BoltzmannSchedule(),
         seed: int | None = None, device: torch.device | str | None = None, dtype: torch.dtype | None = None,
-        draws: DrawSource | None = None,
+        draws: DrawSource | None = None, first_index: int = 0,
     ) -> None:
         who = type(self).__name__
         for arg, x in (("obs_dim", obs_dim), ("n_trials", n_trials), ("n_actions", n_actions)):
@@ -92,7 +92,7 @@ class _BoltzmannQLearner(Learner):
             raise ValueError(f"Invalid dtype value: {dtype!r} (expected a floating dtype)")
         self.obs_dim, self.n_trials, self.n_actions = int(obs_dim), int(n_trials), int(n_actions)
         self.alpha, self.gamma, self.temperature = float(alpha), float(gamma), temperature
-        self.generator = make_generator(seed, device)
+        self.streams = make_streams(seed, self.n_trials, first_index, dtype=dtype, device=device)
         self.draws = check_draws(draws, who)
         self.table = torch.zeros(self.n_trials, self.obs_dim, self.n_actions, device=device, dtype=dtype)
         self.step = 0
@@ -178,7 +178,7 @@ class _BoltzmannQLearner(Learner):
 
     def state_dict(self) -> dict[str, Any]:
         state: dict[str, Any] = {self._table_key: self.table.clone(), "step": self.step,
-                                 "generator": self.generator.get_state()}
+                                 "streams": self.streams.state_dict()}
         if self._last is not None:  # a checkpoint taken between act and learn
             state["last_features"], state["last_action"] = (t.clone() for t in self._last)
         return state
@@ -192,7 +192,7 @@ class _BoltzmannQLearner(Learner):
             )
         self.table.copy_(table)
         self.step = int(state["step"])
-        self.generator.set_state(state["generator"])
+        self.streams.load_state_dict(state["streams"])
         self._last = self._next = None
         if "last_action" in state:
             self._last = (state["last_features"].to(self.table.device), state["last_action"].to(self.table.device))
@@ -233,9 +233,11 @@ class TabularQLearner(_BoltzmannQLearner):
         gamma: discount in ``[0, 1)`` (the paper's 0.9).
         temperature: a :class:`BoltzmannSchedule` (default ``1000 / (100 + step)``), any callable
             ``step -> temp``, or a constant number > 0. ``step`` counts ``learn`` calls from 0.
-        seed: seeds the learner's own generator (action draws); ``None`` draws fresh entropy.
+        seed: seeds the learner's per-trial streams (action draws); ``None`` draws fresh entropy.
+        first_index: the global index of trial 0 (its stream is that index's, see
+            :class:`~torchsga._primitives.TrialStreams`).
         device, dtype: of the table (default CPU and the default dtype).
-        draws: ``None``, or a draw source that replaces the generator for the action draws
+        draws: ``None``, or a draw source that replaces the streams for the action draws
             (:class:`~torchsga.learners.Learner`).
 
     Notes (choices the paper leaves open):

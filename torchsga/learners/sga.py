@@ -8,8 +8,8 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Bernoulli, Categorical, Independent
 
-from torchsga._primitives import DrawSource, index_to_bits
-from torchsga.learners.base import Learner, check_draws, episode_ends, make_generator
+from torchsga._primitives import DrawSource, TrialStreams, index_to_bits
+from torchsga.learners.base import Learner, check_draws, episode_ends, make_streams
 from torchsga.optim import SGAOptimizer
 from torchsga.policies import BernoulliPolicy, sample
 
@@ -28,15 +28,19 @@ class SGALearner(Learner):
         policy: an ``nn.Module`` returning a distribution, with ``n_agents == n_trials``.
         optimizer: an :class:`~torchsga.SGAOptimizer` over ``policy.parameters()``.
         n_trials: ``K``.
-        seed: seeds the learner's generator (action sampling); ``None`` draws fresh entropy.
-        draws: ``None``, or a draw source that replaces the generator for the action draws
+        seed: seeds the learner's per-trial streams (action sampling); ``None`` draws fresh entropy.
+        first_index: the global index of trial 0 (its stream is that index's, see
+            :class:`~torchsga._primitives.TrialStreams`).
+        streams: streams to draw from instead of new ones from ``seed`` and ``first_index`` (those
+            that drew the policy's initial weights, as :meth:`bernoulli` passes).
+        draws: ``None``, or a draw source that replaces the streams for the action draws
             (:class:`~torchsga.learners.Learner`).
     """
 
     name = "sga"
 
     def __init__(self, policy: nn.Module, optimizer: SGAOptimizer, n_trials: int, *, seed: int | None = None,
-                 draws: DrawSource | None = None) -> None:
+                 draws: DrawSource | None = None, first_index: int = 0, streams: TrialStreams | None = None) -> None:
         if getattr(policy, "n_agents", None) != n_trials:
             raise ValueError(
                 f"Invalid policy: SGALearner needs one agent per trial (policy.n_agents == n_trials == {n_trials}), "
@@ -45,8 +49,9 @@ class SGALearner(Learner):
         if not isinstance(optimizer, SGAOptimizer):
             raise TypeError(f"Invalid optimizer: expected a torchsga.SGAOptimizer, got {type(optimizer).__name__}")
         self.policy, self.optimizer, self.n_trials = policy, optimizer, n_trials
-        device = next(policy.parameters()).device
-        self.generator = make_generator(seed, device)
+        p0 = next(policy.parameters())
+        self.streams = streams if streams is not None else make_streams(seed, n_trials, first_index, dtype=p0.dtype,
+                                                                        device=p0.device)
         self.draws = check_draws(draws, "SGALearner")
 
     @classmethod
@@ -54,19 +59,18 @@ class SGALearner(Learner):
         cls, obs_dim: int, n_trials: int, *, n_outputs: int = 2, lr: float = 0.4, gamma: float = 0.9,
         baseline: float | str = 0.01, init_scale: float = 0.05, seed: int | None = None,
         device: torch.device | str | None = None, dtype: torch.dtype | None = None,
-        draws: DrawSource | None = None,
+        draws: DrawSource | None = None, first_index: int = 0,
     ) -> SGALearner:
         """The paper's agent (Figure 8): ``BernoulliPolicy`` + ``SGAOptimizer``, ``K`` trials.
 
-        Initial weights are drawn from the learner's generator, so ``seed`` fixes the whole run.
+        Initial weights are drawn from the learner's per-trial streams, so ``seed`` and the trial's
+        index fix its whole run.
         """
-        g = make_generator(seed, device)
+        streams = make_streams(seed, n_trials, first_index, dtype=dtype, device=device)
         policy = BernoulliPolicy(obs_dim, n_outputs, n_agents=n_trials, init_scale=init_scale,
-                                 generator=g, device=device, dtype=dtype, validate_args=False)
-        learner = cls(policy, SGAOptimizer(policy.parameters(), lr=lr, gamma=gamma, baseline=baseline), n_trials,
-                      draws=draws)
-        learner.generator = g
-        return learner
+                                 generator=streams, device=device, dtype=dtype, validate_args=False)
+        return cls(policy, SGAOptimizer(policy.parameters(), lr=lr, gamma=gamma, baseline=baseline), n_trials,
+                   draws=draws, streams=streams)
 
     def act(self, obs: Tensor) -> Tensor:
         dist = self.policy(obs)  # the policy checks the observation shape
@@ -113,12 +117,12 @@ class SGALearner(Learner):
 
     def state_dict(self) -> dict[str, Any]:
         return {"policy": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "generator": self.generator.get_state()}
+                "streams": self.streams.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.policy.load_state_dict(state["policy"])
         self.optimizer.load_state_dict(state["optimizer"])
-        self.generator.set_state(state["generator"])
+        self.streams.load_state_dict(state["streams"])
 
     def external_step_buffers(self, p: Tensor) -> tuple[Tensor, Tensor | None, int]:
         """For code that runs SGA steps itself (the fused fast path): the optimizer's buffers of

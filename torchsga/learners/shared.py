@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from torchsga.learners.base import Learner, episode_ends, make_generator
+from torchsga.learners.base import Learner, episode_ends, make_streams
 from torchsga.optim import EligibilityTraces
 from torchsga.policies import sample
 
@@ -32,14 +32,17 @@ class SharedPolicyLearner(Learner):
         num_envs: ``N``.
         gamma, baseline: the traces' discount and baseline (a number or ``"running"``).
         max_grad_norm: clip the direction's norm to this before the step (0: no clipping).
-        seed: seeds the generator of the action draws (``None``: fresh entropy).
+        seed: seeds the per-environment streams of the action draws (``None``: fresh entropy).
+        first_index: the global index of environment 0 (its action stream is that index's, so
+            environments sharded across processes draw what one process would).
     """
 
     name = "sga"
     mode = "shared"
 
     def __init__(self, policy: nn.Module, optimizer: torch.optim.Optimizer, num_envs: int, *, gamma: float = 0.9,
-                 baseline: float | str = 0.0, max_grad_norm: float = 0.0, seed: int | None = None) -> None:
+                 baseline: float | str = 0.0, max_grad_norm: float = 0.0, seed: int | None = None,
+                 first_index: int = 0) -> None:
         if getattr(policy, "n_agents", None) is not None:
             raise ValueError(f"Invalid policy: a shared policy has no agent dimension, got n_agents={policy.n_agents}")
         if not isinstance(optimizer, torch.optim.Optimizer):
@@ -50,7 +53,8 @@ class SharedPolicyLearner(Learner):
         self.n_trials = int(num_envs)  # the batch it acts on: N environments, one policy
         self.traces = EligibilityTraces(policy.named_parameters(), n_envs=self.n_trials, gamma=gamma, baseline=baseline)
         self.max_grad_norm = float(max_grad_norm)
-        self.generator = make_generator(seed, next(policy.parameters()).device)
+        p0 = next(policy.parameters())
+        self.streams = make_streams(seed, self.n_trials, first_index, dtype=p0.dtype, device=p0.device)
         self._elig: dict[str, Tensor] | None = None
         self.last_grad_norm: float | None = None
 
@@ -58,7 +62,7 @@ class SharedPolicyLearner(Learner):
         from torchsga.func import per_env_grads
 
         dist = self.policy(obs)
-        action = sample(dist, self.generator)
+        action = sample(dist, self.streams)
         self._elig = per_env_grads(self.policy, obs, action)
         return action
 
@@ -97,11 +101,11 @@ class SharedPolicyLearner(Learner):
 
     def state_dict(self) -> dict[str, Any]:
         return {"policy": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "traces": self.traces.state_dict(), "generator": self.generator.get_state()}
+                "traces": self.traces.state_dict(), "streams": self.streams.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.policy.load_state_dict(state["policy"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.traces.load_state_dict(state["traces"])
-        self.generator.set_state(state["generator"])
+        self.streams.load_state_dict(state["streams"])
 

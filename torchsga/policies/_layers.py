@@ -8,6 +8,8 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
+from torchsga._primitives import Randomness, uniform
+
 
 class AgentLinear(nn.Module):
     r"""``y = x W + b`` for one agent, or for ``K`` independent agents stacked on dimension 0.
@@ -23,7 +25,9 @@ class AgentLinear(nn.Module):
 
     The weight is stored ``[in, out]`` (not ``nn.Linear``'s ``[out, in]``) so that it reads as the
     paper's :math:`w_{ij}`. Weights (and bias) start uniform in ``[-init_scale, init_scale]``;
-    ``init_scale=None`` uses ``1/sqrt(in_features)`` like ``nn.Linear``.
+    ``init_scale=None`` uses ``1/sqrt(in_features)`` like ``nn.Linear``. ``generator`` (a
+    ``torch.Generator``, or a draw source such as :class:`~torchsga._primitives.TrialStreams` with
+    one row per agent, so that agent ``k``'s weights depend on its own stream only) draws them.
     """
 
     def __init__(
@@ -34,7 +38,7 @@ class AgentLinear(nn.Module):
         *,
         bias: bool = True,
         init_scale: float | None = None,
-        generator: torch.Generator | None = None,
+        generator: Randomness | None = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
     ) -> None:
@@ -55,7 +59,11 @@ class AgentLinear(nn.Module):
         with torch.no_grad():
             for p in (self.weight, self.bias):
                 if p is not None:
-                    p.uniform_(-init_scale, init_scale, generator=generator)
+                    if generator is None or isinstance(generator, torch.Generator):
+                        p.uniform_(-init_scale, init_scale, generator=generator)
+                    else:  # a draw source, e.g. per-agent TrialStreams (rows = agents)
+                        u = uniform(tuple(p.shape), generator, dtype=p.dtype, device=p.device)
+                        p.copy_(u * (2 * init_scale) - init_scale)
 
     def forward(self, x: Tensor) -> Tensor:
         if x.ndim < 1 or x.shape[-1] != self.in_features:
@@ -113,7 +121,7 @@ class AgentMLP(nn.Sequential):
         activation: Callable[[], nn.Module] = nn.Tanh,
         bias: bool = True,
         out_init_scale: float | None = 0.05,
-        generator: torch.Generator | None = None,
+        generator: Randomness | None = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
     ) -> None:

@@ -26,6 +26,7 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Bernoulli, Categorical, Distribution, Independent, Normal
 
+from torchsga._primitives import Randomness
 from torchsga.policies._layers import AgentLinear, AgentMLP, _check_positive_int
 
 __all__ = ["BernoulliPolicy", "CategoricalPolicy", "GaussianPolicy"]
@@ -58,7 +59,7 @@ class BernoulliPolicy(nn.Module):
         n_agents: int | None = None,
         init_scale: float = 0.05,
         *,
-        generator: torch.Generator | None = None,
+        generator: Randomness | None = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
         validate_args: bool | None = None,
@@ -111,7 +112,7 @@ class CategoricalPolicy(nn.Module):
         activation: Callable[[], nn.Module] = nn.Tanh,
         bias: bool = True,
         init_scale: float = 0.05,
-        generator: torch.Generator | None = None,
+        generator: Randomness | None = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
         validate_args: bool | None = None,
@@ -160,7 +161,7 @@ class GaussianPolicy(nn.Module):
         activation: Callable[[], nn.Module] = nn.Tanh,
         bias: bool = True,
         init_scale: float = 0.05,
-        generator: torch.Generator | None = None,
+        generator: Randomness | None = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
         validate_args: bool | None = None,
