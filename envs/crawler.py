@@ -22,7 +22,7 @@ from envs._crawler_core import (
     in_contact,
     tip_position,
 )
-from torchsga._primitives import TrialStreams, index_to_bits
+from torchsga._primitives import TrialStreams, index_to_bits, row_streams
 
 __all__ = ["Crawler", "scripted_gait"]
 
@@ -101,7 +101,8 @@ class Crawler(TensorEnv):
       index ``first_index + i`` (:class:`torchsga._primitives.TrialStreams`), so an env's
       trajectory under given actions is fixed by ``(seed, first_index + i)`` alone: env ``i`` of a
       batch of 100 equals env ``i`` of a batch of 50, and envs 50..99 equal a batch of 50 with
-      ``first_index=50``.
+      ``first_index=50``. A sequence of ``num_envs`` ints gives every env's index (a sweep
+      repeats the trial indices once per setting).
     - ``max_steps``: episode length for truncation; ``None`` (default) never truncates.
     - ``**model``: any other field of :class:`CrawlerParams` (``joint_x``, ``theta1_min``,
       ``motor_low``, ...). :meth:`from_params` takes a whole :class:`CrawlerParams`.
@@ -151,10 +152,8 @@ class Crawler(TensorEnv):
         self.num_envs = int(num_envs)
         self.dtype = dtype
         self.device = _check_device(device)
-        if not isinstance(first_index, numbers.Integral) or isinstance(first_index, bool) or first_index < 0:
-            raise ValueError(f"Invalid first_index value: {first_index!r} (expected an int >= 0)")
-        self.first_index = int(first_index)
-        self.streams = self._streams(seed)
+        self.first_index = first_index
+        self.streams = self._streams(seed)  # checks first_index
         self._state: CrawlerState | None = None
 
     @classmethod
@@ -298,7 +297,7 @@ class Crawler(TensorEnv):
     # ---- internals -----------------------------------------------------------------------------
 
     def _streams(self, seed: int | None) -> TrialStreams:
-        return TrialStreams(seed, self.num_envs, first=self.first_index, dtype=self.dtype, device=self.device)
+        return row_streams(seed, self.num_envs, self.first_index, dtype=self.dtype, device=self.device)
 
     def _rand(self) -> Tensor:
         return self.streams.uniform((self.num_envs, 2))

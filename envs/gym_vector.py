@@ -44,9 +44,9 @@ class GymVectorEnv(TensorEnv):
         vec: the vector env (``SAME_STEP`` or ``DISABLED`` autoreset).
         seed: the seed of the first :meth:`reset` (``None``: the env's own entropy).
         dtype: floating dtype of observations and rewards.
-        first_index: the global index of sub-env 0: a reset with ``seed`` seeds sub-env ``i`` with
-            ``seed + first_index + i`` (Gymnasium's ``seed + i`` when 0), so a sub-env's episodes
-            are fixed by the seed and its global index, whatever the batch.
+        first_index: the global index of sub-env 0, or a sequence of every sub-env's index: a reset
+            with ``seed`` seeds sub-env ``i`` with ``seed + index_i`` (Gymnasium's ``seed + i`` when
+            0), so a sub-env's episodes are fixed by the seed and its global index, whatever the batch.
     """
 
     restores_state = False
@@ -55,8 +55,18 @@ class GymVectorEnv(TensorEnv):
                  first_index: int = 0) -> None:
         from gymnasium import spaces
 
-        if not isinstance(first_index, int) or isinstance(first_index, bool) or first_index < 0:
-            raise ValueError(f"Invalid first_index value: {first_index!r} (expected an int >= 0)")
+        from torchsga._primitives import _check_indices
+
+        if isinstance(first_index, int) and not isinstance(first_index, bool) and first_index >= 0:
+            self._indices = None if first_index == 0 else list(range(first_index, first_index + int(vec.num_envs)))
+        else:
+            try:
+                self._indices = _check_indices(first_index)
+            except ValueError:
+                self._indices = []
+            if len(self._indices) != vec.num_envs:
+                raise ValueError(f"Invalid first_index value: {first_index!r} (expected an int >= 0 or a sequence of "
+                                 f"{vec.num_envs} ints >= 0, one per sub-env)")
         self.first_index = first_index
         self.vec = vec
         self.id = getattr(getattr(vec, "spec", None), "id", None) or type(vec).__name__
@@ -112,8 +122,8 @@ class GymVectorEnv(TensorEnv):
         if seed is None and not self._started:
             seed = self._seed
         self._started = True
-        if seed is not None and self.first_index:
-            seed = [seed + self.first_index + i for i in range(self.num_envs)]
+        if seed is not None and self._indices is not None:
+            seed = [seed + i for i in self._indices]
         obs, _ = self.vec.reset(seed=seed)
         return self._obs(obs), {}
 

@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from envs.protocol import TensorEnv
-from torchsga._primitives import TrialStreams, bits_to_index, categorical_sample
+from torchsga._primitives import TrialStreams, bits_to_index, categorical_sample, row_streams
 
 __all__ = ["POMDP", "POMDPEnv", "aliased_cycle", "random_pomdp", "two_state_switch"]
 
@@ -144,7 +144,8 @@ class POMDPEnv(TensorEnv):
     as for the crawler). The task is continuing: ``terminated`` and ``truncated`` are all False.
     All randomness comes from the env's own per-env streams (:attr:`streams`, a
     :class:`torchsga._primitives.TrialStreams`: env ``i`` draws from the stream of index
-    ``first_index + i`` under the seed, whatever the batch's size); per step it draws, in order,
+    ``first_index + i``, or ``first_index[i]`` for a sequence, under the seed, whatever the batch's
+    size); per step it draws, in order,
     one uniform per env for the next state and one for the next observation.
     """
 
@@ -160,8 +161,7 @@ class POMDPEnv(TensorEnv):
     ) -> None:
         if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
             raise ValueError(f"Invalid num_envs value: {num_envs!r} (expected a positive integer)")
-        if not isinstance(first_index, int) or isinstance(first_index, bool) or first_index < 0:
-            raise ValueError(f"Invalid first_index value: {first_index!r} (expected an int >= 0)")
+        row_streams(0, num_envs, first_index)  # checks first_index
         self.dtype = dtype or torch.get_default_dtype()
         self.device = torch.device(device) if device is not None else pomdp.P.device
         self.pomdp = pomdp.to(dtype=self.dtype, device=self.device)
@@ -204,8 +204,7 @@ class POMDPEnv(TensorEnv):
         self._check_open("reset")
         seed = self._seed if seed is None and self.state is None else seed
         if seed is not None or self.state is None:  # None: fresh entropy
-            self.streams = TrialStreams(seed, self.num_envs, first=self.first_index, dtype=self.dtype,
-                                        device=self.device)
+            self.streams = row_streams(seed, self.num_envs, self.first_index, dtype=self.dtype, device=self.device)
         if state is None:
             self.state = self._draw(self._start_cdf.expand(self.num_envs, -1))
         else:
@@ -260,8 +259,8 @@ class POMDPEnv(TensorEnv):
             raise ValueError(f"Invalid state_dict: 'state' must be a [{self.num_envs}] long tensor")
         if ((s < 0) | (s >= self.pomdp.n_states)).any():
             raise ValueError(f"Invalid state_dict: states outside 0..{self.pomdp.n_states - 1}")
-        streams = TrialStreams(int(state["streams"]["seed"]), self.num_envs, first=self.first_index, dtype=self.dtype,
-                               device=self.device)
+        streams = row_streams(int(state["streams"]["seed"]), self.num_envs, self.first_index, dtype=self.dtype,
+                              device=self.device)
         streams.load_state_dict(state["streams"])
         self.state, self.streams = s.to(self.device).clone(), streams
 

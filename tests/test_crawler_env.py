@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import io
 
 import pytest
@@ -33,10 +34,10 @@ def assert_all_equal(a, b):
 
 
 def replay(env):
-    """A generator in the env's current generator state, to redraw its documented draws."""
-    g = torch.Generator()
-    g.set_state(env.generator.get_state())
-    return lambda f: f(env.num_envs, 2, generator=g, dtype=env.dtype)
+    """A copy of the env's streams in their current state, to redraw its documented draws:
+    ``draw(torch.rand)`` a uniform ``[N, 2]``, ``draw(torch.randn)`` a normal one."""
+    twin = copy.deepcopy(env.streams)
+    return lambda f: (twin.uniform if f is torch.rand else twin.normal)((env.num_envs, 2)).to(env.dtype)
 
 
 # ---- outputs -----------------------------------------------------------------------------------
@@ -267,7 +268,8 @@ def test_invalid_actions(action, error, match):
     with pytest.raises(error, match=match):
         env.step(action)
     after = env.state_dict()
-    assert torch.equal(before["theta"], after["theta"]) and torch.equal(before["generator"], after["generator"])
+    assert torch.equal(before["theta"], after["theta"])
+    assert before["streams"]["uniform"]["pos"] == after["streams"]["uniform"]["pos"]  # nothing drawn
 
 
 @pytest.mark.parametrize(

@@ -122,7 +122,7 @@ def test_envs_imports_without_gymnasium_or_matplotlib_and_only_the_torch_only_pa
                 [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
             for name in names:
                 if path.name == "_primitives.py":
-                    assert name.split(".")[0] in ("torch", "numbers", "typing", "__future__"), (path, name)
+                    assert name.split(".")[0] in ("torch", "numbers", "typing", "math", "os", "__future__"), (path, name)
                 elif name.split(".")[0] == "torchsga":
                     assert name == "torchsga._primitives", (path, name)
     code = (

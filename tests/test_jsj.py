@@ -12,29 +12,31 @@ F64 = torch.float64
 pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 
 
-class _ScriptedRand:
-    """Stands in for ``torch.rand``: returns the given uniforms, one ``[K, 1]`` block per call."""
+class _ScriptedDraws:
+    """A draw source (``uniform(shape)``) handing out the given uniforms, one ``[K, 1]`` block per call."""
 
     def __init__(self, blocks):
         self.blocks = list(blocks)
 
-    def __call__(self, *size, generator=None, dtype=None, device=None):
+    def uniform(self, shape):
         u = self.blocks.pop(0)
-        assert tuple(u.shape) == tuple(size) and generator is not None
-        return u.to(dtype)
+        assert tuple(u.shape) == tuple(shape)
+        return u
+
+    def normal(self, shape):
+        raise AssertionError("JSJ draws no normals")
 
 
 def _one_hot(cells, n):
     return torch.nn.functional.one_hot(torch.tensor(cells), n).to(F64)
 
 
-def test_hand_computed_three_steps_two_observations_two_actions(monkeypatch):
+def test_hand_computed_three_steps_two_observations_two_actions():
     """gamma_t = 1/2 and increment 0.1 keep the arithmetic exact; every number below is
     worked out by hand from the equations of section 4.2.3 (see the class docstring)."""
-    jsj = JSJLearner(2, 1, n_actions=2, gamma_t=0.5, increment=0.1, dtype=F64)
     # u >= cumsum(w)[0] picks action 1: u = 0.9 gives a = 1 while w(X, 0) <= 0.9, u = 0.1 gives a = 0
-    monkeypatch.setattr(torch, "rand", _ScriptedRand([torch.tensor([[0.9]]), torch.tensor([[0.1]]),
-                                                      torch.tensor([[0.9]])]))
+    draws = _ScriptedDraws([torch.tensor([[0.9]]), torch.tensor([[0.1]]), torch.tensor([[0.9]])])
+    jsj = JSJLearner(2, 1, n_actions=2, gamma_t=0.5, increment=0.1, dtype=F64, draws=draws)
 
     def check(k_xa, k_x, beta_xa, beta_x, q, v, w, rbar):
         for name, want in (("k_xa", k_xa), ("k_x", k_x), ("beta_xa", beta_xa), ("beta_x", beta_x), ("q", q),

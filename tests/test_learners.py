@@ -16,27 +16,24 @@ F64 = torch.float64
 pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 
 
-class _ScriptedRand:
-    """Stands in for ``torch.rand`` in ``act``: each learner's generator gets its rows of ``U[t]``.
+class _ScriptedDraws:
+    """A draw source (``uniform(shape)``) that hands out rows ``rows`` of ``U[t]`` at its ``t``-th call.
 
-    ``U`` is ``[T, K, 2]``; a batch learner registered with all rows draws ``U[t]`` where a single
-    learner registered with row ``k`` draws ``U[t, k:k+1]`` (the first ``m`` columns of either).
+    ``U`` is ``[T, K, 2]``; a batch learner given all rows draws ``U[t]`` where a single learner
+    given row ``k`` draws ``U[t, k:k+1]`` (the first ``m`` columns of either).
     """
 
-    def __init__(self, U):
-        self.U, self.users = U, {}
+    def __init__(self, U, rows):
+        self.U, self.rows, self.t = U, rows, 0
 
-    def register(self, learner, rows):
-        self.users[id(learner.generator)] = [rows, 0]
+    def uniform(self, shape):
+        u = self.U[self.t, self.rows, : shape[-1]]
+        self.t += 1
+        assert tuple(u.shape) == tuple(shape), (u.shape, shape)
+        return u
 
-    def __call__(self, *size, generator=None, dtype=None, device=None):
-        entry = self.users[id(generator)]
-        rows, t = entry
-        entry[1] += 1
-        shape = tuple(size[0]) if len(size) == 1 and not isinstance(size[0], int) else tuple(size)
-        u = self.U[t, rows, : shape[-1]]
-        assert tuple(u.shape) == shape, (u.shape, shape)
-        return u.to(dtype)
+    def normal(self, shape):
+        raise AssertionError("no normal draws expected")
 
 
 def _sga_bernoulli(obs_dim, K, seed):
@@ -66,7 +63,7 @@ def _copy_parameters(batch, single, k):
 
 
 @pytest.mark.parametrize("method", list(FACTORIES))
-def test_k_trials_together_equal_k_trials_alone_on_the_same_draws(method, monkeypatch):
+def test_k_trials_together_equal_k_trials_alone_on_the_same_draws(method):
     make, encoding = FACTORIES[method]
     K, X, T = 3, 4, 60
     g = torch.Generator().manual_seed(0)
@@ -84,11 +81,9 @@ def test_k_trials_together_equal_k_trials_alone_on_the_same_draws(method, monkey
     for k, s in enumerate(singles):
         _copy_parameters(batch, s, k)
     initial = {name: value.detach().clone() for name, value in batch.parameters_per_trial().items()}
-    rand = _ScriptedRand(U)
-    rand.register(batch, slice(0, K))
+    batch.draws = _ScriptedDraws(U, slice(0, K))
     for k, s in enumerate(singles):
-        rand.register(s, slice(k, k + 1))
-    monkeypatch.setattr(torch, "rand", rand)
+        s.draws = _ScriptedDraws(U, slice(k, k + 1))
 
     for t in range(T):
         action = batch.act(obs[t])
@@ -213,20 +208,29 @@ class _Constant:
     lambda d: LinearQLearner(2, 3, seed=0, dtype=F64, draws=d),
     lambda d: JSJLearner(2, 3, seed=0, dtype=F64, draws=d),
 ])
-def test_a_draw_source_replaces_the_generator_for_actions_and_bad_ones_are_refused(make):
+def test_a_draw_source_replaces_the_streams_for_actions_and_bad_ones_are_refused(make):
     """u = 0 picks action 0 by inverse CDF (and bit 1 where p > 0); u -> 1 picks the last action
-    (bit 0); the generator is not touched, and a draw source is not part of the state."""
+    (bit 0); the streams are not touched, and a draw source is not part of the state."""
     obs = torch.eye(2, dtype=F64)[[0, 1, 0]]
     low, high = make(_Constant(0.0)), make(_Constant(1.0 - 1e-12))
-    state = low.generator.get_state()
+    state = low.streams.state_dict()
     a_low, a_high = low.act(obs), high.act(obs)
     if a_low.ndim == 2:  # Bernoulli bits: y = [u < p]
         assert torch.equal(a_low, torch.ones(3, 2, dtype=F64)) and torch.equal(a_high, torch.zeros(3, 2, dtype=F64))
     else:
         assert a_low.tolist() == [0, 0, 0] and a_high.tolist() == [3, 3, 3]
-    assert torch.equal(low.generator.get_state(), state)
+    assert _same_state(low.streams.state_dict(), state)
     plain = make(None)
-    assert low.randomness is low.draws and plain.randomness is plain.generator
+    assert low.randomness is low.draws and plain.randomness is plain.streams
     assert not any(isinstance(v, _Constant) for v in low.state_dict().values())
     with pytest.raises(TypeError, match=r"Invalid draws value for .*: 3 \(expected None or an object with uniform"):
         make(3)
+
+
+def _same_state(a, b) -> bool:
+    """Two nested state dicts (tensors, numbers, dicts) hold equal values."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same_state(a[k], b[k]) for k in a)
+    if isinstance(a, torch.Tensor):
+        return torch.equal(a, b)
+    return a == b

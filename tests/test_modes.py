@@ -14,9 +14,11 @@ P_LOW, P_HIGH = 0.2764, 0.7236  # 1/p + 1/(1-p) = 5, the roots of 5 p^2 - 5 p + 
 
 
 def _exact_average_rewards(learner, K):
-    """Each trial's long-run reward per step under its learned stochastic policy, exactly (the POMDP's
-    stationary distribution), and the policy: pi [K, X, A]."""
-    pi = torch.stack([learner.action_probs(torch.eye(2)[x].expand(K, 2)) for x in range(2)], 1).double()
+    """Each of the first K trials' long-run reward per step under its learned stochastic policy, exactly
+    (the POMDP's stationary distribution), and the policy: pi [K, X, A] (the learner may hold more
+    trials: the general path pads its batch)."""
+    B = learner.n_trials
+    pi = torch.stack([learner.action_probs(torch.eye(2)[x].expand(B, 2)) for x in range(2)], 1).double()[:K]
     pomdp = envs.aliased_cycle()
     return torch.stack([pomdp.average_reward(pi[k]) for k in range(K)]), pi
 
@@ -44,8 +46,10 @@ def test_train_py_on_the_aliased_cycle_reaches_the_best_memoryless_neighbourhood
     from torchsga.experiment import load_checkpoint
     from torchsga.learners import SGALearner
 
-    learner = SGALearner.bernoulli(2, 100, n_outputs=1)
-    learner.load_state_dict(load_checkpoint(tmp_path / "ac" / "checkpoint.pt")["learner"])
+    ckpt = load_checkpoint(tmp_path / "ac" / "checkpoint.pt")
+    assert ckpt["rows"] == {"reported": 100, "batch": 128}  # the general path padded the batch to 32 rows
+    learner = SGALearner.bernoulli(2, ckpt["rows"]["batch"], n_outputs=1)
+    learner.load_state_dict(ckpt["learner"])
     avg, pi = _exact_average_rewards(learner, 100)
     assert float((avg >= 0.5).double().mean()) >= 0.8
     assert P_LOW <= float(pi[:, 0, 0].mean()) <= P_HIGH and float(pi[:, 1, 0].mean()) >= 0.9

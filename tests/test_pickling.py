@@ -45,9 +45,11 @@ def test_a_copy_after_reset_and_steps_steps_identically(name, clone):
         env.step(action)
     twin = pickle.loads(pickle.dumps(env)) if clone == "pickle" else copy.deepcopy(env)
     assert type(twin) is type(env) and twin is not env
-    # its own generator, at the original's position in the stream (not restarted, not shared)
-    assert twin.generator is not env.generator
-    assert torch.equal(twin.generator.get_state(), env.generator.get_state())
+    # its own streams, at the original's position (not restarted, not shared)
+    inner, twin_inner = getattr(env, "env", env), getattr(twin, "env", twin)
+    assert twin_inner.streams is not inner.streams
+    assert twin_inner.streams._kinds["uniform"].gens[0] is not inner.streams._kinds["uniform"].gens[0]
+    assert _same_state(twin_inner.streams.state_dict(), inner.streams.state_dict())
     _step_both(env, twin, _actions(env, 12))
 
 
@@ -73,3 +75,12 @@ def test_the_gymnasium_adapters_pickle_and_step_identically(make):
     for action in actions[1:]:
         for x, y in zip(env.step(action)[:4], twin.step(action)[:4]):
             assert np.array_equal(x, y)
+
+
+def _same_state(a, b) -> bool:
+    """Two nested state dicts (tensors, numbers, dicts) hold equal values."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same_state(a[k], b[k]) for k in a)
+    if isinstance(a, torch.Tensor):
+        return torch.equal(a, b)
+    return a == b

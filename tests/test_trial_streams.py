@@ -79,8 +79,12 @@ def test_state_dict_resumes_bit_identically() -> None:
     t = TrialStreams(5, 70, first=10)
     t.load_state_dict(state)
     assert all(torch.equal(a, b) for a, b in zip(expected, _draw_sequence(t, 70, rounds=100)))
-    with pytest.raises(ValueError, match=r"\(seed, n, first\)"):
-        TrialStreams(5, 70, first=11).load_state_dict(state)
+    other = TrialStreams(9, 70, first=11)  # like a generator's set_state: the saved seed and rows replace its own
+    other.load_state_dict(state)
+    assert (other.seed, other.first) == (5, 10)
+    assert all(torch.equal(a, b) for a, b in zip(expected, _draw_sequence(other, 70, rounds=100)))
+    with pytest.raises(ValueError, match="streams of 70 rows, expected 69"):
+        TrialStreams(5, 69).load_state_dict(state)
 
 
 @pytest.mark.parametrize("kwargs, match", [

@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["DrawSource", "Randomness", "TrialStreams", "is_real", "bits_to_index", "index_to_bits", "uniform",
-           "normal", "categorical_sample", "row_seed"]
+           "normal", "categorical_sample", "row_seed", "row_streams"]
 
 
 def is_real(x: Any) -> bool:
@@ -151,6 +151,26 @@ def _check_indices(indices: object) -> list[int]:
     return out
 
 
+def row_streams(seed: int | None, n: int, first_index: Any = 0, *, dtype: torch.dtype | None = None,
+                device: torch.device | str | None = None) -> TrialStreams:
+    """The :class:`TrialStreams` of ``n`` rows whose global indices ``first_index`` gives: an int
+    (rows ``first_index .. first_index + n - 1``) or a sequence of ``n`` ints (one per row; a sweep
+    repeats ``0..K-1`` once per setting). The error names ``first_index`` and what was expected."""
+    if isinstance(first_index, numbers.Integral) and not isinstance(first_index, bool):
+        if first_index < 0:
+            raise ValueError(f"Invalid first_index value: {first_index!r} (expected an int >= 0 or a sequence of "
+                             "ints >= 0, one per row)")
+        return TrialStreams(seed, n, first=int(first_index), dtype=dtype, device=device)
+    try:
+        idx = _check_indices(first_index)
+    except ValueError:
+        idx = None
+    if idx is None or len(idx) != n:
+        raise ValueError(f"Invalid first_index value: {first_index!r} (expected an int >= 0 or a sequence of {n} "
+                         "ints >= 0, one per row)")
+    return TrialStreams(seed, indices=idx, dtype=dtype, device=device)
+
+
 class TrialStreams:
     r"""A draw source (``uniform(shape)``, ``normal(shape)``) with one random stream per row.
 
@@ -266,14 +286,17 @@ class TrialStreams:
         return out
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a :meth:`state_dict` of streams with the same seed and rows."""
-        ours = (self.seed, self.n, self.first)
-        theirs = (int(state["seed"]), int(state["n"]), int(state["first"]))
-        if theirs != ours or state["indices"].tolist() != self.indices:
-            raise ValueError(f"Invalid state_dict: streams of (seed, n, first) = {theirs}, expected {ours} "
-                             "(or other row indices)")
-        for kind, buf in self._kinds.items():
-            buf.load_state_dict(state[kind], kind, self)
+        """Restore a :meth:`state_dict` of streams of as many rows: like a generator's ``set_state``,
+        the saved seed and row indices replace this object's (a ``ValueError`` before any change if
+        the row count differs or the state is malformed)."""
+        n = int(state["n"])
+        if n != self.n:
+            raise ValueError(f"Invalid state_dict: streams of {n} rows, expected {self.n}")
+        twin = TrialStreams(int(state["seed"]), indices=state["indices"].tolist(), dtype=self.dtype, device=self.device,
+                            columns=self.columns)
+        for kind, buf in twin._kinds.items():
+            buf.load_state_dict(state[kind], kind, twin)
+        self.__dict__.update(twin.__dict__)
 
 
 class _Buffer:

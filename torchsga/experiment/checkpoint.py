@@ -16,7 +16,7 @@ from torchsga.experiment.config import RESUMABLE, Config, ConfigError, flatten
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "check_like", "FORMAT", "VERSION"]
 
 FORMAT = "torchsga-run-checkpoint"
-VERSION = 2  # 2: sectioned config, one runner for every env and mode
+VERSION = 3  # 2: sectioned config, one runner for every env and mode; 3: per-trial streams, padded rows
 
 #: the fields of a run checkpoint (Runner.state_dict, the config and the history)
 FIELDS = ("config", "history", "step", "steps_done", "env_id", "mode", "learner", "env", "obs", "curve", "episodes",

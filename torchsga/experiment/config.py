@@ -92,6 +92,9 @@ class RunConfig:
     first_trial: int = _f(0, "index of the run's first trial: trial k draws from the streams of (seed, first_trial + k) "
                           "alone, so --first-trial 50 --trials 50 gives trials 50-99 of a --trials 100 run exactly",
                           "int>=0", mode="trials")
+    sweep: str = _f("", "hyperparameter grid run as one batch, e.g. 'lr=0.1,0.2,0.4 gamma=log:0.5:0.99:5' (each setting "
+                    "x --trials agents; torchsga.experiment.sweep); writes sweep.csv and a sensitivity figure",
+                    mode="trials")
     steps: int = _f(10_000, "steps per trial (trials mode); environment steps in total over all envs (shared mode)",
                     "int>=1")
     seed: int = _f(1, "seed of every random stream of the run (learner, policy, environments)", "int>=0")
@@ -330,6 +333,10 @@ class Config:
         if name and (not name.strip() or name.strip() in (".", "..") or any(c in name for c in "/\\\0")):
             raise ConfigError(f"Invalid run_name value: {name!r} (expected a folder name: no '/' or '\\', not blank, "
                               "'.' or '..'; the run folder goes under --logdir)")
+        if self.run.sweep:
+            from torchsga.experiment.sweep import sweep_settings
+
+            sweep_settings(self)  # the spec parses and every setting is a valid config
         d = self.run.device
         if not (d in ("cpu", "auto") or d.startswith("cuda")):
             raise ConfigError(f"Invalid device value: {d!r} (expected cpu, cuda, cuda:N or auto)")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -19,7 +20,7 @@ import torch
 from torchsga.experiment.config import Config, ConfigError, CrawlerConfig
 from torchsga.learners import Learner
 
-__all__ = ["resolve_device", "make_env", "make_learner", "parse_kwargs", "seeds", "first_index"]
+__all__ = ["resolve_device", "make_env", "make_learner", "parse_kwargs", "seeds", "first_index", "rows", "Rows"]
 
 
 def parse_kwargs(text: str, name: str = "env_kwargs") -> dict[str, Any]:
@@ -76,17 +77,61 @@ def first_index(config: Config) -> int:
     return config.run.first_trial if config.mode == "trials" else 0
 
 
-def make_env(config: Config, device: torch.device, first: int | None = None) -> Any:
+@dataclass(frozen=True)
+class Rows:
+    """What each row of a trials-mode batch is: the global trial index its random streams belong
+    to, and the sweep setting whose hyperparameters it runs (``settings[setting[r]]``; one empty
+    setting without a sweep). The first ``reported`` rows are the run's (``settings x trials``); any
+    rows after them pad the batch (see :data:`~torchsga.experiment.runner.PAD_ROWS`)."""
+
+    indices: tuple[int, ...]
+    setting: tuple[int, ...]
+    settings: tuple[dict[str, float], ...]
+    reported: int
+
+    @property
+    def first_index(self) -> int | list[int]:
+        """The envs' and learners' ``first_index``: an int where the indices run on by one, else all of them."""
+        i = self.indices
+        return i[0] if list(i) == list(range(i[0], i[0] + len(i))) else list(i)
+
+    def values(self, name: str, default: float) -> list[float]:
+        """Row by row, the value of hyperparameter ``name`` (flat name; ``default`` where not swept)."""
+        return [self.settings[s].get(name, default) for s in self.setting]
+
+
+def rows(config: Config, pad_to: int = 1) -> Rows:
+    """The :class:`Rows` of a trials-mode ``config``: setting ``s``, trial ``k`` is row ``s * trials + k``
+    with trial index ``first_trial + k``; padded to a multiple of ``pad_to`` rows with the next trial
+    indices (of the last setting)."""
+    from torchsga.experiment.sweep import sweep_settings
+
+    K, first = config.run.trials, config.run.first_trial
+    settings = sweep_settings(config) if config.run.sweep else [{}]
+    indices = [first + k for _ in settings for k in range(K)]
+    setting = [s for s in range(len(settings)) for _ in range(K)]
+    reported = len(indices)
+    extra = -reported % pad_to
+    indices += [first + K + j for j in range(extra)]
+    setting += [len(settings) - 1] * extra
+    return Rows(tuple(indices), tuple(setting), tuple(settings), reported)
+
+
+def make_env(config: Config, device: torch.device, first: int | None = None, layout: Rows | None = None) -> Any:
     """``envs.make(config.env.id, N, ...)`` (N: trials, or num_envs in shared mode), with the crawler's
     settings and the history window; a bad id or kwargs is a ConfigError. Env ``i`` is global index
-    ``first + i`` (default :func:`first_index`)."""
+    ``first + i`` (default :func:`first_index`), or ``layout.indices[i]`` (then N is their number)."""
     import envs
 
     kwargs = parse_kwargs(config.env.kwargs)
     first = first_index(config) if first is None else first
-    if first:  # envs without per-env streams keep working at index 0
+    if layout is not None:
+        first = layout.first_index
+    if first != 0:  # envs without per-env streams keep working at index 0
         kwargs["first_index"] = first
     n = config.run.trials if config.mode == "trials" else config.shared.num_envs
+    if layout is not None:
+        n = len(layout.indices)
     dtype = getattr(torch, config.run.dtype)
     window = config.env.history > 1 or config.env.history_action
     if config.env.id == "crawler":
@@ -150,9 +195,11 @@ class _GymWindow:
         return HistoryWindowGym(env, self.m, include_action=self.include_action)
 
 
-def make_learner(config: Config, env: Any, device: torch.device, first: int | None = None) -> Learner:
+def make_learner(config: Config, env: Any, device: torch.device, first: int | None = None,
+                 layout: Rows | None = None) -> Learner:
     """The learner of ``config`` for ``env``: K trials (SGA, Q, JSJ) or one shared SGA policy. Its
-    row ``i`` (trial, or environment) is global index ``first + i`` (default :func:`first_index`)."""
+    row ``i`` (trial, or environment) is global index ``first + i`` (default :func:`first_index`), or
+    ``layout.indices[i]``, with the hyperparameters of the sweep setting ``layout`` gives it."""
     dtype = getattr(torch, config.run.dtype)
     A, obs_dim = env.num_actions, env.obs_dim
     learner = config.run.learner
@@ -160,6 +207,9 @@ def make_learner(config: Config, env: Any, device: torch.device, first: int | No
     if config.mode == "shared":
         return _shared(config, env, device, dtype, first)
     K = env.num_envs
+    if layout is not None:
+        first = layout.first_index
+    hp = _PerRow(layout, device)
     common = dict(seed=seeds(config)["learner"], device=device, dtype=dtype, first_index=first)
     if learner in ("q", "jsj"):
         if A is None:
@@ -172,25 +222,39 @@ def make_learner(config: Config, env: Any, device: torch.device, first: int | No
                                   "gives other observations")
             from torchsga.learners import JSJLearner
 
-            return JSJLearner(obs_dim, K, n_actions=A, gamma_t=config.jsj.gamma, increment=config.jsj.increment,
-                              **common)
+            return JSJLearner(obs_dim, K, n_actions=A, gamma_t=hp("jsj_gamma", config.jsj.gamma),
+                              increment=hp("jsj_increment", config.jsj.increment), **common)
         from torchsga.learners import BoltzmannSchedule, LinearQLearner, TabularQLearner
 
         q = config.q
         cls = TabularQLearner if one_hot else LinearQLearner  # Q is linear in a non-one-hot input
-        return cls(obs_dim, K, n_actions=A, alpha=q.alpha, gamma=q.gamma,
-                   temperature=BoltzmannSchedule(q.temp_numerator, q.temp_offset), **common)
-    return _trials_sga(config, env, device, dtype, common)
+        return cls(obs_dim, K, n_actions=A, alpha=hp("q_alpha", q.alpha), gamma=hp("q_gamma", q.gamma),
+                   temperature=BoltzmannSchedule(hp("q_temp_numerator", q.temp_numerator), q.temp_offset), **common)
+    return _trials_sga(config, env, device, dtype, common, hp)
 
 
-def _trials_sga(config: Config, env: Any, device: torch.device, dtype: torch.dtype, common: dict[str, Any]) -> Learner:
+class _PerRow:
+    """``hp(name, default)``: the hyperparameter as a float64 ``[K]`` tensor where a sweep varies it,
+    else the config's number."""
+
+    def __init__(self, layout: Rows | None, device: torch.device) -> None:
+        self.layout, self.device = layout, device
+
+    def __call__(self, name: str, default: Any) -> Any:
+        if self.layout is None or not any(name in s for s in self.layout.settings):
+            return default
+        return torch.tensor(self.layout.values(name, default), dtype=torch.float64, device=self.device)
+
+
+def _trials_sga(config: Config, env: Any, device: torch.device, dtype: torch.dtype, common: dict[str, Any],
+                hp: _PerRow) -> Learner:
     from torchsga.learners import SGALearner
     from torchsga.learners.base import make_streams
     from torchsga.optim import SGAOptimizer
     from torchsga.policies import CategoricalPolicy, GaussianPolicy
 
     s, K, A, hidden = config.sga, env.num_envs, env.num_actions, config.hidden
-    opt = dict(lr=s.lr, gamma=s.gamma, baseline=s.baseline)
+    opt = dict(lr=hp("lr", s.lr), gamma=hp("gamma", s.gamma), baseline=hp("baseline", s.baseline))
     if A is not None and not hidden and A >= 2 and A & (A - 1) == 0:  # the paper's m Bernoulli units
         return SGALearner.bernoulli(env.obs_dim, K, n_outputs=A.bit_length() - 1, init_scale=s.init_scale, **opt,
                                     **common)

@@ -34,9 +34,10 @@ from torchsga.experiment.checkpoint import CheckpointError, check_like, load_che
 from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.curve import BinnedCurve, ScalarHistory
 from torchsga.experiment.episodes import EpisodeLog, first_step_reaching, per_env_curve
-from torchsga.experiment.factory import make_env, make_learner, resolve_device, seeds
+from torchsga.experiment.factory import make_env, make_learner, resolve_device, rows, seeds
 from torchsga.experiment.preflight import check_run
 from torchsga.experiment.rundir import RunLock, claim_run_dir
+from torchsga.experiment.sweep import SweepTable, plot_sensitivity, sweep_table, write_sweep_csv
 from torchsga.stats import mean_ci
 
 __all__ = ["Runner", "RunResult", "RunInterrupted", "run", "HISTORY_RECORDS"]
@@ -92,9 +93,11 @@ class Runner:
         config.validate()
         self.config, self.mode = config, config.mode
         self.device = torch.device("cpu") if config.gymnasium else resolve_device(config.run.device)
-        n = config.run.trials if self.mode == "trials" else config.shared.num_envs
+        #: trials mode: what each row of the batch is (trial index, sweep setting); None in shared mode
+        self.layout = rows(config) if self.mode == "trials" else None
+        n = self.layout.reported if self.layout is not None else config.shared.num_envs
         self.n = n
-        self.env = make_env(config, self.device) if env is None else env
+        self.env = make_env(config, self.device, layout=self.layout) if env is None else env
         self._given_env = env is not None
         try:
             self._build(config, env, n)
@@ -106,10 +109,12 @@ class Runner:
     def _build(self, config: Config, env: Any, n: int) -> None:
         if self.env.num_envs != n:
             what = "trials" if self.mode == "trials" else "num_envs"
+            if self.layout is not None and len(self.layout.settings) > 1:
+                what = f"trials x sweep settings ({len(self.layout.settings)})"
             raise ConfigError(f"Invalid {what} value: {n} (the environment has num_envs={self.env.num_envs})")
         if env is not None:
             self.device = torch.device(env.device)
-        self.learner = make_learner(config, self.env, self.device)
+        self.learner = make_learner(config, self.env, self.device, layout=self.layout)
         self.engine = None
         self.path = "general"
         self.path_note = "autograd policy + SGAOptimizer" if config.run.learner == "sga" else "tensor ops"
@@ -122,11 +127,11 @@ class Runner:
             except NotApplicable as e:
                 self.path_note = f"fast path not used: {e}"
                 warnings.warn(f"torchsga: {self.path_note}; running the general path", stacklevel=3)
-        padded = -(-n // PAD_ROWS) * PAD_ROWS
-        if self.engine is None and self.mode == "trials" and env is None and not config.gymnasium and padded != n:
+        if self.engine is None and self.mode == "trials" and env is None and not config.gymnasium and n % PAD_ROWS:
             self.env.close()  # the same env and learner, with the extra rows
-            self.env = make_env(config.replace(trials=padded), self.device)
-            self.learner = make_learner(config.replace(trials=padded), self.env, self.device)
+            self.layout = rows(config, PAD_ROWS)
+            self.env = make_env(config, self.device, layout=self.layout)
+            self.learner = make_learner(config, self.env, self.device, layout=self.layout)
         self.obs, _ = self.env.reset()
         self.step = 0  # vector steps: every environment steps once in each
         N = self.n
@@ -235,6 +240,8 @@ class Runner:
             "steps_done": self.steps_done,
             "env_id": self.config.env.id,
             "mode": self.mode,
+            # the learner and env hold `batch` rows, of which the first `reported` are the run's (PAD_ROWS)
+            "rows": {"reported": self.n, "batch": self.env.num_envs},
             "learner": self.learner.state_dict(),
             "env": self.env.state_dict(),
             "obs": self.obs.clone() if restores else torch.zeros(0),
@@ -290,6 +297,7 @@ class RunResult:
     window: int = 0  # continuing tasks: the run steps the final figure averages
     first_hit: int | None = None  # shared mode: the step at which the mean of 100 episodes reached target_return
     trials_reaching: int | None = None  # trials mode: how many trials' mean of 100 reached target_return
+    sweep: SweepTable | None = None  # a sweep: every setting's figures (torchsga.experiment.sweep)
 
     def summary(self) -> str:
         c, r = self.config, self.runner
@@ -301,6 +309,11 @@ class RunResult:
         size = (f"{N} trials x {r.steps_done:,} steps" if r.mode == "trials"
                 else f"{N} envs x {r.steps_done:,} env steps (shared policy)")
         tail = f" | {self.wall_time:.1f} s, {r.path} path{where}"
+        if self.sweep is not None:
+            size = f"{len(self.sweep.settings)} settings x {self.sweep.trials} trials x {r.steps_done:,} steps"
+            what = (f"last {self.window:,} steps" if not self.episodic
+                    else f"{c.log.report} of each trial's last 100 episodes")
+            return f"{c.run.learner} sweep on {on}, {size}: {self.sweep.summary()} ({what}){tail}"
         if not self.episodic:
             across = "" if r.mode == "trials" else " across envs"
             return (f"{c.run.learner} on {on}, {size}: final mean reward per step {self.final_mean:.3f} +- "
@@ -345,8 +358,11 @@ def _result(config: Config, runner: Runner, wall: float, run_dir: Path | None, h
             means = per_env_curve(runner.episodes, config.log.report, steps.double(), min_count=100)  # as shared mode
             reached = means >= config.log.target_return
             reaching = int(reached.any(0).sum())
+    table = None
+    if runner.layout is not None and config.run.sweep:
+        table = sweep_table(list(runner.layout.settings), final, curve)
     return RunResult(config, runner, steps, curve, final, mean, half, wall, run_dir, history, episodic=episodic,
-                     window=window, first_hit=first_hit, trials_reaching=reaching)
+                     window=window, first_hit=first_hit, trials_reaching=reaching, sweep=table)
 
 
 def run(
@@ -584,6 +600,8 @@ def _write_files(result: RunResult, run_dir: Path, logger: Any) -> None:
     """``curve.csv`` (and ``episodes.csv``), the learning-curve figure as PNG and in TensorBoard."""
     c, runner = result.config, result.runner
     label = f"{c.run.learner}, {c.obs_label}"
+    if result.sweep is not None:
+        _write_sweep(result, run_dir, logger)
     if result.episodic:
         result.files["episodes_csv"] = _write_episodes(run_dir / "episodes.csv", runner.episodes.episodes)
     if result.episodic and runner.mode == "trials":  # the "N seeds" plot: each trial's mean of 100 episodes
@@ -614,6 +632,29 @@ def _write_files(result: RunResult, run_dir: Path, logger: Any) -> None:
                                    xlabel="step" if runner.mode == "trials" else "environment steps")
     result.files["learning_curve"] = path
     logger.figure("charts/learning_curve", fig, runner.steps_done)
+
+
+def _write_sweep(result: RunResult, run_dir: Path, logger: Any) -> None:
+    """``sweep.csv``, ``sweep_sensitivity.png`` (and in TensorBoard), one HParams entry per setting."""
+    table, c = result.sweep, result.config
+    result.files["sweep_csv"] = write_sweep_csv(run_dir / "sweep.csv", table)
+    base = c.flat()
+    logger.hparams_runs([
+        (f"sweep/setting{s:03d}", {**{k: v for k, v in base.items() if k in ("env", "learner", "observation")},
+                                   **setting}, table.metrics(s))
+        for s, setting in enumerate(table.settings)])
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return
+    defaults = Config().flat()  # the paper's setting
+    what = "mean reward per step, last window" if not result.episodic else f"mean {c.log.report} of 100 episodes"
+    path = run_dir / "sweep_sensitivity.png"
+    fig = plot_sensitivity(table, path, reference={k: defaults[k] for k in table.names},
+                           title=f"{c.obs_label}: {c.run.learner} sweep, {table.trials} trials per setting, seed "
+                                 f"{c.run.seed} (95% bands)", ylabel=f"final level ({what})")
+    result.files["sweep_figure"] = path
+    logger.figure("sweep/sensitivity", fig, result.runner.steps_done)
 
 
 def _write_curve_csv(path: Path, steps: Tensor, curve: Tensor, column: str = "mean_reward") -> Path:

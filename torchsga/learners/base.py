@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchsga._primitives import DrawSource, Randomness, TrialStreams
+from torchsga._primitives import DrawSource, Randomness, TrialStreams, row_streams
 
 __all__ = ["Learner", "make_streams"]
 
@@ -126,12 +126,13 @@ def make_generator(seed: int | None, device: torch.device | str | None = None) -
     return g
 
 
-def make_streams(seed: int | None, n: int, first_index: int = 0, *, dtype: torch.dtype | None = None,
+def make_streams(seed: int | None, n: int, first_index: Any = 0, *, dtype: torch.dtype | None = None,
                  device: torch.device | str | None = None) -> TrialStreams:
-    """The learner's streams: row ``i`` (trial or environment ``first_index + i``) under ``seed``
+    """The learner's streams: row ``i`` (trial or environment ``first_index + i``, or
+    ``first_index[i]`` for a sequence) under ``seed``
     (fresh entropy when ``None``), drawing in ``dtype`` (the default dtype if ``None``) on ``device``."""
     dtype = torch.get_default_dtype() if dtype is None else dtype
-    return TrialStreams(seed, n, first=first_index, dtype=dtype, device=device)
+    return row_streams(seed, n, first_index, dtype=dtype, device=device)
 
 
 def check_draws(draws: object, who: str) -> DrawSource | None:

@@ -37,6 +37,12 @@ class TensorBoardLogger:
         for summary in hparams(hp, {tag: 0.0 for tag in metric_tags}):
             self.writer.file_writer.add_summary(summary)
 
+    def hparams_runs(self, entries: list[tuple[str, dict[str, Any], dict[str, float]]]) -> None:
+        """One TensorBoard HParams entry per ``(run_name, hparams, metrics)``, each in the sub-folder
+        ``run_name`` of the log folder, so the HParams dashboard compares them (a sweep's settings)."""
+        for run_name, hp, metrics in entries:
+            self.writer.add_hparams(hp, metrics, run_name=run_name)
+
     def scalars(self, step: int, values: dict[str, float]) -> None:
         for tag, value in values.items():
             self.writer.add_scalar(tag, value, step)

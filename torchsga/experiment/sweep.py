@@ -1,0 +1,237 @@
+r"""Hyperparameter sweeps as one batched run: every setting of a grid times the trials, one agent each.
+
+``train.py --sweep "lr=0.05,0.1,0.2,0.4,0.8 gamma=0.5,0.8,0.9,0.95,0.99" --trials 30`` runs the 25
+settings x 30 trials as one batch of 750 agents (trials mode, any learner, any environment). The
+spec is whitespace-separated ``name=values`` items; ``values`` is a comma-separated list, or
+``log:low:high:n`` (``n`` values spaced evenly in log) or ``lin:low:high:n``. The grid is the
+product in the order given (the first name varies slowest). Names are the flat config names of the
+hyperparameters each learner takes per agent (:data:`SWEEPABLE`; dashes or underscores).
+
+Rows: setting ``s``, trial ``k`` is row ``s * trials + k`` and draws from the random streams of
+trial index ``first_trial + k`` (common random numbers): every setting meets the same initial
+weights, start states and noise, and row ``(s, k)`` computes exactly what trial ``k`` of a plain run
+with setting ``s`` computes. Each setting's figures are over its own ``trials``.
+
+Per setting (:class:`SweepTable`, ``sweep.csv``): the final level (the run's final figure: mean
+reward per step over the last ``summary_window`` steps, or of the last 100 episodes), the area under
+the curve (the mean reward per step over the whole run) and the early level (mean reward per step
+over the first tenth of the run), each as the mean over trials with its 95% t-interval.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from torchsga.experiment.config import Config, ConfigError
+from torchsga.stats import mean_ci
+
+__all__ = ["SWEEPABLE", "parse_sweep", "sweep_settings", "SweepTable", "sweep_table", "write_sweep_csv",
+           "plot_sensitivity"]
+
+#: the flat names a sweep may vary, per learner: the hyperparameters the learner takes per agent
+SWEEPABLE: dict[str, tuple[str, ...]] = {
+    "sga": ("lr", "gamma", "baseline"),
+    "q": ("q_alpha", "q_gamma", "q_temp_numerator"),
+    "jsj": ("jsj_gamma", "jsj_increment"),
+}
+
+_RANGE = re.compile(r"^(log|lin):([^:]+):([^:]+):([^:]+)$")
+
+
+def _number(text: str, item: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise ConfigError(f"Invalid sweep value: {text!r} in {item!r} (expected a number)") from None
+    if not math.isfinite(x):
+        raise ConfigError(f"Invalid sweep value: {text!r} in {item!r} (expected a finite number)")
+    return x
+
+
+def parse_sweep(spec: str, learner: str = "sga") -> dict[str, list[float]]:
+    """``"lr=0.1,0.2 gamma=log:0.5:0.99:3"`` -> ``{"lr": [0.1, 0.2], "gamma": [...]}`` (flat names,
+    in the order given); a ConfigError naming the item for anything else."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise ConfigError(f"Invalid sweep value: {spec!r} (expected items such as 'lr=0.1,0.2 gamma=0.8,0.9')")
+    allowed = SWEEPABLE.get(learner, ())
+    out: dict[str, list[float]] = {}
+    for item in spec.split():
+        name, eq, values = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not eq or not name or not values:
+            raise ConfigError(f"Invalid sweep item: {item!r} (expected name=v1,v2,... or name=log:low:high:n)")
+        if name not in allowed:
+            raise ConfigError(f"Invalid sweep item: {item!r} ({name} is not swept per agent for learner {learner}; "
+                              f"expected one of {', '.join(allowed)})")
+        if name in out:
+            raise ConfigError(f"Invalid sweep item: {item!r} ({name} is swept twice)")
+        m = _RANGE.match(values)
+        if m:
+            kind, lo, hi, n = m.groups()
+            low, high = _number(lo, item), _number(hi, item)
+            try:
+                count = int(n)
+            except ValueError:
+                count = 0
+            if count < 1:
+                raise ConfigError(f"Invalid sweep item: {item!r} (expected a count >= 1 after the last ':', got {n!r})")
+            if kind == "log" and not (low > 0 and high > 0):
+                raise ConfigError(f"Invalid sweep item: {item!r} (a log range needs low > 0 and high > 0)")
+            if count == 1:
+                vals = [low]
+            elif kind == "log":
+                a, b = math.log(low), math.log(high)
+                vals = [float(f"{math.exp(a + (b - a) * i / (count - 1)):.6g}") for i in range(count)]
+            else:
+                vals = [float(f"{low + (high - low) * i / (count - 1):.6g}") for i in range(count)]
+        else:
+            vals = [_number(v, item) for v in values.split(",") if v != ""]
+        if not vals:
+            raise ConfigError(f"Invalid sweep item: {item!r} (no values)")
+        if len(set(vals)) != len(vals):
+            raise ConfigError(f"Invalid sweep item: {item!r} (a value repeats)")
+        out[name] = vals
+    return out
+
+
+def sweep_settings(config: Config) -> list[dict[str, float]]:
+    """The grid of ``config.run.sweep``: one dict of flat name -> value per setting, every setting
+    checked as a config of its own (so a bad value is refused with the field's own message)."""
+    grid = parse_sweep(config.run.sweep, config.run.learner)
+    names = list(grid)
+    settings = [dict(zip(names, values)) for values in itertools.product(*grid.values())]
+    for setting in settings:
+        try:
+            config.replace(sweep="", **setting).validate()
+        except ConfigError as e:
+            raise ConfigError(f"Invalid sweep setting {_label(setting)}: {e}") from None
+    return settings
+
+
+def _label(setting: dict[str, float]) -> str:
+    return " ".join(f"{k}={v:g}" for k, v in setting.items())
+
+
+@dataclass
+class SweepTable:
+    """The figures of every setting (see the module docs): each ``[S]``, CI half-widths beside."""
+
+    settings: list[dict[str, float]]
+    trials: int
+    final: Tensor
+    final_ci: Tensor
+    auc: Tensor
+    auc_ci: Tensor
+    early: Tensor
+    early_ci: Tensor
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.settings[0])
+
+    @property
+    def best(self) -> int:
+        """The setting with the highest final level (NaN last)."""
+        return int(torch.nan_to_num(self.final, nan=-math.inf).argmax())
+
+    def label(self, s: int) -> str:
+        return _label(self.settings[s])
+
+    def summary(self) -> str:
+        b = self.best
+        return (f"best of {len(self.settings)} settings: {self.label(b)}: final {float(self.final[b]):.3f} +- "
+                f"{float(self.final_ci[b]):.3f} (95% CI over {self.trials} trials)")
+
+    def metrics(self, s: int) -> dict[str, float]:
+        return {"sweep/final": float(self.final[s]), "sweep/final_ci95": float(self.final_ci[s]),
+                "sweep/auc": float(self.auc[s]), "sweep/early": float(self.early[s])}
+
+
+def sweep_table(settings: list[dict[str, float]], final_per_row: Tensor, curve: Tensor) -> SweepTable:
+    """Group the rows ``s * trials + k`` of a sweep run: ``final_per_row`` ``[S * trials]`` and the
+    binned curve ``[bins, S * trials]`` give each setting's figures."""
+    S = len(settings)
+    R = final_per_row.numel()
+    if R % S:
+        raise ValueError(f"Invalid rows: {R} rows for {S} settings (expected a multiple)")
+    K = R // S
+    bins = curve.shape[0]
+    early_bins = max(1, bins // 10)
+    per_row_auc = curve.double().mean(0)
+    per_row_early = curve[:early_bins].double().mean(0)
+    cols: dict[str, list[float]] = {k: [] for k in ("final", "final_ci", "auc", "auc_ci", "early", "early_ci")}
+    for s in range(S):
+        rows = slice(s * K, (s + 1) * K)
+        for key, values in (("final", final_per_row[rows]), ("auc", per_row_auc[rows]), ("early", per_row_early[rows])):
+            seen = values[~values.double().isnan()]
+            m, h = mean_ci(seen) if seen.numel() else (math.nan, math.nan)
+            cols[key].append(m)
+            cols[f"{key}_ci"].append(h)
+    t = {k: torch.tensor(v, dtype=torch.float64) for k, v in cols.items()}
+    return SweepTable(settings, K, **t)
+
+
+def write_sweep_csv(path: Path, table: SweepTable) -> Path:
+    """``sweep.csv``: one row per setting: its values, then final / auc / early with 95% CI bounds."""
+    with Path(path).open("w", newline="") as fh:
+        w = csv.writer(fh)
+        head = ["setting", *table.names, "trials"]
+        for key in ("final", "auc", "early"):
+            head += [f"{key}_mean", f"{key}_ci95_low", f"{key}_ci95_high"]
+        w.writerow(head)
+        for s, setting in enumerate(table.settings):
+            row: list[Any] = [s, *(f"{v:g}" for v in setting.values()), table.trials]
+            for key in ("final", "auc", "early"):
+                m, h = float(getattr(table, key)[s]), float(getattr(table, f"{key}_ci")[s])
+                row += [f"{m:.6g}", f"{m - h:.6g}", f"{m + h:.6g}"]
+            w.writerow(row)
+    return Path(path)
+
+
+def plot_sensitivity(table: SweepTable, path: Path, *, reference: dict[str, float] | None = None,
+                     title: str = "", ylabel: str = "final level") -> Any:
+    """The final level against each swept hyperparameter (one panel each), one line per value of the
+    next swept one (the others held at the best setting's values), 95% bands; ``reference`` (e.g.
+    the paper's setting) marked by a dashed line. Returns the figure (also saved to ``path``)."""
+    from torchsga.plots.figures import agg_figure, finish_axes
+
+    names = table.names
+    best = table.settings[table.best]
+    fig = agg_figure(figsize=(5.0 * len(names), 3.8))
+    for j, x_name in enumerate(names):
+        ax = fig.add_subplot(1, len(names), j + 1)
+        others = [n for n in names if n != x_name]
+        line_name = others[0] if others else None
+        line_values = sorted({s[line_name] for s in table.settings}) if line_name else [None]
+        for lv in line_values:
+            idx = [s for s, st in enumerate(table.settings)
+                   if (line_name is None or st[line_name] == lv)
+                   and all(st[o] == best[o] for o in others[1:])]
+            idx.sort(key=lambda s: table.settings[s][x_name])
+            xs = [table.settings[s][x_name] for s in idx]
+            m = table.final[idx].numpy()
+            h = torch.nan_to_num(table.final_ci[idx]).numpy()
+            label = f"{line_name}={lv:g}" if line_name else None
+            line, = ax.plot(xs, m, marker="o", label=label)
+            ax.fill_between(xs, m - h, m + h, color=line.get_color(), alpha=0.2)
+        xs_all = [s[x_name] for s in table.settings]
+        if min(xs_all) > 0 and max(xs_all) / min(xs_all) >= 10:
+            ax.set_xscale("log")
+        if reference and x_name in reference:
+            ax.axvline(reference[x_name], color="black", linestyle="--", linewidth=1,
+                       label=f"paper: {x_name}={reference[x_name]:g}")
+        finish_axes(fig, ax, xlabel=x_name, ylabel=ylabel)
+    if title:
+        fig.suptitle(title)
+        fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return fig
