@@ -176,7 +176,7 @@ def test_paper_report_has_the_history_window_table(tmp_path):
 
     runs = [r for r in paper_runs(600) if r.key in ("sga_c4", "sga_c9")] + history_runs(600)
     out = run_paper(tmp_path, base=Config.from_flat(progress=False), trials=8, discrete_steps=600, runs=runs,
-                    log=lambda s: None)
+                    tuned=False, log=lambda s: None)
     report = (tmp_path / "REPORT.md").read_text()
     rows = re.findall(r"^\| (4|9) \| ([123]) \| (\d+) \| ", report, flags=re.M)
     assert rows == [("4", "1", "4"), ("4", "2", "8"), ("4", "3", "12"), ("9", "1", "9"), ("9", "2", "18"),

@@ -214,27 +214,7 @@ def evaluate_claims(r: dict[str, RunCurves], stochasticity: tuple[Tensor, Tensor
         _greater(d, h),
     ))
     # 4
-    ms, hs = mean_ci(fin["sga_c4"])
-    mj, hj = mean_ci(fin["jsj_c4"])
-    mq, hq = mean_ci(fin["q_c4"])
-    sq_s, dqs, hqs = _signed(fin["sga_c4"], fin["q_c4"])
-    sq_j, dqj, hqj = _signed(fin["jsj_c4"], fin["q_c4"])
-    both_pos = ms - hs > 0 and mj - hj > 0
-    rel = abs(ms - mj) / max(abs(ms + mj) / 2, 1e-12)
-    q_fails = dqs - hqs > 0 and dqj - hqj > 0 and mq < 0.5 * min(ms, mj)
-    same = rel <= 0.25
-    verdict4 = "holds" if (both_pos and q_fails and same) else (
-        "does not hold" if (dqs + hqs < 0 or dqj + hqj < 0 or (both_pos and rel > 0.5)) else "inconclusive")
-    out.append(Verdict(
-        "4. At 4 cells Q-learning fails, while SGA and JSJ converge to about the same positive reward.",
-        "Final levels at 4 cells: holds if SGA's and JSJ's 95% CIs lie above 0, differ by at most 25% of their "
-        "mean, and Q-learning's final is below half of the smaller of them with both Welch CIs "
-        "(SGA - Q, JSJ - Q) above 0; does not hold if Q is significantly better than either, or SGA's and JSJ's "
-        "CIs lie above 0 and they differ by more than 50%; inconclusive otherwise.",
-        f"SGA {_fmt(ms, hs)}, JSJ {_fmt(mj, hj)}, Q {_fmt(mq, hq)}; SGA - Q {sq_s}, JSJ - Q {sq_j}; "
-        f"SGA and JSJ differ by {rel:.0%} of their mean",
-        verdict4,
-    ))
+    out.append(_claim4(fin))
     # 5
     mq9, hq9 = mean_ci(fin["q_c9"])
     ms9, _ = mean_ci(fin["sga_c9"])
@@ -247,17 +227,7 @@ def evaluate_claims(r: dict[str, RunCurves], stochasticity: tuple[Tensor, Tensor
         "holds" if ok5 else "does not hold" if (mq9 + hq9 < 0 or mq9 < 0.25 * ms9) else "inconclusive",
     ))
     # 6
-    s_qs, d_qs, h_qs = _signed(fin["q_c64"], fin["sga_c64"])
-    s_qj, d_qj, h_qj = _signed(fin["q_c64"], fin["jsj_c64"])
-    v_a, v_b = _greater(d_qs, h_qs), _greater(d_qj, h_qj)
-    out.append(Verdict(
-        "6. At 64 cells Q-learning dominates the others.",
-        "Final levels at 64 cells: holds if the Welch 95% CIs of Q - SGA and Q - JSJ both lie above 0; does not "
-        "hold if either lies below 0.",
-        f"Q - SGA {s_qs}; Q - JSJ {s_qj} (Q {_fmt(*mean_ci(fin['q_c64']))}, SGA {_fmt(*mean_ci(fin['sga_c64']))}, "
-        f"JSJ {_fmt(*mean_ci(fin['jsj_c64']))})",
-        _all_hold(v_a, v_b),
-    ))
+    out.append(_claim6(fin))
     # 7
     def ratio_gap(pick: Callable[[RunCurves], Tensor]) -> float:
         auc = {k: float(pick(r[k]).mean()) for k in ("sga_c16", "sga_c64", "jsj_c16", "jsj_c64")}
@@ -327,7 +297,157 @@ def evaluate_claims(r: dict[str, RunCurves], stochasticity: tuple[Tensor, Tensor
     return out
 
 
+def _claim4(fin: dict[str, Tensor]) -> Verdict:
+    """Claim 4 on the final levels ``fin`` (per-trial tensors keyed sga_c4, jsj_c4, q_c4)."""
+    ms, hs = mean_ci(fin["sga_c4"])
+    mj, hj = mean_ci(fin["jsj_c4"])
+    mq, hq = mean_ci(fin["q_c4"])
+    sq_s, dqs, hqs = _signed(fin["sga_c4"], fin["q_c4"])
+    sq_j, dqj, hqj = _signed(fin["jsj_c4"], fin["q_c4"])
+    both_pos = ms - hs > 0 and mj - hj > 0
+    rel = abs(ms - mj) / max(abs(ms + mj) / 2, 1e-12)
+    q_fails = dqs - hqs > 0 and dqj - hqj > 0 and mq < 0.5 * min(ms, mj)
+    same = rel <= 0.25
+    verdict4 = "holds" if (both_pos and q_fails and same) else (
+        "does not hold" if (dqs + hqs < 0 or dqj + hqj < 0 or (both_pos and rel > 0.5)) else "inconclusive")
+    return Verdict(
+        "4. At 4 cells Q-learning fails, while SGA and JSJ converge to about the same positive reward.",
+        "Final levels at 4 cells: holds if SGA's and JSJ's 95% CIs lie above 0, differ by at most 25% of their "
+        "mean, and Q-learning's final is below half of the smaller of them with both Welch CIs "
+        "(SGA - Q, JSJ - Q) above 0; does not hold if Q is significantly better than either, or SGA's and JSJ's "
+        "CIs lie above 0 and they differ by more than 50%; inconclusive otherwise.",
+        f"SGA {_fmt(ms, hs)}, JSJ {_fmt(mj, hj)}, Q {_fmt(mq, hq)}; SGA - Q {sq_s}, JSJ - Q {sq_j}; "
+        f"SGA and JSJ differ by {rel:.0%} of their mean",
+        verdict4,
+    )
+
+
+def _claim6(fin: dict[str, Tensor]) -> Verdict:
+    """Claim 6 on the final levels ``fin`` (per-trial tensors keyed q_c64, sga_c64, jsj_c64)."""
+    s_qs, d_qs, h_qs = _signed(fin["q_c64"], fin["sga_c64"])
+    s_qj, d_qj, h_qj = _signed(fin["q_c64"], fin["jsj_c64"])
+    v_a, v_b = _greater(d_qs, h_qs), _greater(d_qj, h_qj)
+    return Verdict(
+        "6. At 64 cells Q-learning dominates the others.",
+        "Final levels at 64 cells: holds if the Welch 95% CIs of Q - SGA and Q - JSJ both lie above 0; does not "
+        "hold if either lies below 0.",
+        f"Q - SGA {s_qs}; Q - JSJ {s_qj} (Q {_fmt(*mean_ci(fin['q_c64']))}, SGA {_fmt(*mean_ci(fin['sga_c64']))}, "
+        f"JSJ {_fmt(*mean_ci(fin['jsj_c64']))})",
+        _all_hold(v_a, v_b),
+    )
+
+
 CLAIMS = 10
+
+
+# ---------------------------------------------------------------------------------------------
+# The tuned comparison: every method swept on tuning seeds, its best setting rerun on others.
+
+#: cells per joint of the tuned comparison (4, 16 and 64 cells)
+TUNED_CELLS = (2, 4, 8)
+#: each method's grid of its main hyperparameters (torchsga.experiment.sweep), fixed before the runs
+TUNING_GRIDS = {
+    "sga": "lr=0.1,0.2,0.4,0.8,1.6 gamma=0.5,0.8,0.9,0.95",
+    "q": "q_alpha=0.1,0.2,0.4,0.8 q_gamma=0.8,0.9,0.95 q_temp_numerator=100,1000,10000",
+    "jsj": "jsj_gamma=0.8,0.9,0.95,0.99 jsj_increment=0.001,0.0025,0.005,0.01,0.02",
+}
+#: tuning runs: this seed (disjoint from the reported runs' seed) and this many trials per setting
+TUNING_SEED = 1001
+TUNING_TRIALS = 20
+_METHOD = {"sga": "SGA", "q": "Q-learning", "jsj": "JSJ"}
+
+
+@dataclass
+class Tuned:
+    """One method at one resolution: its tuning sweep and the rerun of its best setting."""
+
+    learner: str
+    k: int
+    table: Any  # torchsga.experiment.sweep.SweepTable of the tuning runs (final = last FINAL_STEPS steps)
+    best: dict[str, float]
+    rerun: RunCurves
+    sweep_wall: float
+
+
+def tuned_comparison(base: Config, trials: int, steps: int, log: Callable[[str], None] = print,
+                     cells: tuple[int, ...] = TUNED_CELLS, tuning_trials: int = TUNING_TRIALS) -> dict[str, Tuned]:
+    """Sweep each method's :data:`TUNING_GRIDS` at each resolution on seed :data:`TUNING_SEED`
+    (``tuning_trials`` per setting, one batched run each), pick the setting with the best final level,
+    and rerun it with ``trials`` trials on ``base.run.seed``. Keys ``sga_c16`` etc."""
+    from torchsga.experiment.sweep import sweep_table
+
+    out: dict[str, Tuned] = {}
+    for learner in ("sga", "q", "jsj"):
+        for k in cells:
+            cfg = base.adapted(learner=learner, observation=k, trials=tuning_trials, steps=steps, seed=TUNING_SEED,
+                               sweep=TUNING_GRIDS[learner], resume="", progress=False)
+            runner = Runner(cfg)
+            t0 = time.perf_counter()
+            runner.advance(steps)
+            wall = time.perf_counter() - t0
+            bins, curve = runner.curve.values()
+            rc = RunCurves(PaperRun("", "", learner, k, steps), bins, curve, wall)
+            table = sweep_table(list(runner.layout.settings), rc.final, curve)
+            best = table.settings[table.best]
+            label = f"{_METHOD[learner]}, {k * k} cells, tuned"
+            rerun, _ = _run_one(PaperRun(f"{learner}_c{k * k}_tuned", label, learner, k, steps, dict(best)), base, trials)
+            key = f"{learner}_c{k * k}"
+            out[key] = Tuned(learner, k, table, best, rerun, wall)
+            m, h = mean_ci(rerun.final)
+            log(f"  tuned {_METHOD[learner]:10s} {k * k:>2} cells: {len(table.settings)} settings x {tuning_trials} "
+                f"trials in {wall:.1f} s; best {table.label(table.best)}: final {m:+.3f} ± {h:.3f} on seed "
+                f"{base.run.seed}")
+    return out
+
+
+def _tuned_section(tuned: dict[str, Tuned], results: dict[str, RunCurves], files: dict[str, Path],
+                   trials: int, base: Config) -> list[str]:
+    if not tuned:
+        return []
+    lines = ["", "## Tuned comparison", "",
+             "The paper fixes every method's hyperparameters. Here each method is swept over its main "
+             "hyperparameters on tuning runs, and only its best setting is reported, on other runs (the protocol "
+             "of Patterson et al. 2024, \"Empirical design in reinforcement learning\", and Eimer et al. 2023):", "",
+             f"- Grids, fixed before the runs: SGA `{TUNING_GRIDS['sga']}`; Q-learning `{TUNING_GRIDS['q']}` (temperature "
+             f"numerator/({base.q.temp_offset:g} + step)); JSJ `{TUNING_GRIDS['jsj']}`.",
+             f"- Tuning: seed {TUNING_SEED}, {next(iter(tuned.values())).table.trials} trials per setting, every setting "
+             "of a grid in one batched run (`--sweep`); every setting meets the same initial weights, starts and "
+             "noise (common random numbers). The best setting is the one with the highest final level (last "
+             f"{FINAL_STEPS:,} steps).",
+             f"- Reported: the best setting rerun with {trials} trials on seed {base.run.seed}, the seed of the runs "
+             f"above (disjoint from the tuning seed {TUNING_SEED}); \"paper setting\" is the run above with the "
+             "paper's hyperparameters.", "",
+             "| method | cells | best setting (tuning) | tuning final (95% CI) | reported final, tuned (95% CI) | "
+             "reported final, paper setting (95% CI) |", "|---|---:|---|---:|---:|---:|"]
+    for key, t in tuned.items():
+        b = t.table.best
+        paper = results.get(key)
+        paper_txt = _fmt(*mean_ci(paper.final)) if paper is not None else "—"
+        lines.append(f"| {_METHOD[t.learner]} | {t.k * t.k} | `{t.table.label(b)}` | "
+                     f"{_fmt(float(t.table.final[b]), float(t.table.final_ci[b]))} | {_fmt(*mean_ci(t.rerun.final))} | "
+                     f"{paper_txt} |")
+    verdicts = tuned_verdicts(tuned)
+    if verdicts:
+        lines += ["", "Claims 4 and 6 judged again with the tuned methods, by the same criteria:", "",
+                  "| claim | criterion | measured (tuned, reported runs) | verdict |", "|---|---|---|---|"]
+        lines += [f"| {v.claim} | {v.criterion} | {v.measured} | **{v.verdict}** |" for v in verdicts]
+    sens = [name for name in files if name.startswith("sens_")]
+    if sens:
+        lines += ["", "Sensitivity: each tuning sweep's final level against each hyperparameter (one line per value of "
+                      "the next one, the others at the best setting; 95% bands; dashed: the paper's value).", ""]
+        lines += [f"![{name}]({files[name].name})" for name in sens]
+    return lines
+
+
+def tuned_verdicts(tuned: dict[str, Tuned]) -> list[Verdict]:
+    """Claims 4 and 6 on the tuned methods' reported runs (those whose runs exist)."""
+    fin = {key: t.rerun.final for key, t in tuned.items()}
+    out = []
+    if all(k in fin for k in ("sga_c4", "jsj_c4", "q_c4")):
+        out.append(_claim4(fin))
+    if all(k in fin for k in ("sga_c64", "jsj_c64", "q_c64")):
+        out.append(_claim6(fin))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -372,6 +492,7 @@ def run_paper(
     discrete_steps: int | None = None,
     continuous_steps: int | None = None,
     runs: list[PaperRun] | None = None,
+    tuned: bool = True,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Run the paper's experiments and write figures, CSV and REPORT.md into ``out``.
@@ -402,8 +523,24 @@ def run_paper(
         m, h = mean_ci(rc.final)
         log(f"[{i + 1}/{len(runs)}] {pr.label:34s} {pr.steps:>6,} steps: final {m:+.3f} ± {h:.3f}  ({rc.wall_time:.1f} s)")
 
+    tuned_runs: dict[str, Tuned] = {}
+    if tuned:
+        log("tuned comparison: each method swept on seed "
+            f"{TUNING_SEED}, its best setting rerun on seed {base.run.seed}")
+        tuned_runs = tuned_comparison(base, trials, discrete_steps, log)
+
     stochasticity = None
     files: dict[str, Path] = {}
+    for key, t in tuned_runs.items():
+        from torchsga.experiment.sweep import plot_sensitivity
+
+        name = f"sens_{key}"
+        defaults = base.flat()
+        fig_path = out / f"{name}.png"
+        plot_sensitivity(t.table, fig_path, reference={n: defaults[n] for n in t.table.names},
+                         title=f"{_METHOD[t.learner]}, {t.k * t.k} cells: tuning sweep, seed {TUNING_SEED}",
+                         ylabel=f"final level (last {FINAL_STEPS:,} steps)")
+        files[name] = fig_path
     if "sga_cont" in kept:
         # Figure 17 shows the trial whose final level is the median one: a typical learned policy
         final = results["sga_cont"].final
@@ -418,9 +555,10 @@ def run_paper(
     files["curves"] = _write_csv(out / "curves.csv", results)
     verdicts = evaluate_claims(results, stochasticity) if _has_all(results) else []
     wall = time.perf_counter() - t_all
-    files["report"] = _write_report(out / "REPORT.md", base, trials, results, verdicts, wall, files)
+    files["report"] = _write_report(out / "REPORT.md", base, trials, results, verdicts, wall, files, tuned_runs)
     log(f"paper experiment: {len(runs)} runs x {trials} trials in {wall:.1f} s; report: {files['report']}")
-    return {"results": results, "verdicts": verdicts, "wall_time": wall, "files": files}
+    return {"results": results, "verdicts": verdicts, "wall_time": wall, "files": files, "tuned": tuned_runs,
+            "tuned_verdicts": tuned_verdicts(tuned_runs)}
 
 
 def _has_all(results: dict[str, RunCurves]) -> bool:
@@ -498,7 +636,7 @@ def _history_section(results: dict[str, RunCurves], files: dict[str, Path]) -> l
 
 
 def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunCurves], verdicts: list[Verdict],
-                  wall: float, files: dict[str, Path]) -> Path:
+                  wall: float, files: dict[str, Path], tuned: dict[str, Tuned] | None = None) -> Path:
     lines = [
         "# Reproducing Kimura, Miyazaki & Kobayashi (1997), section 4.3, on crawler model v1",
         "",
@@ -534,6 +672,7 @@ def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunC
     for v in verdicts:
         lines.append(f"| {v.claim} | {v.criterion} | {v.measured} | **{v.verdict}** |")
     lines += _history_section(results, files)
+    lines += _tuned_section(tuned or {}, results, files, trials, base)
     lines += ["", "## Figures", ""]
     for name in ("fig10", "fig12", "fig13", "fig14", "fig15", "fig16", "fig17"):
         if name in files:
