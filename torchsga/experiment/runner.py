@@ -34,9 +34,10 @@ from torchsga.experiment.checkpoint import CheckpointError, check_like, load_che
 from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.curve import BinnedCurve, ScalarHistory
 from torchsga.experiment.episodes import EpisodeLog, first_step_reaching, per_env_curve
-from torchsga.experiment.factory import make_env, make_learner, resolve_device, seeds
+from torchsga.experiment.factory import make_env, make_learner, resolve_device, rows, seeds
 from torchsga.experiment.preflight import check_run
 from torchsga.experiment.rundir import RunLock, claim_run_dir
+from torchsga.experiment.sweep import SweepTable, plot_sensitivity, sweep_table, write_sweep_csv
 from torchsga.stats import mean_ci
 
 __all__ = ["Runner", "RunResult", "RunInterrupted", "run", "HISTORY_RECORDS"]
@@ -44,6 +45,12 @@ __all__ = ["Runner", "RunResult", "RunInterrupted", "run", "HISTORY_RECORDS"]
 #: At most this many logged records stay in :attr:`RunResult.history` (one per ``log_interval``,
 #: thinned to every 2nd, 4th, ... record on longer runs, so memory stays flat); TensorBoard gets them all.
 HISTORY_RECORDS = 1024
+
+#: trials mode, general path, tensor envs the runner builds: the batch is padded to a multiple of this
+#: many rows (extra trials that are stepped but never reported), so that no trial's numbers fall in
+#: the scalar tail of a vectorized torch kernel, whose transcendental functions (exp, sin) can round
+#: differently from the vector body: a trial's run is then bit-identical whatever the batch's size.
+PAD_ROWS = 32
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -75,14 +82,22 @@ class Runner:
     episodes and the accumulators of the current logging interval; :meth:`state_dict` captures
     all of it. ``env``: a ready environment following :mod:`envs.protocol` to use instead of
     ``config.env.id`` (after :meth:`reset`; its ``num_envs`` must match the config).
+
+    :attr:`n` is the number of trials (environments) reported. In trials mode on the general path
+    with a tensor env the runner builds itself, env and learner hold ``n`` rounded up to a multiple
+    of :data:`PAD_ROWS` rows; the extra trials (the next global trial indices) are stepped and
+    never reported, so trial ``k`` computes exactly what it computes in a batch of any other size.
     """
 
     def __init__(self, config: Config, env: Any = None) -> None:
         config.validate()
         self.config, self.mode = config, config.mode
         self.device = torch.device("cpu") if config.gymnasium else resolve_device(config.run.device)
-        n = config.run.trials if self.mode == "trials" else config.shared.num_envs
-        self.env = make_env(config, self.device) if env is None else env
+        #: trials mode: what each row of the batch is (trial index, sweep setting); None in shared mode
+        self.layout = rows(config) if self.mode == "trials" else None
+        n = self.layout.reported if self.layout is not None else config.shared.num_envs
+        self.n = n
+        self.env = make_env(config, self.device, layout=self.layout) if env is None else env
         self._given_env = env is not None
         try:
             self._build(config, env, n)
@@ -94,23 +109,12 @@ class Runner:
     def _build(self, config: Config, env: Any, n: int) -> None:
         if self.env.num_envs != n:
             what = "trials" if self.mode == "trials" else "num_envs"
+            if self.layout is not None and len(self.layout.settings) > 1:
+                what = f"trials x sweep settings ({len(self.layout.settings)})"
             raise ConfigError(f"Invalid {what} value: {n} (the environment has num_envs={self.env.num_envs})")
         if env is not None:
             self.device = torch.device(env.device)
-        self.learner = make_learner(config, self.env, self.device)
-        self.obs, _ = self.env.reset()
-        self.step = 0  # vector steps: every environment steps once in each
-        N = self.env.num_envs
-        #: run steps (config.run.steps units) per vector step
-        self.unit = 1 if self.mode == "trials" else N
-        self.target = -(-config.run.steps // self.unit)
-        self.bin = max(1, config.log.curve_bin // self.unit)
-        bins = min(self.target // self.bin + 1, max(64, 2**24 // N))  # room for the whole run (<= 2**24 values)
-        self.curve = BinnedCurve(self.bin, N, self.device, capacity=bins)
-        self.episodes = EpisodeLog(N, self.device)
-        self._log_acc = torch.zeros(N, dtype=torch.float64, device=self.device)
-        self._log_count = 0
-        self._episodes_logged = 0
+        self.learner = make_learner(config, self.env, self.device, layout=self.layout)
         self.engine = None
         self.path = "general"
         self.path_note = "autograd policy + SGAOptimizer" if config.run.learner == "sga" else "tensor ops"
@@ -122,7 +126,25 @@ class Runner:
                 self.path, self.path_note = "fused", "C kernel" + (" + OpenMP" if self.engine.openmp else "")
             except NotApplicable as e:
                 self.path_note = f"fast path not used: {e}"
-                warnings.warn(f"torchsga: {self.path_note}; running the general path", stacklevel=2)
+                warnings.warn(f"torchsga: {self.path_note}; running the general path", stacklevel=3)
+        if self.engine is None and self.mode == "trials" and env is None and not config.gymnasium and n % PAD_ROWS:
+            self.env.close()  # the same env and learner, with the extra rows
+            self.layout = rows(config, PAD_ROWS)
+            self.env = make_env(config, self.device, layout=self.layout)
+            self.learner = make_learner(config, self.env, self.device, layout=self.layout)
+        self.obs, _ = self.env.reset()
+        self.step = 0  # vector steps: every environment steps once in each
+        N = self.n
+        #: run steps (config.run.steps units) per vector step
+        self.unit = 1 if self.mode == "trials" else N
+        self.target = -(-config.run.steps // self.unit)
+        self.bin = max(1, config.log.curve_bin // self.unit)
+        bins = min(self.target // self.bin + 1, max(64, 2**24 // N))  # room for the whole run (<= 2**24 values)
+        self.curve = BinnedCurve(self.bin, N, self.device, capacity=bins)
+        self.episodes = EpisodeLog(N, self.device)
+        self._log_acc = torch.zeros(N, dtype=torch.float64, device=self.device)
+        self._log_count = 0
+        self._episodes_logged = 0
 
     @property
     def crawler(self) -> bool:
@@ -139,6 +161,16 @@ class Runner:
         if self._given_env:
             return str(getattr(self.env, "id", None) or type(self.env).__name__)
         return self.config.obs_label
+
+    @property
+    def padded(self) -> bool:
+        """Whether env and learner hold more rows than the :attr:`n` reported (see the class docs)."""
+        return self.env.num_envs != self.n
+
+    def parameters_per_trial(self) -> dict[str, Tensor]:
+        """The learner's :meth:`~torchsga.learners.Learner.parameters_per_trial`, of the reported trials."""
+        params = self.learner.parameters_per_trial()
+        return {k: v[:self.n] for k, v in params.items()} if self.padded and self.mode == "trials" else params
 
     @property
     def steps_done(self) -> int:
@@ -158,15 +190,19 @@ class Runner:
             return
         env, learner, curve, acc, episodes = self.env, self.learner, self.curve, self._log_acc, self.episodes
         obs = self.obs
+        K = self.n if self.padded else None  # the reported rows
         for _ in range(n):
             action = learner.act(obs)
             next_obs, reward, terminated, truncated, info = env.step(action)
             learner.learn(reward, next_obs_seen(next_obs, terminated, truncated, info), terminated, truncated)
+            # the protocol puts final_obs in info whenever an episode ended: no device sync on other steps
+            done = (terminated | truncated) if "final_obs" in info else None
+            if K is not None:
+                reward, done = reward[:K], None if done is None else done[:K]
             curve.add(reward)
             acc.add_(reward)
             self.step += 1
-            # the protocol puts final_obs in info whenever an episode ended: no device sync on other steps
-            episodes.add(reward, (terminated | truncated) if "final_obs" in info else None, self.steps_done)
+            episodes.add(reward, done, self.steps_done)
             obs = next_obs
         self.obs = obs
         self._log_count += n
@@ -178,7 +214,7 @@ class Runner:
         rec = {"charts/mean_reward": mean, "charts/mean_reward_ci95": half}
         body_x = getattr(self.env, "body_x", None)
         if isinstance(body_x, Tensor):
-            rec["charts/body_x_mean"] = float(body_x.double().mean())
+            rec["charts/body_x_mean"] = float(body_x[:self.n].double().mean())
         n = len(self.episodes)
         if n:
             rec["charts/episodes"] = float(n)
@@ -191,6 +227,7 @@ class Runner:
         self._episodes_logged = n
         for name, value in self.learner.metrics(self.obs).items():
             group = "losses" if name == "grad_norm" else "policy"
+            value = value[:self.n] if self.padded and value.ndim else value
             rec[f"{group}/{name}"] = float(value.double().mean())
         self._log_acc.zero_()
         self._log_count = 0
@@ -203,6 +240,8 @@ class Runner:
             "steps_done": self.steps_done,
             "env_id": self.config.env.id,
             "mode": self.mode,
+            # the learner and env hold `batch` rows, of which the first `reported` are the run's (PAD_ROWS)
+            "rows": {"reported": self.n, "batch": self.env.num_envs},
             "learner": self.learner.state_dict(),
             "env": self.env.state_dict(),
             "obs": self.obs.clone() if restores else torch.zeros(0),
@@ -258,6 +297,7 @@ class RunResult:
     window: int = 0  # continuing tasks: the run steps the final figure averages
     first_hit: int | None = None  # shared mode: the step at which the mean of 100 episodes reached target_return
     trials_reaching: int | None = None  # trials mode: how many trials' mean of 100 reached target_return
+    sweep: SweepTable | None = None  # a sweep: every setting's figures (torchsga.experiment.sweep)
 
     def summary(self) -> str:
         c, r = self.config, self.runner
@@ -265,10 +305,15 @@ class RunResult:
         if self.files:
             where += " (" + ", ".join(p.name for p in self.files.values()) + ")"
         on = r.label
-        N = r.env.num_envs
+        N = r.n
         size = (f"{N} trials x {r.steps_done:,} steps" if r.mode == "trials"
                 else f"{N} envs x {r.steps_done:,} env steps (shared policy)")
         tail = f" | {self.wall_time:.1f} s, {r.path} path{where}"
+        if self.sweep is not None:
+            size = f"{len(self.sweep.settings)} settings x {self.sweep.trials} trials x {r.steps_done:,} steps"
+            what = (f"last {self.window:,} steps" if not self.episodic
+                    else f"{c.log.report} of each trial's last 100 episodes")
+            return f"{c.run.learner} sweep on {on}, {size}: {self.sweep.summary()} ({what}){tail}"
         if not self.episodic:
             across = "" if r.mode == "trials" else " across envs"
             return (f"{c.run.learner} on {on}, {size}: final mean reward per step {self.final_mean:.3f} +- "
@@ -313,8 +358,11 @@ def _result(config: Config, runner: Runner, wall: float, run_dir: Path | None, h
             means = per_env_curve(runner.episodes, config.log.report, steps.double(), min_count=100)  # as shared mode
             reached = means >= config.log.target_return
             reaching = int(reached.any(0).sum())
+    table = None
+    if runner.layout is not None and config.run.sweep:
+        table = sweep_table(list(runner.layout.settings), final, curve)
     return RunResult(config, runner, steps, curve, final, mean, half, wall, run_dir, history, episodic=episodic,
-                     window=window, first_hit=first_hit, trials_reaching=reaching)
+                     window=window, first_hit=first_hit, trials_reaching=reaching, sweep=table)
 
 
 def run(
@@ -421,7 +469,7 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                     rec = runner.interval_record()
                     rec["charts/steps_per_second"] = (done - step_last) / max(now - t_last, 1e-9)
                     if runner.mode == "trials":
-                        rec["charts/agent_steps_per_second"] = rec["charts/steps_per_second"] * runner.env.num_envs
+                        rec["charts/agent_steps_per_second"] = rec["charts/steps_per_second"] * runner.n
                     t_last, step_last = now, done
                     history.append({"step": done, **rec})
                     if logger is not None:
@@ -433,7 +481,7 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                     if on_interval is not None:
                         on_interval(runner, rec)
                 if hist_every and step % hist_every == 0:
-                    logger.histograms(done, {f"weights/{k}": v for k, v in runner.learner.parameters_per_trial().items()})
+                    logger.histograms(done, {f"weights/{k}": v for k, v in runner.parameters_per_trial().items()})
                 due = (ckpt_every and step % ckpt_every == 0) or (ckpt_seconds and now - t_saved >= ckpt_seconds)
                 if due and step < runner.target:
                     checkpoint()
@@ -552,6 +600,8 @@ def _write_files(result: RunResult, run_dir: Path, logger: Any) -> None:
     """``curve.csv`` (and ``episodes.csv``), the learning-curve figure as PNG and in TensorBoard."""
     c, runner = result.config, result.runner
     label = f"{c.run.learner}, {c.obs_label}"
+    if result.sweep is not None:
+        _write_sweep(result, run_dir, logger)
     if result.episodic:
         result.files["episodes_csv"] = _write_episodes(run_dir / "episodes.csv", runner.episodes.episodes)
     if result.episodic and runner.mode == "trials":  # the "N seeds" plot: each trial's mean of 100 episodes
@@ -582,6 +632,29 @@ def _write_files(result: RunResult, run_dir: Path, logger: Any) -> None:
                                    xlabel="step" if runner.mode == "trials" else "environment steps")
     result.files["learning_curve"] = path
     logger.figure("charts/learning_curve", fig, runner.steps_done)
+
+
+def _write_sweep(result: RunResult, run_dir: Path, logger: Any) -> None:
+    """``sweep.csv``, ``sweep_sensitivity.png`` (and in TensorBoard), one HParams entry per setting."""
+    table, c = result.sweep, result.config
+    result.files["sweep_csv"] = write_sweep_csv(run_dir / "sweep.csv", table)
+    base = c.flat()
+    logger.hparams_runs([
+        (f"sweep/setting{s:03d}", {**{k: v for k, v in base.items() if k in ("env", "learner", "observation")},
+                                   **setting}, table.metrics(s))
+        for s, setting in enumerate(table.settings)])
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return
+    defaults = Config().flat()  # the paper's setting
+    what = "mean reward per step, last window" if not result.episodic else f"mean {c.log.report} of 100 episodes"
+    path = run_dir / "sweep_sensitivity.png"
+    fig = plot_sensitivity(table, path, reference={k: defaults[k] for k in table.names},
+                           title=f"{c.obs_label}: {c.run.learner} sweep, {table.trials} trials per setting, seed "
+                                 f"{c.run.seed} (95% bands)", ylabel=f"final level ({what})")
+    result.files["sweep_figure"] = path
+    logger.figure("sweep/sensitivity", fig, result.runner.steps_done)
 
 
 def _write_curve_csv(path: Path, steps: Tensor, curve: Tensor, column: str = "mean_reward") -> Path:

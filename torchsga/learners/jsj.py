@@ -11,7 +11,7 @@ from torch import Tensor
 
 from torchsga._per_agent import PerAgent, check_per_agent, finite, per_agent
 from torchsga._primitives import DrawSource, categorical_sample
-from torchsga.learners.base import Learner, check_draws, make_generator
+from torchsga.learners.base import Learner, check_draws, make_streams
 from torchsga.learners.qlearning import _check_per_trial, one_hot_index
 
 __all__ = ["JSJLearner"]
@@ -77,9 +77,11 @@ class JSJLearner(Learner):
             ``gamma_t[k]``, with the bits a run with the number ``gamma_t[k]`` gives).
         increment: added to the best action's weight each step, a finite number > 0 (0.005), or a
             ``[K]`` tensor of them, as ``gamma_t``.
-        seed: seeds the learner's own generator (action draws); ``None`` draws fresh entropy.
+        seed: seeds the learner's per-trial streams (action draws); ``None`` draws fresh entropy.
+        first_index: the global index of trial 0 (its stream is that index's, see
+            :class:`~torchsga._primitives.TrialStreams`).
         device, dtype: of the estimates (default CPU and the default dtype).
-        draws: ``None``, or a draw source that replaces the generator for the action draws
+        draws: ``None``, or a draw source that replaces the streams for the action draws
             (:class:`~torchsga.learners.Learner`).
 
     Notes (choices the paper leaves open):
@@ -109,7 +111,7 @@ class JSJLearner(Learner):
     def __init__(
         self, obs_dim: int, n_trials: int, *, n_actions: int = 4, gamma_t: PerAgent = 0.95, increment: PerAgent = 0.005,
         seed: int | None = None, device: torch.device | str | None = None, dtype: torch.dtype | None = None,
-        draws: DrawSource | None = None,
+        draws: DrawSource | None = None, first_index: int = 0,
     ) -> None:
         for arg, x in (("obs_dim", obs_dim), ("n_trials", n_trials), ("n_actions", n_actions)):
             if not isinstance(x, numbers.Integral) or isinstance(x, bool) or x < 1:
@@ -124,7 +126,7 @@ class JSJLearner(Learner):
         K, X, A = int(n_trials), int(obs_dim), int(n_actions)
         self.obs_dim, self.n_trials, self.n_actions = X, K, A
         self.gamma_t, self.increment = (x if isinstance(x, Tensor) else float(x) for x in (gamma_t, increment))
-        self.generator = make_generator(seed, device)
+        self.streams = make_streams(seed, K, first_index, dtype=dtype, device=device)
         self.draws = check_draws(draws, "JSJLearner")
         kw = dict(device=device, dtype=dtype)
         self.k_xa = torch.zeros(K, X, A, device=device, dtype=torch.long)
@@ -225,7 +227,7 @@ class JSJLearner(Learner):
     def state_dict(self) -> dict[str, Any]:
         state: dict[str, Any] = {key: getattr(self, key).clone() for key in _STATE_KEYS}
         state["step"] = self.step
-        state["generator"] = self.generator.get_state()
+        state["streams"] = self.streams.state_dict()
         if self._last is not None:  # a checkpoint taken between act and learn
             state["last_obs_index"], state["last_action"] = (t.clone() for t in self._last)
         return state
@@ -241,7 +243,7 @@ class JSJLearner(Learner):
         for key in _STATE_KEYS:
             getattr(self, key).copy_(state[key])
         self.step = int(state["step"])
-        self.generator.set_state(state["generator"])
+        self.streams.load_state_dict(state["streams"])
         self._last = None
         if "last_action" in state:
             self._last = (state["last_obs_index"].to(self.q.device), state["last_action"].to(self.q.device))
