@@ -226,6 +226,11 @@ def plot_sensitivity(table: SweepTable, path: Path, *, reference: dict[str, floa
         xs_all = [s[x_name] for s in table.settings]
         if min(xs_all) > 0 and max(xs_all) / min(xs_all) >= 10:
             ax.set_xscale("log")
+            ax.minorticks_off()
+        ticks = sorted(set(xs_all))
+        if len(ticks) <= 12:  # the swept values themselves, as written
+            ax.set_xticks(ticks)
+            ax.set_xticklabels([f"{v:g}" for v in ticks])
         if reference and x_name in reference:
             ax.axvline(reference[x_name], color="black", linestyle="--", linewidth=1,
                        label=f"paper: {x_name}={reference[x_name]:g}")
