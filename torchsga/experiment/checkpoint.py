@@ -23,6 +23,9 @@ FIELDS = ("config", "history", "step", "steps_done", "env_id", "mode", "learner"
           "log_acc", "log_count", "episodes_logged", "fast")
 #: the fields whose numbers must all be finite (the history and the episodes hold NaN gaps by design)
 FINITE = ("learner", "env", "obs", "curve", "log_acc", "fast")
+#: the fields of a checkpoint of a run over P > 1 processes (torchrun, :mod:`~torchsga.experiment.distributed`):
+#: ``shards`` holds each rank's Runner.state_dict (FIELDS less config and history), ``world_size`` is P
+SHARDED_FIELDS = ("config", "history", "step", "steps_done", "env_id", "mode", "world_size", "shards", "episodes_logged")
 
 
 class CheckpointError(ValueError):
@@ -48,10 +51,11 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path, config: Config | None = None) -> dict[str, Any]:
+def load_checkpoint(path: str | Path, config: Config | None = None, *, world_size: int = 1) -> dict[str, Any]:
     """Read a checkpoint with ``torch.load(weights_only=True)``; check its format and, given
     ``config``, that it was written by the same configuration (fields in ``RESUMABLE_FIELDS``
-    may differ)."""
+    may differ) and by a run over ``world_size`` processes (torchrun's ``WORLD_SIZE``; 1: one
+    process), each of which resumes its own shard."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"Checkpoint not found: {path}")
@@ -63,12 +67,23 @@ def load_checkpoint(path: str | Path, config: Config | None = None) -> dict[str,
         raise CheckpointError(f"Checkpoint {path} is not a torchsga run checkpoint (no '{FORMAT}' marker)")
     if data.get("version") != VERSION:
         raise CheckpointError(f"Checkpoint {path} has format version {data.get('version')!r}; this torchsga reads {VERSION}")
-    for key, value in _leaves({k: data[k] for k in FINITE if k in data}):
+    finite = {k: data[k] for k in FINITE if k in data}
+    if isinstance(data.get("shards"), list):  # a run over several processes: each rank's state
+        finite.update({f"shards.{i}.{k}": s[k] for i, s in enumerate(data["shards"]) if isinstance(s, dict)
+                       for k in FINITE if k in s})
+    for key, value in _leaves(finite):
         if not _finite(value):
             raise CheckpointError(f"Checkpoint {path}: {key} has a non-finite value (NaN or infinity): the checkpoint "
                                   "was edited or written by a run that diverged")
     if config is not None:
-        missing = [k for k in FIELDS if k not in data]
+        saved_world = data.get("world_size", 1)
+        if saved_world != world_size:
+            how = ("one process (python train.py)" if saved_world == 1
+                   else f"{saved_world} processes (torchrun --nproc-per-node {saved_world}, or as many ranks in all)")
+            raise CheckpointError(f"Checkpoint {path} was written by a run over {how}; this run has {world_size} "
+                                  f"process{'es' if world_size > 1 else ''}: resume it with the world size it was "
+                                  "written with (each process resumes its own block of trials or environments)")
+        missing = [k for k in (FIELDS if saved_world == 1 else SHARDED_FIELDS) if k not in data]
         if missing:
             raise CheckpointError(f"Checkpoint {path} lacks the field(s) {', '.join(missing)} of a run checkpoint "
                                   "(written by torchsga's run(), not by hand?)")

@@ -122,7 +122,28 @@ def main(argv: list[str] | None = None) -> int:
         import torch
 
         torch.set_num_threads(config.run.threads)  # the script's choice for this process, not the library's
+    from torchsga.experiment.distributed import PeerError, init_from_env
+
+    try:
+        group = init_from_env(config.run.device)  # torchrun's WORLD_SIZE > 1: this process runs one block
+    except ConfigError as e:
+        parser.error(str(e))
+    try:
+        return _main(parser, config, ns, group)
+    except PeerError as e:
+        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        return 1
+    finally:
+        if group is not None:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespace, group: Any) -> int:
     if ns.experiment == "paper":
+        if group is not None:
+            parser.error("--experiment paper runs in one process (it is many small runs): start it without torchrun")
         from torchsga.experiment.paper import run_paper
 
         try:
@@ -134,9 +155,10 @@ def main(argv: list[str] | None = None) -> int:
     from torchsga.optim import NonFiniteRewardError
 
     try:
-        result = run(config)
+        result = run(config, group=group)
     except RunInterrupted as e:  # the resumed run's settings come from the checkpoint
-        resume = f"; resume with: python train.py --resume {e.checkpoint}" if e.checkpoint is not None else ""
+        how = "python train.py" if group is None else f"torchrun --nproc-per-node {group.world} train.py"
+        resume = f"; resume with: {how} --resume {e.checkpoint}" if e.checkpoint is not None else ""
         print(f"\n{e}{resume}", file=sys.stderr)
         return e.exit_status  # 128 + the signal's number, as if the signal had ended the process
     except (ConfigError, CheckpointError) as e:
@@ -146,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{parser.prog}: error: the run diverged: a reward is NaN or infinite (the policy's weights or actions "
               f"overflowed); lower {_step_size(config)}", file=sys.stderr)
         return 2
-    print(result.summary())
+    if group is None or group.primary:
+        print(result.summary() + ("" if group is None else f" | {group.world} processes ({group.backend})"))
     return 0
 
 

@@ -88,13 +88,19 @@ class Runner:
     never reported, so trial ``k`` computes exactly what it computes in a batch of any other size.
     """
 
-    def __init__(self, config: Config, env: Any = None) -> None:
+    #: whether this process writes the run folder (one process: yes; torchrun: rank 0 only,
+    #: :class:`~torchsga.experiment.distributed.ShardedRunner`)
+    primary = True
+
+    def __init__(self, config: Config, env: Any = None, *, first: int | None = None, total: int | None = None) -> None:
         config.validate()
         self.config, self.mode = config, config.mode
         self.device = torch.device("cpu") if config.gymnasium else resolve_device(config.run.device)
         n = config.run.trials if self.mode == "trials" else config.shared.num_envs
         self.n = n
-        self.env = make_env(config, self.device) if env is None else env
+        # a block of a run sharded over processes: row 0 is global index `first`, of `total` envs in all
+        self.first, self.total = first, n if total is None else total
+        self.env = make_env(config, self.device, first) if env is None else env
         self._given_env = env is not None
         try:
             self._build(config, env, n)
@@ -109,7 +115,7 @@ class Runner:
             raise ConfigError(f"Invalid {what} value: {n} (the environment has num_envs={self.env.num_envs})")
         if env is not None:
             self.device = torch.device(env.device)
-        self.learner = make_learner(config, self.env, self.device)
+        self.learner = make_learner(config, self.env, self.device, self.first)
         self.engine = None
         self.path = "general"
         self.path_note = "autograd policy + SGAOptimizer" if config.run.learner == "sga" else "tensor ops"
@@ -125,13 +131,13 @@ class Runner:
         padded = -(-n // PAD_ROWS) * PAD_ROWS
         if self.engine is None and self.mode == "trials" and env is None and not config.gymnasium and padded != n:
             self.env.close()  # the same env and learner, with the extra rows
-            self.env = make_env(config.replace(trials=padded), self.device)
-            self.learner = make_learner(config.replace(trials=padded), self.env, self.device)
+            self.env = make_env(config.replace(trials=padded), self.device, self.first)
+            self.learner = make_learner(config.replace(trials=padded), self.env, self.device, self.first)
         self.obs, _ = self.env.reset()
         self.step = 0  # vector steps: every environment steps once in each
         N = self.n
-        #: run steps (config.run.steps units) per vector step
-        self.unit = 1 if self.mode == "trials" else N
+        #: run steps (config.run.steps units) per vector step (shared mode: of every process's envs)
+        self.unit = 1 if self.mode == "trials" else self.total
         self.target = -(-config.run.steps // self.unit)
         self.bin = max(1, config.log.curve_bin // self.unit)
         bins = min(self.target // self.bin + 1, max(64, 2**24 // N))  # room for the whole run (<= 2**24 values)
@@ -204,29 +210,32 @@ class Runner:
 
     def interval_record(self) -> dict[str, float]:
         """Scalars for the steps since the last record (then restarts the interval)."""
-        per_env = self._log_acc / max(self._log_count, 1)
-        mean, half = mean_ci(per_env)
-        rec = {"charts/mean_reward": mean, "charts/mean_reward_ci95": half}
+        rec = interval_scalars(self.interval_values(), self.episodes, self._episodes_logged)
+        self._episodes_logged = len(self.episodes)
+        return rec
+
+    def interval_values(self) -> dict[str, Any]:
+        """The per-trial (per-env) numbers behind :meth:`interval_record`, of the reported rows, and
+        restarts the interval: ``reward`` (each row's mean reward per step since the last record),
+        ``body_x`` (the crawler's), ``metrics`` (the learner's, ``[n]`` or 0-d)."""
+        out: dict[str, Any] = {"reward": self._log_acc / max(self._log_count, 1)}
         body_x = getattr(self.env, "body_x", None)
         if isinstance(body_x, Tensor):
-            rec["charts/body_x_mean"] = float(body_x[:self.n].double().mean())
-        n = len(self.episodes)
-        if n:
-            rec["charts/episodes"] = float(n)
-            if n > self._episodes_logged:
-                new = self.episodes.episodes
-                rec["charts/episodic_return"] = float(new.column("return")[self._episodes_logged:].mean())
-                rec["charts/episodic_length"] = float(new.column("length")[self._episodes_logged:].mean())
-            rec["charts/mean_return_100"] = float(self.episodes.recent("return").mean())
-            rec["charts/mean_length_100"] = float(self.episodes.recent("length").mean())
-        self._episodes_logged = n
-        for name, value in self.learner.metrics(self.obs).items():
-            group = "losses" if name == "grad_norm" else "policy"
-            value = value[:self.n] if self.padded and value.ndim else value
-            rec[f"{group}/{name}"] = float(value.double().mean())
+            out["body_x"] = body_x[:self.n]
+        out["metrics"] = {name: value[:self.n] if self.padded and value.ndim else value
+                          for name, value in self.learner.metrics(self.obs).items()}
         self._log_acc.zero_()
         self._log_count = 0
-        return rec
+        return out
+
+    def sync(self, chunk: int, stop: bool, due: bool) -> tuple[int, bool, bool]:
+        """The loop's decisions after each chunk of steps: the next chunk's size, whether to stop (a
+        signal came), whether a checkpoint is due by the clock. One process decides alone; the
+        ranks of a run over several processes agree (:class:`~torchsga.experiment.distributed.ShardedRunner`)."""
+        return chunk, stop, due
+
+    def finish(self) -> None:
+        """Called once when the loop ends, before the result is read (a sharded run gathers its curves)."""
 
     def state_dict(self) -> dict[str, Any]:
         restores = self.env.restores_state
@@ -264,6 +273,28 @@ class Runner:
             self.episodes.restart()
         if self.engine is not None:
             self.engine.load_state_dict(state["fast"])
+
+
+def interval_scalars(values: dict[str, Any], episodes: EpisodeLog, logged: int) -> dict[str, float]:
+    """The scalars of one logging interval from :meth:`Runner.interval_values` (of one process, or
+    gathered from every rank) and the episodes so far (``logged`` of them were in earlier records)."""
+    mean, half = mean_ci(values["reward"])
+    rec = {"charts/mean_reward": mean, "charts/mean_reward_ci95": half}
+    if "body_x" in values:
+        rec["charts/body_x_mean"] = float(values["body_x"].double().mean())
+    n = len(episodes)
+    if n:
+        rec["charts/episodes"] = float(n)
+        if n > logged:
+            new = episodes.episodes
+            rec["charts/episodic_return"] = float(new.column("return")[logged:].mean())
+            rec["charts/episodic_length"] = float(new.column("length")[logged:].mean())
+        rec["charts/mean_return_100"] = float(episodes.recent("return").mean())
+        rec["charts/mean_length_100"] = float(episodes.recent("length").mean())
+    for name, value in values["metrics"].items():
+        group = "losses" if name == "grad_norm" else "policy"
+        rec[f"{group}/{name}"] = float(value.double().mean())
+    return rec
 
 
 @dataclass
@@ -356,6 +387,7 @@ def run(
     log: bool = True,
     progress: bool | None = None,
     on_interval: Callable[[Runner, dict[str, float]], None] | None = None,
+    group: Any = None,
 ) -> RunResult:
     """Run ``config`` to ``config.run.steps`` (resuming from ``config.run.resume`` if set).
 
@@ -369,9 +401,20 @@ def run(
     nothing). ``env``: a ready
     environment to train on instead of ``config.env.id`` (see :class:`Runner`); an environment that
     ``run`` built itself is closed when it returns (``result.runner.env`` keeps its final state).
+
+    ``group``: a :class:`~torchsga.experiment.distributed.Group` (``distributed.init_from_env()``
+    under torchrun): this process runs its block of the trials or environments, rank 0 writes the
+    run folder, and every rank returns the merged result (see :mod:`~torchsga.experiment.distributed`).
     """
     config.validate()
     check_run(config, log=log)  # the log folder can be written, the buffers fit in memory
+    if group is not None:
+        from torchsga.experiment.distributed import run_sharded
+
+        if env is not None:
+            raise ConfigError("Invalid env: a run over several processes builds each rank's block of environments "
+                              "itself (register the env and set config.env.id instead of passing env=)")
+        return run_sharded(config, group, log=log, progress=progress, on_interval=on_interval)
     resume = config.run.resume
     ckpt = load_checkpoint(resume, config) if resume else None
     runner = Runner(config, env)
@@ -416,8 +459,9 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
         from torchsga.logging import TensorBoardLogger
 
         # resumed: the events a killed run wrote after its checkpoint are hidden (the checkpoint's
-        # own step was logged before it was saved)
-        logger = TensorBoardLogger(run_dir, purge_step=runner.steps_done + 1 if resumed else None)
+        # own step was logged before it was saved); a rank other than 0 of a sharded run writes nothing
+        logger = (TensorBoardLogger(run_dir, purge_step=runner.steps_done + 1 if resumed else None) if runner.primary
+                  else _NoLogger())
         if not resumed:
             logger.config(config.flat(), final_tags)
     ckpt_path = run_dir / "checkpoint.pt" if run_dir is not None else None
@@ -425,7 +469,9 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
     def checkpoint() -> None:
         if ckpt_path is not None:
             logger.flush()  # the events up to the checkpoint are on disk before it is
-            save_checkpoint(ckpt_path, {"config": config.to_dict(), "history": history.state_dict(), **runner.state_dict()})
+            state = runner.state_dict()  # a sharded run: every rank's, gathered on rank 0
+            if runner.primary:
+                save_checkpoint(ckpt_path, {"config": config.to_dict(), "history": history.state_dict(), **state})
 
     lg = config.log
     log_every = runner.vector_steps(lg.log_interval)
@@ -448,6 +494,8 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                 runner.advance(n)
                 now = time.perf_counter()
                 chunks.took(n, now - t0)
+                timed = bool(ckpt_seconds) and now - t_saved >= ckpt_seconds
+                chunks.size, stop, timed = runner.sync(chunks.size, signals.requested, timed)
                 step, done = runner.step, runner.steps_done
                 if step % log_every == 0 or step == runner.target:
                     rec = runner.interval_record()
@@ -466,11 +514,11 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                         on_interval(runner, rec)
                 if hist_every and step % hist_every == 0:
                     logger.histograms(done, {f"weights/{k}": v for k, v in runner.parameters_per_trial().items()})
-                due = (ckpt_every and step % ckpt_every == 0) or (ckpt_seconds and now - t_saved >= ckpt_seconds)
+                due = (ckpt_every and step % ckpt_every == 0) or timed
                 if due and step < runner.target:
                     checkpoint()
                     t_saved = time.perf_counter()
-                if signals.requested:
+                if stop:
                     raise KeyboardInterrupt
         except KeyboardInterrupt:  # a signal at a step boundary, a second one at once, or on_interval's
             _interrupted(runner.steps_done, ckpt_path, signals, checkpoint, bar, logger)
@@ -480,6 +528,7 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
             if logger is not None:
                 logger.close()
             raise
+    runner.finish()
     wall = time.perf_counter() - t_start
     if bar is not None:
         bar.close()
@@ -489,10 +538,18 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                  else {"final/mean_reward": result.final_mean, "final/mean_reward_ci95": result.final_ci})
         logger.scalars(runner.steps_done, final)
         checkpoint()
-        result.files["checkpoint"] = ckpt_path
-        _write_files(result, run_dir, logger)
+        if runner.primary:
+            result.files["checkpoint"] = ckpt_path
+            _write_files(result, run_dir, logger)
         logger.close()
     return result
+
+
+class _NoLogger:
+    """The logger of a process that writes no files (a torchrun rank other than 0): every call does nothing."""
+
+    def __getattr__(self, name: str) -> Callable[..., None]:
+        return lambda *args, **kwargs: None
 
 
 #: the signals that :func:`run` turns into a checkpoint and :class:`RunInterrupted` (SIGHUP where it exists)
@@ -606,7 +663,7 @@ def _write_files(result: RunResult, run_dir: Path, logger: Any) -> None:
         from torchsga.plots.episodes import plot_episodes
 
         fig = plot_episodes(runner.episodes.episodes, path, column=c.log.report, target=c.log.target_return,
-                            title=f"{c.obs_label}: SGA, {runner.env.num_envs} envs, seed {c.run.seed}")
+                            title=f"{c.obs_label}: SGA, {runner.n} envs, seed {c.run.seed}")
     else:
         from torchsga.plots import plot_learning_curves
 

@@ -3,7 +3,7 @@ any torch optimizer taking the SGA direction."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import Tensor, nn
@@ -57,6 +57,10 @@ class SharedPolicyLearner(Learner):
         self.streams = make_streams(seed, self.n_trials, first_index, dtype=p0.dtype, device=p0.device)
         self._elig: dict[str, Tensor] | None = None
         self.last_grad_norm: float | None = None
+        #: called with this learner once the direction of its environments is in ``.grad``, before
+        #: clipping and the step: a run sharded over processes puts the mean over every process's
+        #: environments there (:mod:`torchsga.experiment.distributed`); None: these envs are all
+        self.direction_hook: Callable[[SharedPolicyLearner], None] | None = None
 
     def act(self, obs: Tensor) -> Tensor:
         from torchsga.func import per_env_grads
@@ -73,6 +77,8 @@ class SharedPolicyLearner(Learner):
         done = episode_ends(terminated, truncated)
         self.traces.step(reward.to(self.traces.traces[0].dtype), self._elig, done=done)
         self._elig = None
+        if self.direction_hook is not None:
+            self.direction_hook(self)
         if self.max_grad_norm > 0:
             self.last_grad_norm = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm))
         self.optimizer.step()
