@@ -32,6 +32,8 @@ def main(jobs_file: str, out: str) -> int:
 
         def on_interval(runner, rec, job=job, mismatches=mismatches) -> None:
             if job.get("die_at") is not None and group.rank == 1 and runner.steps_done >= job["die_at"]:
+                with open(os.path.join(out, f"{job['name']}.died"), "w") as fh:
+                    fh.write(repr(time.time()))
                 os._exit(3)
             if job.get("check_policy"):
                 flat = torch.cat([p.detach().reshape(-1) for p in runner.learner.policy.parameters()])
@@ -44,7 +46,7 @@ def main(jobs_file: str, out: str) -> int:
         try:
             result = run(config, log=job.get("log", False), on_interval=on_interval, group=group)
         except PeerError as e:
-            torch.save({"error": str(e), "seconds": time.monotonic() - t0},
+            torch.save({"error": str(e), "seconds": time.monotonic() - t0, "at": time.time()},
                        os.path.join(out, f"{job['name']}.rank{group.rank}.pt"))
             return 1
         params = result.runner.parameters_per_trial()
