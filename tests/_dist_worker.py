@@ -4,7 +4,7 @@ with torchrun's variables (WORLD_SIZE, RANK, MASTER_ADDR, MASTER_PORT) set by th
 Each job is ``{"name", "settings": flat Config settings, "log": bool, "die_at": step or null,
 "check_policy": bool}``; the rank saves what it got to ``OUT_DIR/<name>.rank<R>.pt``. ``die_at``:
 rank 1 ends itself (os._exit(3), as a crash would) at the first record at or past that step.
-``check_policy``: after every record, the policy's bytes of every rank are compared (shared mode).
+``hang_at``: rank 1 stops answering for ``hang_for`` seconds there instead. ``check_policy``: after every record, the policy's bytes of every rank are compared (shared mode).
 """
 
 from __future__ import annotations
@@ -35,6 +35,8 @@ def main(jobs_file: str, out: str) -> int:
                 with open(os.path.join(out, f"{job['name']}.died"), "w") as fh:
                     fh.write(repr(time.time()))
                 os._exit(3)
+            if job.get("hang_at") is not None and group.rank == 1 and runner.steps_done >= job["hang_at"]:
+                time.sleep(job.get("hang_for", 60))  # a rank that stops answering, then goes on
             if job.get("check_policy"):
                 flat = torch.cat([p.detach().reshape(-1) for p in runner.learner.policy.parameters()])
                 seen = [None] * group.world

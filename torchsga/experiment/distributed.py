@@ -183,6 +183,7 @@ class ShardedRunner:
         self.unit, self.bin, self.target = self.local.unit, self.local.bin, self.local.target
         self.episodes = EpisodeLog(n)
         self.curve: BinnedCurve | None = None  # the merged curve, from finish()
+        self.run_dir: Path | None = None  # the run folder, once rank 0 has claimed it (for error messages)
         self._sent = 0  # episodes of this rank already in the merged log
         self._episodes_logged = 0
         paths = self._all_gather(self.local.path, "the path check")
@@ -231,13 +232,14 @@ class ShardedRunner:
             return fn(*args, **kwargs)
         except RuntimeError as e:  # torch.distributed's errors (DistError, gloo's) are RuntimeErrors
             g = self.group
-            folder = Path(self.config.log.logdir)
             text = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+            ckpt = self.run_dir / "checkpoint.pt" if self.run_dir is not None else None
+            last = (f"the last checkpoint, {ckpt}, resumes with {g.world} processes" if ckpt is not None and ckpt.is_file()
+                    else "no checkpoint of this run was written")
             raise PeerError(
                 f"rank {g.rank} of {g.world}: {what} failed at step {self.steps_done:,} ({type(e).__name__}: {text}): "
-                f"another rank stopped or failed (see its own error), or did not answer within {g.timeout:g} s. "
-                f"The run's last checkpoint (checkpoint.pt of its folder under {folder}) resumes with "
-                f"{g.world} processes") from None
+                f"another rank stopped or failed (see its own error), or did not answer within {g.timeout:g} s; "
+                f"{last}") from None
 
     def _all_gather(self, obj: Any, what: str) -> list[Any]:
         import torch.distributed as dist
@@ -411,7 +413,7 @@ def run_sharded(config: Config, group: Group, *, log: bool = True, progress: boo
                 raise error
             if why is not None:
                 raise RunFolderError(f"rank 0 could not claim the run folder: {why}")
-            run_dir = Path(where)
+            run_dir = runner.run_dir = Path(where)
         try:
             return _loop(config, runner, history, run_dir, ckpt is not None, progress if group.primary else False,
                          on_interval)
