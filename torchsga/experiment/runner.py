@@ -86,6 +86,11 @@ class Runner:
     with a tensor env the runner builds itself, env and learner hold ``n`` rounded up to a multiple
     of :data:`PAD_ROWS` rows; the extra trials (the next global trial indices) are stepped and
     never reported, so trial ``k`` computes exactly what it computes in a batch of any other size.
+
+    ``first``, ``total``: this runner is one block of a run sharded over processes
+    (:mod:`~torchsga.experiment.distributed`): its row 0 is global index ``first`` (default: the
+    config's first trial, or environment 0), and the run has ``total`` environments in all, which
+    sets the shared-mode step count (a vector step is ``total`` environment steps).
     """
 
     #: whether this process writes the run folder (one process: yes; torchrun: rank 0 only,
