@@ -499,8 +499,6 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                 runner.advance(n)
                 now = time.perf_counter()
                 chunks.took(n, now - t0)
-                timed = bool(ckpt_seconds) and now - t_saved >= ckpt_seconds
-                chunks.size, stop, timed = runner.sync(chunks.size, signals.requested, timed)
                 step, done = runner.step, runner.steps_done
                 if step % log_every == 0 or step == runner.target:
                     rec = runner.interval_record()
@@ -519,6 +517,8 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                         on_interval(runner, rec)
                 if hist_every and step % hist_every == 0:
                     logger.histograms(done, {f"weights/{k}": v for k, v in runner.parameters_per_trial().items()})
+                timed = bool(ckpt_seconds) and now - t_saved >= ckpt_seconds
+                chunks.size, stop, timed = runner.sync(chunks.size, signals.requested, timed)
                 due = (ckpt_every and step % ckpt_every == 0) or timed
                 if due and step < runner.target:
                     checkpoint()
