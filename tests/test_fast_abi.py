@@ -43,7 +43,7 @@ def test_the_real_mirrors_match_both_kernel_variants(lib, suffix):
         # the export is the C struct: every ctypes field, in order, and nothing else
         assert [f[0] for f in fields] == [f[0] for f in mirror._fields_]
         assert size == ctypes.sizeof(mirror) and size == sum(f[2] for f in fields)
-    assert _kernel_layout(lib, suffix, "Params")[1][-1] == ("hist", 28 * 8, 8)
+    assert _kernel_layout(lib, suffix, "Params")[1][-1] == ("hist", 20 * 8, 8)
 
 
 def _params_fields():
@@ -54,12 +54,12 @@ WRONG = {
     "two fields swapped": (
         lambda f: [f[1], f[0], *f[2:]], r"field joint_x is at offset 0 \(8 bytes\) in C but at offset 8 \(8 bytes\)"),
     "a field removed": (
-        lambda f: [x for x in f if x[0] != "q_alpha"], r"field q_alpha \(C offset 168\) is missing from the ctypes"),
+        lambda f: [x for x in f if x[0] != "temp_offset"], r"field temp_offset \(C offset 144\) is missing from the ctypes"),
     "a field renamed": (
         lambda f: [("theta1_lo" if n == "lo1" else n, t) for n, t in f], r"field lo1 \(C offset 32\) is missing"),
     "a narrower last field": (
         lambda f: [(n, ctypes.c_int32 if n == "hist" else t) for n, t in f],
-        r"field hist is at offset 224 \(8 bytes\) in C but at offset 224 \(4 bytes\)"),
+        r"field hist is at offset 160 \(8 bytes\) in C but at offset 160 \(4 bytes\)"),
     "an extra field": (lambda f: [*f, ("extra", ctypes.c_double)], r"ctypes has fields the C struct lacks: extra"),
 }
 
@@ -89,7 +89,7 @@ def test_a_mismatch_stops_the_engine_and_the_runner_falls_back_with_the_reason(l
     monkeypatch.setattr(engine, "_LAYOUTS_CHECKED", set())
     env = Crawler(4, observation=2, seed=0)
     env.reset()
-    with pytest.raises(NotApplicable, match=r"struct Params .* field hist \(C offset 224\) is missing"):
+    with pytest.raises(NotApplicable, match=r"struct Params .* field hist \(C offset 160\) is missing"):
         FusedSGACrawler(env, SGALearner.bernoulli(4, 4, seed=0))
     with pytest.warns(UserWarning, match=r"fast path not used: struct Params .* field hist .* missing"):
         runner = Runner(Config.from_flat(trials=3, steps=100, fast=True, summary_window=100))

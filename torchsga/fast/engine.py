@@ -39,22 +39,31 @@ class NotApplicable(RuntimeError):
 class _Params(ctypes.Structure):
     _fields_ = [(name, ctypes.c_double) for name in (
         "joint_x", "joint_y", "upper_arm", "forearm", "lo1", "hi1", "lo2", "hi2",
-        "motor_low", "motor_high", "noise_std", "contact_theta1", "contact_theta12", "lr", "gamma", "baseline")] + [
+        "motor_low", "motor_high", "noise_std", "contact_theta1", "contact_theta12")] + [
         (name, ctypes.c_int64) for name in ("substeps", "k", "obs_dim", "running_baseline", "flush_denormals")] + [
-        (name, ctypes.c_double) for name in (
-            "q_alpha", "q_gamma", "temp_numerator", "temp_offset", "gamma_t", "increment")] + [
-        ("n_actions", ctypes.c_int64), ("hist", ctypes.c_int64)]
+        ("temp_offset", ctypes.c_double), ("n_actions", ctypes.c_int64), ("hist", ctypes.c_int64)]
 
 
 _P = ctypes.c_void_p
 _I = ctypes.c_int64
+#: the per-trial hyperparameters at the end of ``Common``, each a [K] float64 array (NULL where unused)
+_HYPER = ("hp_lr", "hp_gamma", "hp_baseline", "hp_q_alpha", "hp_q_gamma", "hp_temp_numerator", "hp_gamma_t",
+          "hp_increment")
+
+
+def _per_trial(value: Any, K: int) -> Tensor:
+    """A hyperparameter (a number, or a [K] tensor) as a contiguous [K] float64 tensor for the kernel."""
+    if isinstance(value, Tensor):
+        return value.detach().to("cpu", torch.float64).expand(K).contiguous()
+    return torch.full((K,), float(value), dtype=torch.float64)
 
 
 class _Common(ctypes.Structure):
     """The arguments every kernel shares (sga_crawler.c's ``Common``), passed by pointer."""
 
     _fields_ = [(name, _P) for name in ("theta", "body_x", "env_steps", "obs", "rng", "draws", "curve_acc")] + [
-        ("curve_count", _I), ("bin_size", _I)] + [(name, _P) for name in ("bins_out", "log_acc", "rewards")]
+        ("curve_count", _I), ("bin_size", _I)] + [(name, _P) for name in ("bins_out", "log_acc", "rewards")] + [
+        (name, _P) for name in _HYPER]
 
 
 class StructLayoutError(NotApplicable):
@@ -225,6 +234,11 @@ class _FusedCrawler:
     def _learner_params(self) -> dict[str, Any]:
         return {}
 
+    def _hyperparameters(self) -> dict[str, Any]:
+        """The learner's per-trial hyperparameters by their ``Common`` name (``_HYPER``, without
+        ``hp_``): numbers or [K] tensors."""
+        return {}
+
     def advance(self, n: int, obs: Tensor, curve: Any, log_acc: Tensor, *, draws: Tensor | None = None,
                 return_rewards: bool = False) -> Tensor | None:
         """Run ``n`` steps. ``obs`` (the current observation, updated in place), ``curve`` (a
@@ -250,12 +264,14 @@ class _FusedCrawler:
         bins = torch.empty(max(nbins, 1), K, dtype=torch.float64)
         rewards = torch.empty(n, K, dtype=dtype) if return_rewards else None
         params = self._params()
+        hyper = {f"hp_{name}": _per_trial(value, K) for name, value in self._hyperparameters().items()}
         threads = self.threads or torch.get_num_threads()
         ptr = lambda t: None if t is None else t.data_ptr()  # noqa: E731
         common = _Common(theta=ptr(st.theta), body_x=ptr(st.body_x), env_steps=ptr(st.steps), obs=ptr(obs),
                          rng=ptr(self.rng), draws=ptr(draws), curve_acc=ptr(curve.accumulator),
                          curve_count=curve.pending_count,
-                         bin_size=curve.bin_size, bins_out=ptr(bins), log_acc=ptr(log_acc), rewards=ptr(rewards))
+                         bin_size=curve.bin_size, bins_out=ptr(bins), log_acc=ptr(log_acc), rewards=ptr(rewards),
+                         **{name: ptr(t) for name, t in hyper.items()})
         with torch.no_grad():
             self._fn(ctypes.byref(params), K, n, threads, *[ptr(a) if isinstance(a, Tensor) else a for a in head],
                      ctypes.byref(common))
@@ -307,11 +323,16 @@ class FusedSGACrawler(_FusedCrawler):
         if policy.weight.dtype != env.dtype or policy.weight.shape[1] != env.obs_dim:
             raise NotApplicable("env and policy disagree on dtype or observation size")
 
+    def _running(self) -> bool:
+        baseline = self.learner.optimizer.param_groups[0]["baseline"]
+        return isinstance(baseline, str) and baseline == "running"
+
     def _learner_params(self) -> dict[str, Any]:
+        return dict(running_baseline=int(self._running()))
+
+    def _hyperparameters(self) -> dict[str, Any]:
         group = self.learner.optimizer.param_groups[0]
-        running = group["baseline"] == "running"
-        return dict(lr=group["lr"], gamma=group["gamma"], baseline=0.0 if running else float(group["baseline"]),
-                    running_baseline=int(running))
+        return dict(lr=group["lr"], gamma=group["gamma"], baseline=0.0 if self._running() else group["baseline"])
 
     def _learner_args(self, n: int) -> tuple[list[Any], list[Tensor]]:
         weight = self.learner.policy.weight
@@ -340,8 +361,11 @@ class FusedQCrawler(_FusedCrawler):
 
     def _learner_params(self) -> dict[str, Any]:
         L = self.learner
-        return dict(q_alpha=L.alpha, q_gamma=L.gamma, temp_numerator=L.temperature.numerator,
-                    temp_offset=L.temperature.offset, n_actions=L.n_actions)
+        return dict(temp_offset=L.temperature.offset, n_actions=L.n_actions)
+
+    def _hyperparameters(self) -> dict[str, Any]:
+        L = self.learner
+        return dict(q_alpha=L.alpha, q_gamma=L.gamma, temp_numerator=L.temperature.numerator)
 
     def _learner_args(self, n: int) -> tuple[list[Any], list[Tensor]]:
         return [self.learner.table, self.learner.step], [self.learner.table]
@@ -361,7 +385,10 @@ class FusedJSJCrawler(_FusedCrawler):
             raise NotApplicable("the fast path needs 4 actions and the env's observation size and dtype")
 
     def _learner_params(self) -> dict[str, Any]:
-        return dict(gamma_t=self.learner.gamma_t, increment=self.learner.increment, n_actions=self.learner.n_actions)
+        return dict(n_actions=self.learner.n_actions)
+
+    def _hyperparameters(self) -> dict[str, Any]:
+        return dict(gamma_t=self.learner.gamma_t, increment=self.learner.increment)
 
     def _learner_args(self, n: int) -> tuple[list[Any], list[Tensor]]:
         L = self.learner

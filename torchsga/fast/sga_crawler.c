@@ -80,14 +80,13 @@ typedef struct {
     double motor_low, motor_high, noise_std;
     double contact_theta1;  /* no contact possible along a path whose theta1 stays above this */
     double contact_theta12; /* ... or whose theta1 + theta2 stays above this */
-    double lr, gamma, baseline;
     int64_t substeps;
     int64_t k;               /* cells per joint; 0: continuous input (u1, u2, 1) */
     int64_t obs_dim;         /* the observation's length: hist * (k * k), or 3 */
     int64_t running_baseline;
     int64_t flush_denormals; /* set FTZ/DAZ for the call (x86); 0 only to show its effect is nil */
-    /* Q-learning (section 4.2.2) and JSJ (section 4.2.3) */
-    double q_alpha, q_gamma, temp_numerator, temp_offset, gamma_t, increment;
+    /* Q-learning (section 4.2.2): the Boltzmann schedule's offset (its numerator is per trial, Common) */
+    double temp_offset;
     int64_t n_actions;
     int64_t hist;            /* SGA with cells: a history window of the last hist observations (<= MAX_HIST) */
 } Params;
@@ -262,6 +261,11 @@ typedef struct {
     int64_t curve_count, bin_size;
     double *bins_out, *log_acc;
     real *rewards;
+    /* per-trial hyperparameters, [K] float64 each (entry k for trial k); NULL where a kernel reads none:
+     * SGA lr, gamma, baseline (constant baseline only); Q-learning alpha, gamma, the Boltzmann schedule's
+     * numerator; JSJ gamma_t, increment */
+    const double *hp_lr, *hp_gamma, *hp_baseline, *hp_q_alpha, *hp_q_gamma, *hp_temp_numerator, *hp_gamma_t,
+        *hp_increment;
 } Common;
 #define COMMON_ARGS const Common *common
 /* the shared arguments as locals, under the names the macros below use */
@@ -311,13 +315,15 @@ void FN(sga_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
                          real *reward_mean, int64_t reward_count, COMMON_ARGS) {
     COMMON_UNPACK
     const int64_t X = p->obs_dim, k = p->k, m = p->hist > 0 ? p->hist : 1, X0 = X / m;
-    const real gamma = (real)p->gamma, scale = (real)(p->lr * (1.0 - p->gamma)), b = (real)p->baseline;
+    const double *hp_lr = common->hp_lr, *hp_gamma = common->hp_gamma, *hp_baseline = common->hp_baseline;
 #pragma omp parallel num_threads(nthreads) if (nthreads > 1 && K >= 32)
     {
         FTZ_ENTER(p)
 #pragma omp for schedule(static)
         for (int64_t i = 0; i < K; ++i) {
             TRIAL_BEGIN
+            const real gamma = (real)hp_gamma[i], scale = (real)(hp_lr[i] * (1.0 - hp_gamma[i]));
+            const real b = p->running_baseline ? (real)0 : (real)hp_baseline[i];
             real *w = W + i * X * 2, *d = D + i * X * 2;
             real mean = reward_mean[i];
             int64_t row[MAX_HIST];  /* cells: the weight row of each block, s * X0 + cell_s */
@@ -398,18 +404,21 @@ void FN(q_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, 
                        COMMON_ARGS) {
     COMMON_UNPACK
     const int64_t X = p->obs_dim, A = p->n_actions, k = p->k;
-    const real alpha = (real)p->q_alpha, qg = (real)p->q_gamma;
+    const double *hp_q_alpha = common->hp_q_alpha, *hp_q_gamma = common->hp_q_gamma;
+    const double *hp_temp_numerator = common->hp_temp_numerator;
 #pragma omp parallel num_threads(nthreads) if (nthreads > 1 && K >= 32)
     {
         FTZ_ENTER(p)
 #pragma omp for schedule(static)
         for (int64_t i = 0; i < K; ++i) {
             TRIAL_BEGIN
+            const real alpha = (real)hp_q_alpha[i], qg = (real)hp_q_gamma[i];
+            const double temp_numerator = hp_temp_numerator[i];
             real *tab = table + i * X * A;
             real qx[16], probs[16], qn[16];
             for (int64_t t = 0; t < n; ++t) {
                 STEP_DRAWS
-                const real temp = (real)(p->temp_numerator / (p->temp_offset + (double)(step0 + t)));
+                const real temp = (real)(temp_numerator / (p->temp_offset + (double)(step0 + t)));
                 real fx0 = x0, fx1 = x1;  /* the features of X_t (continuous) */
                 int64_t cx = cell;
                 const real m = q_values(tab, k, cell, x0, x1, A, qx);
@@ -449,13 +458,14 @@ void FN(jsj_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
                          int64_t step0, COMMON_ARGS) {
     COMMON_UNPACK
     const int64_t X = p->obs_dim, A = p->n_actions;
-    const real g = (real)p->gamma_t, inc = (real)p->increment;
+    const double *hp_gamma_t = common->hp_gamma_t, *hp_increment = common->hp_increment;
 #pragma omp parallel num_threads(nthreads) if (nthreads > 1 && K >= 32)
     {
         FTZ_ENTER(p)
 #pragma omp for schedule(static)
         for (int64_t i = 0; i < K; ++i) {
             TRIAL_BEGIN
+            const real g = (real)hp_gamma_t[i], inc = (real)hp_increment[i];
             int64_t *kxa = k_xa + i * X * A, *kx = k_x + i * X;
             real *bxa = beta_xa + i * X * A, *bxx = beta_x + i * X, *qq = q + i * X * A, *vv = v + i * X;
             real *ww = weights + i * X * A;
@@ -500,15 +510,15 @@ void FN(jsj_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
     F(Params, joint_x) F(Params, joint_y) F(Params, upper_arm) F(Params, forearm)           \
     F(Params, lo1) F(Params, hi1) F(Params, lo2) F(Params, hi2)                             \
     F(Params, motor_low) F(Params, motor_high) F(Params, noise_std)                         \
-    F(Params, contact_theta1) F(Params, contact_theta12) F(Params, lr) F(Params, gamma)     \
-    F(Params, baseline) F(Params, substeps) F(Params, k) F(Params, obs_dim)                 \
-    F(Params, running_baseline) F(Params, flush_denormals) F(Params, q_alpha)               \
-    F(Params, q_gamma) F(Params, temp_numerator) F(Params, temp_offset) F(Params, gamma_t)  \
-    F(Params, increment) F(Params, n_actions) F(Params, hist)
+    F(Params, contact_theta1) F(Params, contact_theta12) F(Params, substeps) F(Params, k)   \
+    F(Params, obs_dim) F(Params, running_baseline) F(Params, flush_denormals)               \
+    F(Params, temp_offset) F(Params, n_actions) F(Params, hist)
 #define COMMON_FIELDS(F)                                                                    \
     F(Common, theta) F(Common, body_x) F(Common, env_steps) F(Common, obs) F(Common, rng)   \
     F(Common, draws) F(Common, curve_acc) F(Common, curve_count) F(Common, bin_size)        \
-    F(Common, bins_out) F(Common, log_acc) F(Common, rewards)
+    F(Common, bins_out) F(Common, log_acc) F(Common, rewards) F(Common, hp_lr)             \
+    F(Common, hp_gamma) F(Common, hp_baseline) F(Common, hp_q_alpha) F(Common, hp_q_gamma)  \
+    F(Common, hp_temp_numerator) F(Common, hp_gamma_t) F(Common, hp_increment)
 
 typedef struct { const char *name; int64_t offset, size; } FieldLayout;
 #define FIELD_SIZE(S, f) + sizeof(((S *)0)->f)
