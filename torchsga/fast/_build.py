@@ -24,7 +24,7 @@ __all__ = ["load", "cache_dir", "BuildError"]
 
 SOURCE = Path(__file__).with_name("sga_crawler.c")
 BASE_FLAGS = ["-O3", "-std=c99", "-fPIC", "-shared", "-ffp-contract=off", "-fno-math-errno"]
-VARIANTS = {"f32": ["-DREAL=float", "-DSUFFIX=_f32"], "f64": ["-DREAL=double", "-DSUFFIX=_f64"]}
+VARIANTS = {"f32": ["-DREAL=float", "-DREAL_BITS=32", "-DSUFFIX=_f32"], "f64": ["-DREAL=double", "-DREAL_BITS=64", "-DSUFFIX=_f64"]}
 
 
 class BuildError(RuntimeError):

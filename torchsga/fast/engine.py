@@ -173,7 +173,8 @@ class _FusedCrawler:
     #: history windows (envs.history.HistoryWindow of cells) this kernel runs
     supports_history = False
 
-    def __init__(self, env: Any, learner: Any, *, threads: int | None = None, flush_denormals: bool = True) -> None:
+    def __init__(self, env: Any, learner: Any, *, threads: int | None = None, flush_denormals: bool = True,
+                 simd: bool = True) -> None:
         from envs import Crawler
         from envs.history import HistoryWindow
 
@@ -202,9 +203,10 @@ class _FusedCrawler:
             raise NotApplicable(_build.load_error or "the fused kernel could not be built")
         suffix = "_f32" if env.dtype == torch.float32 else "_f64"
         _check_struct_layouts(lib, suffix)
-        self._fn = getattr(lib, f"{self.kind}_crawler_run{suffix}")
+        self.simd = bool(simd) and self.kind == "sga" and hasattr(lib, f"sga_simd_crawler_run{suffix}")
+        self._fn = getattr(lib, f"{self.kind}_simd_crawler_run{suffix}" if self.simd else f"{self.kind}_crawler_run{suffix}")
         self._fn.argtypes = _ARGTYPES[self.kind]
-        self._fn.restype = None
+        self._fn.restype = _I if self.simd else None
         self.openmp = bool(getattr(lib, "torchsga_openmp", False))
         self.env, self.learner = env, learner
         self.threads = threads
@@ -273,8 +275,10 @@ class _FusedCrawler:
                          bin_size=curve.bin_size, bins_out=ptr(bins), log_acc=ptr(log_acc), rewards=ptr(rewards),
                          **{name: ptr(t) for name, t in hyper.items()})
         with torch.no_grad():
-            self._fn(ctypes.byref(params), K, n, threads, *[ptr(a) if isinstance(a, Tensor) else a for a in head],
-                     ctypes.byref(common))
+            status = self._fn(ctypes.byref(params), K, n, threads,
+                              *[ptr(a) if isinstance(a, Tensor) else a for a in head], ctypes.byref(common))
+        if status:  # the SIMD kernel changes nothing when it cannot allocate its lane buffers
+            raise MemoryError(f"the fused SIMD kernel could not allocate its buffers for obs_dim {self.env.obs_dim}")
         self.learner.after_external_steps(n)
         if self.window is not None:  # the kernel wrote the window; the caller's tensor (which may be the
             caller_obs.copy_(obs.view(K, -1))  # window's own view, a harmless self-copy) gets the new observation

@@ -48,6 +48,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 #if defined(__SSE__) || defined(__x86_64__)
 #include <xmmintrin.h>
@@ -56,6 +57,9 @@
 
 #ifndef REAL
 #define REAL double
+#endif
+#ifndef REAL_BITS  /* 32 or 64: the preprocessor cannot take sizeof(REAL) */
+#define REAL_BITS 64
 #endif
 #ifndef SUFFIX
 #define SUFFIX _f64
@@ -379,6 +383,414 @@ void FN(sga_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
         FTZ_LEAVE()
     }
 }
+
+/* ------------------------------------------------------------------------------------------------
+ * The SIMD SGA kernel: LANES trials side by side, one per lane of GCC / clang vector types.
+ *
+ * The trials are independent, so a group of LANES trials runs the same straight-line code with
+ * each trial in its own lane (structure of arrays): the per-trial state is held in vectors, the
+ * weights and traces of the group are copied into lane-interleaved buffers [2X][LANES] for the
+ * call and back at its end. Every lane computes what sga_crawler_run computes for its trial, with
+ * the same operations in the same order, except exp, log, sin and cos (vector polynomials below,
+ * within a few units in the last place of libm's) and the square root (IEEE, as libm's). Branches
+ * on data become selects: the contact test of the substeps, the clamps, the policy's comparison;
+ * where a group needs the substep geometry (some lane may touch the ground) all lanes compute it
+ * and a lane that cannot touch keeps the reward 0, as the scalar kernel's early exit does.
+ *
+ * A lane's numbers depend on its own trial only: lane arithmetic never mixes lanes; the polar
+ * method's rejection loop advances only the lanes still drawing; a group whose last lanes lie
+ * past K fills them with a copy of its first trial and never writes them back. So a trial gets
+ * the same bits whatever K is, whichever group or lane it lands in, and whatever the lane count
+ * and instruction set (with -ffp-contract=off nothing is fused): trials 0..49 of K = 100 equal
+ * K = 50 (tests/test_fast_simd.py). The random streams are those of the scalar kernel (same
+ * xoshiro256++ states, same order of draws, the same uniforms bit for bit); its normals differ
+ * from the scalar kernel's only through log.
+ * ------------------------------------------------------------------------------------------------ */
+#if defined(__GNUC__)
+#define HAVE_SIMD 1
+#ifndef LANES
+#define LANES 8
+#endif
+#if REAL_BITS == 32
+typedef int32_t ireal;
+#else
+typedef int64_t ireal;
+#endif
+typedef real vr __attribute__((vector_size(LANES * sizeof(real))));    /* one real per lane */
+typedef ireal vi __attribute__((vector_size(LANES * sizeof(real))));   /* masks and small ints, same width */
+typedef uint64_t vu __attribute__((vector_size(LANES * 8)));           /* xoshiro state words */
+typedef int64_t vl __attribute__((vector_size(LANES * 8)));
+typedef double vd __attribute__((vector_size(LANES * 8)));             /* float64 accumulators */
+
+#define VS(x) ((vr){0} + (real)(x))  /* a scalar in every lane */
+static inline vr vsel(vi m, vr a, vr b) { return (vr)((m & (vi)a) | (~m & (vi)b)); }
+static inline vi visel(vi m, vi a, vi b) { return (m & a) | (~m & b); }
+static inline int vany(vi m) {
+    ireal acc = 0;
+    for (int l = 0; l < LANES; ++l) acc |= m[l];
+    return acc != 0;
+}
+static inline vr vclamp(vr x, real lo, real hi) { return vsel(x < lo, VS(lo), vsel(x > hi, VS(hi), x)); }
+/* round to the nearest integer (ties to even), for |x| < 2^(mantissa - 1): the sum's rounding does it */
+static inline vr vround(vr x) {
+    const vr s = VS(REAL_BITS == 32 ? (real)0x1.8p23 : (real)0x1.8p52);
+    return (x + s) - s;  /* kept as written: without -ffast-math the compiler does not reassociate */
+}
+static inline vi vtoi(vr x) { return __builtin_convertvector(x, vi); }
+static inline vr vfromi(vi x) { return __builtin_convertvector(x, vr); }
+/* 2^n for integer n in [-(bias - 1), bias] as a real (exponent bits) */
+static inline vr vpow2i(vi n) {
+#if REAL_BITS == 32
+    return (vr)((n + 127) << 23);
+#else
+    return (vr)((n + 1023) << 52);
+#endif
+}
+
+static inline vr vsqrt(vr x) {
+    vr out;
+    for (int l = 0; l < LANES; ++l) out[l] = SQRT(x[l]);
+    return out;
+}
+
+/* exp: x = n ln2 + r (|r| <= ln2 / 2, Cody-Waite), exp(r) by its Taylor polynomial, times 2^n
+ * in two factors (so that a result near overflow or underflow rounds as a product does). */
+static inline vr vexp(vr x) {
+#if REAL_BITS == 32
+    const real lo = -104.0f, hi = 89.0f, l2e = 1.44269504088896341f, c1 = 0.693359375f, c2 = -2.12194440e-4f;
+    vr xc = vclamp(x, lo, hi);
+    vr nf = vround(xc * l2e);
+    vr r = (xc - nf * c1) - nf * c2;
+    vr p = VS(1.0f / 5040);
+    p = p * r + 1.0f / 720; p = p * r + 1.0f / 120; p = p * r + 1.0f / 24; p = p * r + 1.0f / 6;
+    p = p * r + 0.5f; p = p * r + 1.0f; p = p * r + 1.0f;
+#else
+    const real lo = -746.0, hi = 710.0, l2e = 1.44269504088896338700e+00;
+    const real c1 = 6.93147180369123816490e-01, c2 = 1.90821492927058770002e-10;
+    vr xc = vclamp(x, lo, hi);
+    vr nf = vround(xc * l2e);
+    vr r = (xc - nf * c1) - nf * c2;
+    vr p = VS(1.0 / 6227020800.0);
+    p = p * r + 1.0 / 479001600.0; p = p * r + 1.0 / 39916800.0; p = p * r + 1.0 / 3628800.0;
+    p = p * r + 1.0 / 362880.0; p = p * r + 1.0 / 40320.0; p = p * r + 1.0 / 5040.0; p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0; p = p * r + 1.0 / 24.0; p = p * r + 1.0 / 6.0; p = p * r + 0.5; p = p * r + 1.0;
+    p = p * r + 1.0;
+#endif
+    vi n = vtoi(nf), h = n / 2;
+    vr out = (p * vpow2i(n - h)) * vpow2i(h);
+    return vsel(x != x, x, out);  /* NaN stays NaN */
+}
+
+/* log of x > 0 (normal): x = 2^e m, m in [sqrt(1/2), sqrt(2)), log m = 2 atanh((m - 1) / (m + 1)) */
+static inline vr vlog(vr x) {
+#if REAL_BITS == 32
+    vi bits = (vi)x;
+    vi e = ((bits >> 23) & 0xff) - 127;
+    vr mnt = (vr)((bits & 0x007fffff) | 0x3f800000);
+    const real l2hi = 0.693359375f, l2lo = -2.12194440e-4f;
+#else
+    vi bits = (vi)x;
+    vi e = ((bits >> 52) & 0x7ff) - 1023;
+    vr mnt = (vr)((bits & 0x000fffffffffffffLL) | 0x3ff0000000000000LL);
+    const real l2hi = 6.93147180369123816490e-01, l2lo = 1.90821492927058770002e-10;
+#endif
+    vi big = mnt > (real)1.41421356237309504880;
+    mnt = vsel(big, mnt * (real)0.5, mnt);
+    e = e - big;  /* big is -1 where true */
+    vr s = (mnt - 1) / (mnt + 1), z = s * s;
+#if REAL_BITS == 32
+    vr p = VS(1.0f / 11);
+    p = p * z + 1.0f / 9; p = p * z + 1.0f / 7; p = p * z + 1.0f / 5; p = p * z + 1.0f / 3;
+#else
+    vr p = VS(1.0 / 23);
+    p = p * z + 1.0 / 21; p = p * z + 1.0 / 19; p = p * z + 1.0 / 17; p = p * z + 1.0 / 15; p = p * z + 1.0 / 13;
+    p = p * z + 1.0 / 11; p = p * z + 1.0 / 9; p = p * z + 1.0 / 7; p = p * z + 1.0 / 5; p = p * z + 1.0 / 3;
+#endif
+    vr ef = vfromi(e);
+    vr logm = (s + s) + (s + s) * (z * p);
+    return ef * l2hi + (logm + ef * l2lo);
+}
+
+/* sin and cos: x = j pi/2 + r (|r| <= pi/4, three-part Cody-Waite, |x| up to about 1e5), minimax
+ * polynomials on r (Cephes sinf / cosf in float32, fdlibm's __kernel_sin / __kernel_cos in
+ * float64), then the quadrant's swap and signs. */
+static inline void vsincos(vr x, vr *sn, vr *cs) {
+    vr j = vround(x * (real)0.63661977236758134308);
+#if REAL_BITS == 32
+    vr r = ((x - j * 1.5703125f) - j * 4.837512969970703125e-4f) - j * 7.54978995489188216e-8f;
+    vr z = r * r;
+    vr ps = ((-1.9515295891e-4f * z + 8.3321608736e-3f) * z - 1.6666654611e-1f) * z * r + r;
+    vr pc = ((2.443315711809948e-5f * z - 1.388731625493765e-3f) * z + 4.166664568298827e-2f) * z * z - 0.5f * z + 1.0f;
+#else
+    vr r = ((x - j * 1.57079632673412561417e+00) - j * 6.07710050630396597660e-11) - j * 2.02226624871116645580e-21;
+    vr z = r * r;
+    vr ps = (((((1.58969099521155010221e-10 * z - 2.50507602534068634195e-08) * z + 2.75573137070700676789e-06) * z
+               - 1.98412698298579493134e-04) * z + 8.33333333332248946124e-03) * z - 1.66666666666666324348e-01)
+            * z * r + r;
+    vr pc = (((((-1.13596475577881948265e-11 * z + 2.08757232129817482790e-09) * z - 2.75573143513906633035e-07) * z
+               + 2.48015872894767294178e-05) * z - 1.38888888888741095749e-03) * z + 4.16666666666666019037e-02)
+            * z * z + (1.0 - 0.5 * z);
+#endif
+    vi q = vtoi(j);
+    vi swap = (q & 1) != 0;
+    vr s = vsel(swap, pc, ps), c = vsel(swap, ps, pc);
+    vi neg_s = (q & 2) != 0, neg_c = ((q + 1) & 2) != 0;
+    *sn = vsel(neg_s, -s, s);
+    *cs = vsel(neg_c, -c, c);
+}
+
+/* small_sincos in lanes: the Taylor series where every lane's |x| < 0.1, else vsincos where needed */
+static inline void vsmall_sincos(vr x, vr *sn, vr *cs) {
+    vr x2 = x * x;
+#define R(n) ((real)(1.0 / (n)))
+    *sn = x * (1 - x2 * R(6) * (1 - x2 * R(20) * (1 - x2 * R(42) * (1 - x2 * R(72) * (1 - x2 * R(110))))));
+    *cs = 1 - x2 * R(2) * (1 - x2 * R(12) * (1 - x2 * R(30) * (1 - x2 * R(56) * (1 - x2 * R(90) * (1 - x2 * R(132))))));
+#undef R
+    vi big = (x >= (real)0.1) | (x <= (real)-0.1);
+    if (vany(big)) {
+        vr s2, c2;
+        vsincos(x, &s2, &c2);
+        *sn = vsel(big, s2, *sn);
+        *cs = vsel(big, c2, *cs);
+    }
+}
+
+static inline vi vmask(vl m) { return __builtin_convertvector(m, vi); }
+static inline vl vmask64(vi m) { return __builtin_convertvector(m, vl); }
+static inline vu vrotl(vu x, int k) { return (x << k) | (x >> (64 - k)); }
+static inline vu vnext(vu *s) {  /* xoshiro256++ in every lane */
+    vu result = vrotl(s[0] + s[3], 23) + s[0];
+    vu t = s[1] << 17;
+    s[2] ^= s[0];
+    s[3] ^= s[1];
+    s[1] ^= s[2];
+    s[0] ^= s[3];
+    s[2] ^= t;
+    s[3] = vrotl(s[3], 45);
+    return result;
+}
+/* uniform01 in lanes, bit for bit: the integer is exact in the precision, so is its conversion */
+static inline vr vuniform(vu *s) {
+    vu x = vnext(s);
+#if REAL_BITS == 32
+    return __builtin_convertvector(__builtin_convertvector(x >> 40, vi), vr) * 0x1.0p-24f;
+#else
+    vu v = x >> 11;  /* < 2^53: two exact halves by the 2^52 trick */
+    const vu magic = (vu){0} + 0x4330000000000000ULL;
+    vd hi = (vd)((v >> 26) | magic) - 0x1.0p52, lo = (vd)((v & ((1ULL << 26) - 1)) | magic) - 0x1.0p52;
+    return (hi * 0x1.0p26 + lo) * 0x1.0p-53;
+#endif
+}
+/* normal_pair in lanes: each lane draws pairs from its own stream until it accepts one */
+static inline void vnormal_pair(vu *s, vr *z0, vr *z1) {
+    vr V0 = VS(0), V1 = VS(0), Q = VS(1);
+    vi pending = VS(0) == VS(0);
+    for (;;) {
+        vu save[4] = {s[0], s[1], s[2], s[3]};
+        vr v0 = (real)2 * vuniform(s) - (real)1;
+        vr v1 = (real)2 * vuniform(s) - (real)1;
+        vr q = v0 * v0 + v1 * v1;
+        vi take = pending & (q < (real)1) & (q != (real)0);
+        V0 = vsel(take, v0, V0); V1 = vsel(take, v1, V1); Q = vsel(take, q, Q);
+        vu keep = (vu)vmask64(~pending);  /* lanes done earlier keep their stream where it was */
+        for (int j = 0; j < 4; ++j) s[j] = (keep & save[j]) | (~keep & s[j]);
+        pending &= ~take;
+        if (!vany(pending)) break;
+    }
+    vr f = vsqrt((real)-2 * vlog(Q) / Q);
+    *z0 = V0 * f;
+    *z1 = V1 * f;
+}
+
+static inline void vpose_at(vr t1, vr t2, vr *c1, vr *s1, vr *c12, vr *s12) {
+    vsincos(t1 * DEG, s1, c1);
+    vsincos((t1 + t2) * DEG, s12, c12);
+}
+
+/* The SGA kernel (as sga_crawler_run) on groups of LANES trials. Returns 0, or -1 where the
+ * lane buffers could not be allocated (nothing is changed then). */
+int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *W, real *D,
+                                 real *reward_mean, int64_t reward_count, COMMON_ARGS) {
+    COMMON_UNPACK
+    const int64_t X = p->obs_dim, k = p->k, m = p->hist > 0 ? p->hist : 1, X0 = X / m, Q2 = 2 * X;
+    const int64_t G = (K + LANES - 1) / LANES;
+    const double *hp_lr = common->hp_lr, *hp_gamma = common->hp_gamma, *hp_baseline = common->hp_baseline;
+    const int running = p->running_baseline != 0;
+    const int64_t S = p->substeps;
+    const real ct1 = (real)p->contact_theta1, ct12 = (real)p->contact_theta12;
+    const real jx = (real)p->joint_x, jy = (real)p->joint_y, ua = (real)p->upper_arm, fa = (real)p->forearm;
+    const real mlow = (real)p->motor_low, mspan = (real)(p->motor_high - p->motor_low);
+    const real lo1 = (real)p->lo1, hi1 = (real)p->hi1, lo2 = (real)p->lo2, hi2 = (real)p->hi2;
+    const real sd = (real)p->noise_std;
+    int64_t failed = 0;
+#pragma omp parallel num_threads(nthreads) if (nthreads > 1 && G >= 4) reduction(| : failed)
+    {
+        FTZ_ENTER(p)
+        /* this thread's lane buffers: weights and traces [2X][LANES], 64-byte aligned */
+        char *mem = (char *)malloc((size_t)(2 * Q2) * sizeof(vr) + 64);
+        vr *wl = mem ? (vr *)(((uintptr_t)mem + 63) & ~(uintptr_t)63) : NULL, *dl = wl ? wl + Q2 : NULL;
+        if (!mem) failed = 1;
+#pragma omp for schedule(static)
+        for (int64_t g = 0; g < G; ++g) {
+            if (!mem) continue;
+            const int64_t i0 = g * LANES, nl = K - i0 < LANES ? K - i0 : LANES;
+            int64_t idx[LANES];  /* each lane's trial; lanes past K copy the group's first */
+            for (int l = 0; l < LANES; ++l) idx[l] = i0 + (l < nl ? l : 0);
+            vr t1, t2, bx, mean, gam, scale, b, x0 = VS(0), x1 = VS(0);
+            vd cacc, lacc;
+            vu s[4];
+            vi rows[MAX_HIST];
+            for (int l = 0; l < LANES; ++l) {
+                const int64_t i = idx[l];
+                t1[l] = theta[2 * i]; t2[l] = theta[2 * i + 1]; bx[l] = body_x[i];
+                mean[l] = reward_mean[i];
+                gam[l] = (real)hp_gamma[i];
+                scale[l] = (real)(hp_lr[i] * (1.0 - hp_gamma[i]));
+                b[l] = running ? (real)0 : (real)hp_baseline[i];
+                cacc[l] = curve_acc[i]; lacc[l] = log_acc[i];
+                for (int j = 0; j < 4; ++j) s[j][l] = rng[4 * i + j];
+                const real *o = obs + i * X;
+                if (k > 0) {
+                    for (int64_t h = 0; h < m; ++h) {
+                        rows[h][l] = (ireal)(h * X0);
+                        for (int64_t c = 0; c < X0; ++c) if (o[h * X0 + c] > (real)0.5) { rows[h][l] = (ireal)(h * X0 + c); break; }
+                    }
+                } else {
+                    x0[l] = o[0]; x1[l] = o[1];
+                }
+                const real *w = W + i * Q2, *d = D + i * Q2;
+                for (int64_t q = 0; q < Q2; ++q) { wl[q][l] = w[q]; dl[q][l] = d[q]; }
+            }
+            int64_t ccount = curve_count, nbin = 0;
+            int valid = 0;  /* the pose below holds the current angles' trigonometry (all lanes) */
+            vr c1 = VS(0), s1 = VS(0), c12 = VS(0), s12 = VS(0);
+            for (int64_t t = 0; t < n; ++t) {
+                vr pu0, pu1, mu0, mu1;
+                if (draws) {
+                    for (int l = 0; l < LANES; ++l) {
+                        const real *dr = draws + (t * K + idx[l]) * 6;
+                        pu0[l] = dr[0]; pu1[l] = dr[1]; mu0[l] = dr[2]; mu1[l] = dr[3];
+                    }
+                } else {
+                    pu0 = vuniform(s); pu1 = vuniform(s); mu0 = vuniform(s); mu1 = vuniform(s);
+                }
+                /* policy: f_j = sigmoid(sum_i x_i w_ij), y_j = [u_j < f_j] */
+                vr l0, l1;
+                if (k > 0) {
+                    for (int l = 0; l < LANES; ++l) {
+                        real a0 = wl[2 * rows[0][l]][l], a1 = wl[2 * rows[0][l] + 1][l];
+                        for (int64_t h = 1; h < m; ++h) { a0 += wl[2 * rows[h][l]][l]; a1 += wl[2 * rows[h][l] + 1][l]; }
+                        l0[l] = a0; l1[l] = a1;
+                    }
+                } else {
+                    l0 = x0 * wl[0] + x1 * wl[2] + wl[4];
+                    l1 = x0 * wl[1] + x1 * wl[3] + wl[5];
+                }
+                vr f0 = (real)1 / ((real)1 + vexp(-l0));
+                vr f1 = (real)1 / ((real)1 + vexp(-l1));
+                vr y0 = vsel(pu0 < f0, VS(1), VS(0)), y1 = vsel(pu1 < f1, VS(1), VS(0));
+                /* crawler_move */
+                vr n1 = vclamp(t1 + ((real)2 * y0 - (real)1) * (mlow + mspan * mu0), lo1, hi1);
+                vr n2 = vclamp(t2 + ((real)2 * y1 - (real)1) * (mlow + mspan * mu1), lo2, hi2);
+                vi free_ = ((t1 > ct1) & (n1 > ct1)) | ((t1 + t2 > ct12) & (n1 + n2 > ct12));
+                vr r = VS(0);
+                if (vany(~free_)) {  /* displacement, for every lane; those that cannot touch keep 0 */
+                    if (!valid) vpose_at(t1, t2, &c1, &s1, &c12, &s12);
+                    vr sd1, cd1, sd12, cd12;
+                    vsmall_sincos((n1 - t1) * DEG / (real)S, &sd1, &cd1);
+                    vsmall_sincos(((n1 + n2) - (t1 + t2)) * DEG / (real)S, &sd12, &cd12);
+                    vr tx = jx + ua * c1 + fa * c12;
+                    vr ty = jy + ua * s1 + fa * s12;
+                    vr dx = VS(0);
+                    for (int64_t i = 1; i <= S; ++i) {
+                        if (i == S) {
+                            vpose_at(n1, n2, &c1, &s1, &c12, &s12);
+                        } else {
+                            vr c = c1 * cd1 - s1 * sd1; s1 = s1 * cd1 + c1 * sd1; c1 = c;
+                            c = c12 * cd12 - s12 * sd12; s12 = s12 * cd12 + c12 * sd12; c12 = c;
+                        }
+                        vr tx2 = jx + ua * c1 + fa * c12;
+                        vr ty2 = jy + ua * s1 + fa * s12;
+                        dx -= vsel((ty <= 0) & (ty2 <= 0), tx2 - tx, VS(0));
+                        tx = tx2; ty = ty2;
+                    }
+                    r = vsel(free_, VS(0), dx);
+                    valid = 1;
+                } else {
+                    valid = 0;
+                }
+                t1 = n1; t2 = n2; bx += r;
+                /* update: W += lr (1 - gamma) (r - b) D */
+                vr base = b;
+                if (running) {
+                    base = mean;
+                    mean += (r - mean) * (real)(1.0 / (double)(reward_count + t + 1));
+                }
+                vr c = scale * (r - base);
+                vr e0 = y0 - f0, e1 = y1 - f1;
+                if (k > 0) {  /* D = gamma D + e (e nonzero in each block's row), W += c D */
+                    const vr nz = VS(-0.0);  /* x + -0 is x for every x */
+                    for (int64_t h = 0; h < m; ++h) {
+                        const vi row = rows[h];
+                        for (int64_t q = h * X0; q < (h + 1) * X0; ++q) {
+                            vi hit = row == (ireal)q;
+                            vr d0 = dl[2 * q] * gam + vsel(hit, e0, nz), d1 = dl[2 * q + 1] * gam + vsel(hit, e1, nz);
+                            dl[2 * q] = d0; dl[2 * q + 1] = d1;
+                            wl[2 * q] += c * d0; wl[2 * q + 1] += c * d1;
+                        }
+                    }
+                } else {
+                    vr e[6] = {x0 * e0, x0 * e1, x1 * e0, x1 * e1, e0, e1};
+                    for (int q = 0; q < 6; ++q) { dl[q] = dl[q] * gam + e[q]; wl[q] += c * dl[q]; }
+                }
+                /* RECORD */
+                if (rewards) for (int64_t l = 0; l < nl; ++l) rewards[t * K + i0 + l] = r[l];
+                vd rd = __builtin_convertvector(r, vd);
+                cacc += rd; lacc += rd;
+                if (++ccount == bin_size) {
+                    for (int64_t l = 0; l < nl; ++l) bins_out[nbin * K + i0 + l] = cacc[l];
+                    ++nbin; cacc = (vd){0}; ccount = 0;
+                }
+                /* OBSERVE_NEXT */
+                vr z0, z1;
+                if (draws) {
+                    for (int l = 0; l < LANES; ++l) { const real *dr = draws + (t * K + idx[l]) * 6; z0[l] = dr[4]; z1[l] = dr[5]; }
+                } else {
+                    vnormal_pair(s, &z0, &z1);
+                }
+                vr u0 = vclamp((t1 + sd * z0 - lo1) / (hi1 - lo1), 0, 1);
+                vr u1 = vclamp((t2 + sd * z1 - lo2) / (hi2 - lo2), 0, 1);
+                if (k > 0) {
+                    const ireal km1 = (ireal)(k - 1);
+                    vi a0 = vtoi((real)k * u0), a1 = vtoi((real)k * u1);
+                    a0 = visel(a0 > km1, (vi){0} + km1, a0);
+                    a1 = visel(a1 > km1, (vi){0} + km1, a1);
+                    for (int64_t h = m - 1; h > 0; --h) rows[h] = rows[h - 1] + (ireal)X0;
+                    rows[0] = a0 * (ireal)k + a1;
+                } else {
+                    x0 = u0; x1 = u1;
+                }
+            }
+            for (int64_t l = 0; l < nl; ++l) {  /* the group's real trials back to the arrays */
+                const int64_t i = i0 + l;
+                theta[2 * i] = t1[l]; theta[2 * i + 1] = t2[l]; body_x[i] = bx[l];
+                env_steps[i] += n;
+                curve_acc[i] = cacc[l]; log_acc[i] = lacc[l];
+                reward_mean[i] = mean[l];
+                for (int j = 0; j < 4; ++j) rng[4 * i + j] = s[j][l];
+                real *w = W + i * Q2, *d = D + i * Q2;
+                for (int64_t q = 0; q < Q2; ++q) { w[q] = wl[q][l]; d[q] = dl[q][l]; }
+                real *o = obs + i * X;
+                if (k > 0) { memset(o, 0, sizeof(real) * X); for (int64_t h = 0; h < m; ++h) o[rows[h][l]] = 1; }
+                else { o[0] = x0[l]; o[1] = x1[l]; o[2] = 1; }
+            }
+        }
+        free(mem);
+        FTZ_LEAVE()
+    }
+    return failed ? -1 : 0;
+}
+#endif /* __GNUC__ */
 
 /* An action index from probabilities by inverse CDF: #{j : u >= p_0 + ... + p_j}, at most A - 1. */
 static inline int64_t inverse_cdf(const real *probs, int64_t A, real u) {
