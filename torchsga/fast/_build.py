@@ -24,7 +24,15 @@ __all__ = ["load", "cache_dir", "BuildError"]
 
 SOURCE = Path(__file__).with_name("sga_crawler.c")
 BASE_FLAGS = ["-O3", "-std=c99", "-fPIC", "-shared", "-ffp-contract=off", "-fno-math-errno"]
-VARIANTS = {"f32": ["-DREAL=float", "-DREAL_BITS=32", "-DSUFFIX=_f32"], "f64": ["-DREAL=double", "-DREAL_BITS=64", "-DSUFFIX=_f64"]}
+VARIANTS = {"f32": ["-DREAL=float", "-DREAL_BITS=32", "-DSUFFIX=_f32", "-DLANES=8"],
+            "f64": ["-DREAL=double", "-DREAL_BITS=64", "-DSUFFIX=_f64", "-DLANES=4"]}
+#: The SIMD SGA kernel again for wider x86 instruction sets (only it: -DSIMD_ONLY), as
+#: sga_simd_crawler_run_f32_avx2 etc.; engine.py takes the widest the CPU runs. Lane counts chosen
+#: by measurement on an AVX-512 Xeon (one xoshiro state word per lane in one register is best).
+#: Results do not depend on the choice: lanes never mix and nothing is fused (-ffp-contract=off).
+SIMD_ISAS = {"avx2": (["-mavx2"], {"f32": 8, "f64": 4}),
+             "avx512": (["-mavx512f", "-mavx512dq", "-mavx512vl", "-mavx512bw"], {"f32": 16, "f64": 8})}
+X86 = ("x86_64", "amd64", "i386", "i686", "x86")
 
 
 class BuildError(RuntimeError):
@@ -49,11 +57,23 @@ def _compiler() -> str | None:
 def _compile(cc: str, out: Path, openmp: bool) -> None:
     objs = []
     with tempfile.TemporaryDirectory() as tmp:
-        for name, defs in VARIANTS.items():
+        builds = [(name, defs, True) for name, defs in VARIANTS.items()]
+        if platform.machine().lower() in X86:
+            for isa, (flags, lanes) in SIMD_ISAS.items():
+                for name, defs in VARIANTS.items():
+                    defs = [d for d in defs if not d.startswith(("-DSUFFIX=", "-DLANES="))]
+                    builds.append((f"{name}_{isa}", [*defs, *flags, f"-DSUFFIX=_{name}_{isa}", f"-DLANES={lanes[name]}",
+                                                     "-DSIMD_ONLY"], False))
+        for name, defs, required in builds:
             obj = Path(tmp) / f"{name}.o"
             cmd = [cc, *BASE_FLAGS, *(["-fopenmp"] if openmp else []), *defs, "-c", str(SOURCE), "-o", str(obj)]
             cmd.remove("-shared")
-            subprocess.run(cmd, check=True, capture_output=True, text=True)
+            try:
+                subprocess.run(cmd, check=True, capture_output=True, text=True)
+            except subprocess.CalledProcessError:
+                if required:
+                    raise
+                continue  # a compiler without that instruction set: the engine takes a narrower kernel
             objs.append(str(obj))
         tmp_out = Path(tmp) / out.name
         cmd = [cc, "-shared", *(["-fopenmp"] if openmp else []), *objs, "-o", str(tmp_out), "-lm"]
@@ -77,7 +97,7 @@ def load() -> ctypes.CDLL | None:
     errors = []
     for openmp in (True, False):
         key = hashlib.sha256(
-            src + repr((BASE_FLAGS, VARIANTS, openmp, cc, platform.machine(), sys.platform)).encode()).hexdigest()[:16]
+            src + repr((BASE_FLAGS, VARIANTS, SIMD_ISAS, openmp, cc, platform.machine(), sys.platform)).encode()).hexdigest()[:16]
         path = cache_dir() / f"sga_crawler-{key}{'-omp' if openmp else ''}.so"
         try:
             if not path.exists():

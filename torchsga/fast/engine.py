@@ -164,6 +164,31 @@ def _splitmix64(seeds: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
+SIMD_ISAS = ("generic", "avx2", "avx512")  # narrowest first; "generic": the compiler's default target
+
+
+def _simd_isa(lib: Any, suffix: str, simd: bool | str) -> str | None:
+    """Which build of the SIMD SGA kernel to call: the widest this CPU runs and the library has
+    (``simd=True``), the one named (one of :data:`SIMD_ISAS`), or none (``simd=False``: the
+    scalar kernel). A named build the CPU or the library lacks is a ValueError."""
+    if simd is False:
+        return None
+    if not hasattr(lib, f"sga_simd_crawler_run{suffix}"):  # built by a compiler without vector extensions
+        if simd is True:
+            return None
+        raise ValueError(f"Invalid simd value: {simd!r} (this kernel library has no SIMD kernel; use simd=False)")
+    isa_fn = getattr(lib, f"torchsga_simd_isa{suffix}")
+    isa_fn.restype = _I
+    runs = SIMD_ISAS[: int(isa_fn()) + 1]
+    available = [isa for isa in runs if isa == "generic" or hasattr(lib, f"sga_simd_crawler_run{suffix}_{isa}")]
+    if simd is True:
+        return available[-1]
+    if simd not in available:
+        raise ValueError(f"Invalid simd value: {simd!r} (expected True, False or one of {', '.join(available)}: "
+                         "the instruction sets this CPU runs and the kernel library was built for)")
+    return simd
+
+
 class _FusedCrawler:
     """What every fused kernel shares: the crawler's state, the per-trial random streams, the curve
     and logging accumulators. Subclasses add the learner's tensors (:meth:`_learner_args`)."""
@@ -174,7 +199,7 @@ class _FusedCrawler:
     supports_history = False
 
     def __init__(self, env: Any, learner: Any, *, threads: int | None = None, flush_denormals: bool = True,
-                 simd: bool = True) -> None:
+                 simd: bool | str = True) -> None:
         from envs import Crawler
         from envs.history import HistoryWindow
 
@@ -203,8 +228,17 @@ class _FusedCrawler:
             raise NotApplicable(_build.load_error or "the fused kernel could not be built")
         suffix = "_f32" if env.dtype == torch.float32 else "_f64"
         _check_struct_layouts(lib, suffix)
-        self.simd = bool(simd) and self.kind == "sga" and hasattr(lib, f"sga_simd_crawler_run{suffix}")
-        self._fn = getattr(lib, f"{self.kind}_simd_crawler_run{suffix}" if self.simd else f"{self.kind}_crawler_run{suffix}")
+        self.isa = _simd_isa(lib, suffix, simd) if self.kind == "sga" else None
+        self.simd = self.isa is not None
+        if self.simd:
+            variant = suffix + ("" if self.isa == "generic" else f"_{self.isa}")
+            self._fn = getattr(lib, f"sga_simd_crawler_run{variant}")
+            lanes = getattr(lib, f"sga_simd_lanes{variant}")
+            lanes.restype = _I
+            self.lanes = int(lanes())
+        else:
+            self._fn = getattr(lib, f"{self.kind}_crawler_run{suffix}")
+            self.lanes = 1
         self._fn.argtypes = _ARGTYPES[self.kind]
         self._fn.restype = _I if self.simd else None
         self.openmp = bool(getattr(lib, "torchsga_openmp", False))

@@ -310,6 +310,7 @@ typedef struct {
     curve_acc[i] = acc.cacc; log_acc[i] = acc.lacc;
 #define TRIAL_END TRIAL_STATE_END obs_write(p, o, cell, x0, x1);
 
+#ifndef SIMD_ONLY /* the scalar kernels and the layout export: only in the full build of each precision */
 /* SGA (Figure 8) with the paper's Bernoulli policy.
  *   W, D        [K, obs_dim, 2]  weights and traces (in place)
  *   reward_mean [K] running baseline (used if p->running_baseline); reward_count: earlier steps
@@ -383,6 +384,8 @@ void FN(sga_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
         FTZ_LEAVE()
     }
 }
+
+#endif /* SIMD_ONLY */
 
 /* ------------------------------------------------------------------------------------------------
  * The SIMD SGA kernel: LANES trials side by side, one per lane of GCC / clang vector types.
@@ -790,8 +793,25 @@ int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t 
     }
     return failed ? -1 : 0;
 }
+
+int64_t FN(sga_simd_lanes)(void) { return LANES; }
 #endif /* __GNUC__ */
 
+#ifndef SIMD_ONLY
+/* The widest SIMD build this CPU runs: 2 AVX-512 (F, DQ, VL, BW), 1 AVX2, 0 neither (or not x86 / GCC). */
+int64_t FN(torchsga_simd_isa)(void) {
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+    __builtin_cpu_init();
+    if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vl") &&
+        __builtin_cpu_supports("avx512bw"))
+        return 2;
+    if (__builtin_cpu_supports("avx2")) return 1;
+#endif
+    return 0;
+}
+#endif
+
+#ifndef SIMD_ONLY
 /* An action index from probabilities by inverse CDF: #{j : u >= p_0 + ... + p_j}, at most A - 1. */
 static inline int64_t inverse_cdf(const real *probs, int64_t A, real u) {
     real c = 0;
@@ -958,3 +978,5 @@ int64_t FN(torchsga_struct_layout)(const char *struct_name, int64_t *size, const
     }
     return n;
 }
+
+#endif /* SIMD_ONLY */
