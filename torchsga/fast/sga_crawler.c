@@ -50,6 +50,9 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+#ifdef _OPENMP
+#include <omp.h>
+#endif
 #if defined(__SSE__) || defined(__x86_64__)
 #include <xmmintrin.h>
 #define HAVE_MXCSR 1
@@ -610,8 +613,8 @@ static inline void vpose_at(vr t1, vr t2, vr *c1, vr *s1, vr *c12, vr *s12) {
     vsincos((t1 + t2) * DEG, s12, c12);
 }
 
-/* The SGA kernel (as sga_crawler_run) on groups of LANES trials. Returns 0, or -1 where the
- * lane buffers could not be allocated (nothing is changed then). */
+/* The SGA kernel (as sga_crawler_run) on groups of LANES trials, spread over threads. Returns 0,
+ * or -1 where the lane buffers could not be allocated (before anything is changed). */
 int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *W, real *D,
                                  real *reward_mean, int64_t reward_count, COMMON_ARGS) {
     COMMON_UNPACK
@@ -625,17 +628,22 @@ int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t 
     const real mlow = (real)p->motor_low, mspan = (real)(p->motor_high - p->motor_low);
     const real lo1 = (real)p->lo1, hi1 = (real)p->hi1, lo2 = (real)p->lo2, hi2 = (real)p->hi2;
     const real sd = (real)p->noise_std;
-    int64_t failed = 0;
-#pragma omp parallel num_threads(nthreads) if (nthreads > 1 && G >= 4) reduction(| : failed)
+    /* each thread's lane buffers, weights and traces [2X][LANES], allocated before anything changes */
+    const int parallel = nthreads > 1 && G >= 4;
+    const int64_t team = parallel ? nthreads : 1;
+    char *mem = (char *)malloc((size_t)team * (size_t)(2 * Q2) * sizeof(vr) + 64);
+    if (!mem) return -1;
+    vr *buffers = (vr *)(((uintptr_t)mem + 63) & ~(uintptr_t)63);  /* 64-byte aligned */
+#pragma omp parallel num_threads(nthreads) if (parallel)
     {
         FTZ_ENTER(p)
-        /* this thread's lane buffers: weights and traces [2X][LANES], 64-byte aligned */
-        char *mem = (char *)malloc((size_t)(2 * Q2) * sizeof(vr) + 64);
-        vr *wl = mem ? (vr *)(((uintptr_t)mem + 63) & ~(uintptr_t)63) : NULL, *dl = wl ? wl + Q2 : NULL;
-        if (!mem) failed = 1;
+#ifdef _OPENMP
+        vr *wl = buffers + (int64_t)omp_get_thread_num() * 2 * Q2, *dl = wl + Q2;
+#else
+        vr *wl = buffers, *dl = wl + Q2;
+#endif
 #pragma omp for schedule(static)
         for (int64_t g = 0; g < G; ++g) {
-            if (!mem) continue;
             const int64_t i0 = g * LANES, nl = K - i0 < LANES ? K - i0 : LANES;
             int64_t idx[LANES];  /* each lane's trial; lanes past K copy the group's first */
             for (int l = 0; l < LANES; ++l) idx[l] = i0 + (l < nl ? l : 0);
@@ -788,10 +796,10 @@ int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t 
                 else { o[0] = x0[l]; o[1] = x1[l]; o[2] = 1; }
             }
         }
-        free(mem);
         FTZ_LEAVE()
     }
-    return failed ? -1 : 0;
+    free(mem);
+    return 0;
 }
 
 int64_t FN(sga_simd_lanes)(void) { return LANES; }
