@@ -117,8 +117,13 @@ CASES = [("sga", 4, 1, 0.01), ("sga", 8, 1, "running"), ("sga", "continuous", 1,
          ("q", 4, 1, None), ("q", "continuous", 1, None), ("jsj", 3, 1, None), ("jsj", 8, 1, None)]
 
 
-@pytest.mark.parametrize("learner, observation, m, baseline", CASES)
-def test_fused_kernel_equals_the_librarys_learner_on_the_same_draws_in_float64(learner, observation, m, baseline):
+# SGA runs on the SIMD kernel (the default) and on the scalar one (simd=False)
+CASES_KERNELS = [(*case, True) for case in CASES] + [(*case, False) for case in CASES if case[0] == "sga"]
+
+
+@pytest.mark.parametrize("learner, observation, m, baseline, simd", CASES_KERNELS)
+def test_fused_kernel_equals_the_librarys_learner_on_the_same_draws_in_float64(learner, observation, m, baseline,
+                                                                                simd):
     """SGALearner / TabularQLearner / LinearQLearner / JSJLearner through their own act and learn,
     their action draws replayed from the kernel's draws, against the fused kernel: to 1e-9."""
     K, n = 12, 400
@@ -128,7 +133,8 @@ def test_fused_kernel_equals_the_librarys_learner_on_the_same_draws_in_float64(l
     before = _learned(l_g)
     driven, core = _core(env_g, draws)
     obs_g, rewards_g = _general_path(driven, l_g, o_g, draws)
-    engine = fused_engine(env_f, l_f)
+    engine = fused_engine(env_f, l_f, **({} if learner != "sga" else {"simd": simd}))
+    assert learner != "sga" or engine.simd == simd
     curve, log_acc = BinnedCurve(50, K), torch.zeros(K, dtype=F64)
     rewards_f = engine.advance(n, o_f, curve, log_acc, draws=draws, return_rewards=True)
     tol = dict(atol=1e-9, rtol=0)
@@ -159,7 +165,7 @@ def test_fused_kernel_equals_the_librarys_learner_on_the_same_draws_in_float64(l
     assert a.shape[0] == K
 
 
-def _float32_worst(learner, observation, m, baseline, *, wrong=1.0, K=12, n=400):
+def _float32_worst(learner, observation, m, baseline, *, wrong=1.0, K=12, n=400, simd=True):
     """Both paths in float32 on the same draws, one step at a time. Returns the largest
     |kernel - general| / bound over every learned quantity and the rewards, on the steps before
     each trial's first differing action, and the share of trial-steps compared.
@@ -194,7 +200,7 @@ def _float32_worst(learner, observation, m, baseline, *, wrong=1.0, K=12, n=400)
     draws = _draws(n, K, seed=5, dtype=torch.float32)
     driven, core = _core(env_g, draws)
     l_g.draws = _Replay(draws)
-    engine = fused_engine(env_f, l_f)
+    engine = fused_engine(env_f, l_f, **({} if learner != "sga" else {"simd": simd}))
     curve, log_acc = BinnedCurve(50, K), torch.zeros(K, dtype=F64)
     same = torch.ones(K, dtype=torch.bool)  # no differing action yet
     worst, compared = 0.0, 0
@@ -219,9 +225,10 @@ def _float32_worst(learner, observation, m, baseline, *, wrong=1.0, K=12, n=400)
     return worst, compared / (K * n)
 
 
-@pytest.mark.parametrize("learner, observation, m, baseline", CASES)
-def test_fused_kernel_equals_the_librarys_learner_in_float32_within_a_derived_bound(learner, observation, m, baseline):
-    worst, share = _float32_worst(learner, observation, m, baseline)
+@pytest.mark.parametrize("learner, observation, m, baseline, simd", CASES_KERNELS)
+def test_fused_kernel_equals_the_librarys_learner_in_float32_within_a_derived_bound(learner, observation, m, baseline,
+                                                                                   simd):
+    worst, share = _float32_worst(learner, observation, m, baseline, simd=simd)
     assert share > 0.5, "most trial-steps come before a differing action"
     assert worst <= 1.0, worst
 

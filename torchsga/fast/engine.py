@@ -228,6 +228,8 @@ class _FusedCrawler:
             raise NotApplicable(_build.load_error or "the fused kernel could not be built")
         suffix = "_f32" if env.dtype == torch.float32 else "_f64"
         _check_struct_layouts(lib, suffix)
+        if self.kind != "sga" and simd is not True and simd is not False:
+            raise ValueError(f"Invalid simd value: {simd!r} (expected True or False: only the SGA kernel has SIMD builds)")
         self.isa = _simd_isa(lib, suffix, simd) if self.kind == "sga" else None
         self.simd = self.isa is not None
         if self.simd:
@@ -336,6 +338,14 @@ class FusedSGACrawler(_FusedCrawler):
         env: an :class:`envs.Crawler` (after ``reset``), ``max_steps=None``.
         learner: an :class:`~torchsga.learners.SGALearner` built by ``SGALearner.bernoulli``.
         threads: OpenMP threads (default ``torch.get_num_threads()``).
+        simd: ``True`` (default): the SIMD kernel, several trials per vector register, in the widest
+            build this CPU runs (``"avx512"``, ``"avx2"`` or ``"generic"``; :attr:`isa`, with
+            :attr:`lanes` trials per group); a name: that build; ``False``: the scalar kernel.
+            Every build gives the same bits (tests/test_fast_simd.py), and a trial's numbers
+            depend on its own stream only, never on K or on the lane it lands in. The scalar
+            kernel draws the same random numbers but computes exp, log, sin and cos with libm,
+            so its runs differ from the SIMD kernel's in the last bits (and a trajectory may then
+            part).
         flush_denormals: run the kernel with flush-to-zero / denormals-are-zero (x86 MXCSR, set on
             entry and restored on exit, so nothing outside the call changes). Traces of cells left
             unvisited decay geometrically into float32 subnormals after about 830 steps, which

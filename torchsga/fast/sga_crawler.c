@@ -1,7 +1,10 @@
 /* The fused fast path: crawler model v1 + the paper's SGA agent, many steps per call.
  *
  * Every trial is independent, so each trial runs all n steps in an inner loop with its weights,
- * traces and state in cache; trials are spread over threads with OpenMP. The arithmetic is the
+ * traces and state in cache; trials are spread over threads with OpenMP. SGA runs on the SIMD
+ * kernel (sga_simd_crawler_run, below: LANES trials side by side in vector lanes, each lane doing
+ * the scalar kernel's arithmetic), built again for AVX2 and AVX-512 by _build.py; the scalar
+ * sga_crawler_run stays for simd=False and for compilers without GCC vector extensions. The arithmetic is the
  * general path's (envs/_crawler_core.py, torchsga.optim.SGAOptimizer with the closed-form
  * eligibility e_ij = x_i (y_j - f_j)); random numbers come from a per-trial xoshiro256++
  * stream, or from caller-supplied draws (tests compare both paths on the same draws).
