@@ -24,11 +24,12 @@ __all__ = ["load", "cache_dir", "BuildError"]
 
 SOURCE = Path(__file__).with_name("sga_crawler.c")
 BASE_FLAGS = ["-O3", "-std=c99", "-fPIC", "-shared", "-ffp-contract=off", "-fno-math-errno"]
-VARIANTS = {"f32": ["-DREAL=float", "-DREAL_BITS=32", "-DSUFFIX=_f32", "-DLANES=8"],
-            "f64": ["-DREAL=double", "-DREAL_BITS=64", "-DSUFFIX=_f64", "-DLANES=4"]}
+VARIANTS = {"f32": ["-DREAL=float", "-DREAL_BITS=32", "-DSUFFIX=_f32", "-DLANES=4"],
+            "f64": ["-DREAL=double", "-DREAL_BITS=64", "-DSUFFIX=_f64", "-DLANES=2"]}
 #: The SIMD SGA kernel again for wider x86 instruction sets (only it: -DSIMD_ONLY), as
-#: sga_simd_crawler_run_f32_avx2 etc.; engine.py takes the widest the CPU runs. Lane counts chosen
-#: by measurement on an AVX-512 Xeon (one xoshiro state word per lane in one register is best).
+#: sga_simd_crawler_run_f32_avx2 etc.; engine.py takes the widest the CPU runs. Lane counts (LANES
+#: above: the compiler's default target, SSE2 on x86-64) chosen by measurement on an AVX-512 Xeon:
+#: best where a lane's xoshiro state word sits in one or two registers.
 #: Results do not depend on the choice: lanes never mix and nothing is fused (-ffp-contract=off).
 SIMD_ISAS = {"avx2": (["-mavx2"], {"f32": 8, "f64": 4}),
              "avx512": (["-mavx512f", "-mavx512dq", "-mavx512vl", "-mavx512bw"], {"f32": 16, "f64": 8})}
