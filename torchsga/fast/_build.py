@@ -1,7 +1,9 @@
 """Compile and load the fused C kernel (sga_crawler.c) with the system C compiler, once per machine.
 
 The shared library is cached under ``$TORCHSGA_CACHE`` (default ``~/.cache/torchsga``), keyed by a
-hash of the source, the flags and the platform; a compile takes about a second. Where no compiler
+hash of the source, the flags and the platform. A compile builds six objects (two precisions,
+each for the default target and, on x86, AVX2 and AVX-512): about 20 s on this 2-core machine
+under load, against 8 s for the two objects before the SIMD builds. Where no compiler
 works, :func:`load` returns ``None`` and the runner falls back to the general path. The engine
 checks its ctypes structs against the layout the library exports (``torchsga_struct_layout_f32/_f64``).
 """
