@@ -6,8 +6,14 @@
 very tensors the general path uses (policy weights, optimizer traces and running baseline, env
 state), so checkpoints, metrics and TensorBoard work unchanged. It computes what the general
 path computes (tested on identical draws), but draws its random numbers from per-trial
-xoshiro256++ streams seeded from the learner's generator, so its runs are reproducible and
+xoshiro256++ streams seeded from the learner's per-trial streams (trial k's from ``(seed, first
+index + k)`` alone, :meth:`~torchsga._primitives.TrialStreams.row_seeds`), so its runs are reproducible and
 resumable for a seed without being bit-identical to the general path's.
+
+The learners' hyperparameters reach the kernels per trial: each a number or a ``[K]`` tensor on the
+Python side (``SGAOptimizer``'s lr, gamma and constant baseline; Q-learning's alpha, gamma and
+``BoltzmannSchedule`` numerator; JSJ's gamma_t and increment), always a ``[K]`` float64 array
+(``Common.hp_*``) on the C side, so a sweep of settings runs as one batch.
 
 The kernel's argument structs are mirrored here in ctypes (:class:`_Params`, :class:`_Common`);
 on first use of each kernel variant the mirrors are compared with the layout the compiled kernel
@@ -46,24 +52,20 @@ class _Params(ctypes.Structure):
 
 _P = ctypes.c_void_p
 _I = ctypes.c_int64
-#: the per-trial hyperparameters at the end of ``Common``, each a [K] float64 array (NULL where unused)
-_HYPER = ("hp_lr", "hp_gamma", "hp_baseline", "hp_q_alpha", "hp_q_gamma", "hp_temp_numerator", "hp_gamma_t",
-          "hp_increment")
 
 
-def _per_trial(value: Any, K: int) -> Tensor:
-    """A hyperparameter (a number, or a [K] tensor) as a contiguous [K] float64 tensor for the kernel."""
-    if isinstance(value, Tensor):
-        return value.detach().to("cpu", torch.float64).expand(K).contiguous()
-    return torch.full((K,), float(value), dtype=torch.float64)
+#: the per-trial hyperparameter arrays of ``Common`` ([K] float64 each), in the struct's order
+HYPERPARAMETERS = ("lr", "gamma", "baseline", "q_alpha", "q_gamma", "temp_numerator", "gamma_t", "increment")
 
 
 class _Common(ctypes.Structure):
-    """The arguments every kernel shares (sga_crawler.c's ``Common``), passed by pointer."""
+    """The arguments every kernel shares (sga_crawler.c's ``Common``), passed by pointer; ``hp_*``
+    point to ``[K]`` float64 arrays, trial ``i``'s hyperparameters at entry ``i`` (or NULL where the
+    kernel reads none)."""
 
     _fields_ = [(name, _P) for name in ("theta", "body_x", "env_steps", "obs", "rng", "draws", "curve_acc")] + [
         ("curve_count", _I), ("bin_size", _I)] + [(name, _P) for name in ("bins_out", "log_acc", "rewards")] + [
-        (name, _P) for name in _HYPER]
+        (f"hp_{name}", _P) for name in HYPERPARAMETERS]
 
 
 class StructLayoutError(NotApplicable):
@@ -248,7 +250,7 @@ class _FusedCrawler:
         self.threads = threads
         self.flush_denormals = flush_denormals
         K = learner.n_trials
-        seeds = torch.randint(-(2**63), 2**63 - 1, (K,), generator=learner.generator, dtype=torch.int64)
+        seeds = learner.streams.row_seeds()  # trial k's stream: fixed by (seed, its global index) alone
         self.rng = torch.from_numpy(_splitmix64(seeds.numpy().view(np.uint64), 4).view(np.int64)).contiguous()
 
     def _check_learner(self, env: Any, learner: Any) -> None:
@@ -273,9 +275,23 @@ class _FusedCrawler:
         return {}
 
     def _hyperparameters(self) -> dict[str, Any]:
-        """The learner's per-trial hyperparameters by their ``Common`` name (``_HYPER``, without
-        ``hp_``): numbers or [K] tensors."""
+        """The learner's settings the kernel reads per trial, by :data:`HYPERPARAMETERS` name: each a
+        number (for every trial) or a ``[K]`` tensor."""
         return {}
+
+    def _hyperparameter_arrays(self) -> dict[str, Tensor]:
+        """:meth:`_hyperparameters` as ``[K]`` contiguous float64 CPU tensors (numbers expanded)."""
+        K = self.learner.n_trials
+        out = {}
+        for name, value in self._hyperparameters().items():
+            if isinstance(value, Tensor):
+                if value.shape != (K,):
+                    raise ValueError(f"Invalid {name}: a tensor of shape {tuple(value.shape)} for {K} trials "
+                                     f"(expected a number or a [{K}] tensor)")
+                out[name] = value.detach().to(device="cpu", dtype=torch.float64).contiguous()
+            else:
+                out[name] = torch.full((K,), float(value), dtype=torch.float64)
+        return out
 
     def advance(self, n: int, obs: Tensor, curve: Any, log_acc: Tensor, *, draws: Tensor | None = None,
                 return_rewards: bool = False) -> Tensor | None:
@@ -302,14 +318,14 @@ class _FusedCrawler:
         bins = torch.empty(max(nbins, 1), K, dtype=torch.float64)
         rewards = torch.empty(n, K, dtype=dtype) if return_rewards else None
         params = self._params()
-        hyper = {f"hp_{name}": _per_trial(value, K) for name, value in self._hyperparameters().items()}
+        hyper = self._hyperparameter_arrays()  # kept alive until the call returns
         threads = self.threads or torch.get_num_threads()
         ptr = lambda t: None if t is None else t.data_ptr()  # noqa: E731
         common = _Common(theta=ptr(st.theta), body_x=ptr(st.body_x), env_steps=ptr(st.steps), obs=ptr(obs),
                          rng=ptr(self.rng), draws=ptr(draws), curve_acc=ptr(curve.accumulator),
                          curve_count=curve.pending_count,
                          bin_size=curve.bin_size, bins_out=ptr(bins), log_acc=ptr(log_acc), rewards=ptr(rewards),
-                         **{name: ptr(t) for name, t in hyper.items()})
+                         **{f"hp_{name}": ptr(hyper.get(name)) for name in HYPERPARAMETERS})
         with torch.no_grad():
             status = self._fn(ctypes.byref(params), K, n, threads,
                               *[ptr(a) if isinstance(a, Tensor) else a for a in head], ctypes.byref(common))
@@ -371,16 +387,13 @@ class FusedSGACrawler(_FusedCrawler):
         if policy.weight.dtype != env.dtype or policy.weight.shape[1] != env.obs_dim:
             raise NotApplicable("env and policy disagree on dtype or observation size")
 
-    def _running(self) -> bool:
-        baseline = self.learner.optimizer.param_groups[0]["baseline"]
-        return isinstance(baseline, str) and baseline == "running"
-
     def _learner_params(self) -> dict[str, Any]:
-        return dict(running_baseline=int(self._running()))
+        return dict(running_baseline=int(isinstance(self.learner.optimizer.param_groups[0]["baseline"], str)))
 
     def _hyperparameters(self) -> dict[str, Any]:
         group = self.learner.optimizer.param_groups[0]
-        return dict(lr=group["lr"], gamma=group["gamma"], baseline=0.0 if self._running() else group["baseline"])
+        baseline = group["baseline"]
+        return dict(lr=group["lr"], gamma=group["gamma"], baseline=0.0 if isinstance(baseline, str) else baseline)
 
     def _learner_args(self, n: int) -> tuple[list[Any], list[Tensor]]:
         weight = self.learner.policy.weight
@@ -408,8 +421,7 @@ class FusedQCrawler(_FusedCrawler):
             raise NotApplicable("the fast path needs 4 actions and the env's observation size and dtype")
 
     def _learner_params(self) -> dict[str, Any]:
-        L = self.learner
-        return dict(temp_offset=L.temperature.offset, n_actions=L.n_actions)
+        return dict(temp_offset=self.learner.temperature.offset, n_actions=self.learner.n_actions)
 
     def _hyperparameters(self) -> dict[str, Any]:
         L = self.learner

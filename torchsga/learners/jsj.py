@@ -3,15 +3,15 @@ r"""The JSJ method: Monte-Carlo policy evaluation and incremental policy improve
 
 from __future__ import annotations
 
-import math
 import numbers
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from torchsga._primitives import DrawSource, categorical_sample, is_real
-from torchsga.learners.base import Learner, check_draws, make_generator
+from torchsga._per_agent import PerAgent, check_per_agent, finite, per_agent
+from torchsga._primitives import DrawSource, categorical_sample
+from torchsga.learners.base import Learner, check_draws, make_streams
 from torchsga.learners.qlearning import _check_per_trial, one_hot_index
 
 __all__ = ["JSJLearner"]
@@ -72,11 +72,16 @@ class JSJLearner(Learner):
         obs_dim: number of cells ``X``.
         n_trials: ``K``.
         n_actions: ``A`` (4: the crawler's ``(y1, y2)`` pairs, ``a = 2 y1 + y2``).
-        gamma_t: the trace discount :math:`\gamma_t`, fixed, in ``[0, 1]`` (the paper's 0.95).
-        increment: added to the best action's weight each step, a finite number > 0 (0.005).
-        seed: seeds the learner's own generator (action draws); ``None`` draws fresh entropy.
+        gamma_t: the trace discount :math:`\gamma_t`, fixed, in ``[0, 1]`` (the paper's 0.95), or a
+            ``[K]`` tensor of them, one per trial (on the estimates' device; trial ``k`` uses
+            ``gamma_t[k]``, with the bits a run with the number ``gamma_t[k]`` gives).
+        increment: added to the best action's weight each step, a finite number > 0 (0.005), or a
+            ``[K]`` tensor of them, as ``gamma_t``.
+        seed: seeds the learner's per-trial streams (action draws); ``None`` draws fresh entropy.
+        first_index: the global index of trial 0 (its stream is that index's, see
+            :class:`~torchsga._primitives.TrialStreams`).
         device, dtype: of the estimates (default CPU and the default dtype).
-        draws: ``None``, or a draw source that replaces the generator for the action draws
+        draws: ``None``, or a draw source that replaces the streams for the action draws
             (:class:`~torchsga.learners.Learner`).
 
     Notes (choices the paper leaves open):
@@ -104,24 +109,24 @@ class JSJLearner(Learner):
     name = "jsj"
 
     def __init__(
-        self, obs_dim: int, n_trials: int, *, n_actions: int = 4, gamma_t: float = 0.95, increment: float = 0.005,
+        self, obs_dim: int, n_trials: int, *, n_actions: int = 4, gamma_t: PerAgent = 0.95, increment: PerAgent = 0.005,
         seed: int | None = None, device: torch.device | str | None = None, dtype: torch.dtype | None = None,
-        draws: DrawSource | None = None,
+        draws: DrawSource | None = None, first_index: int = 0,
     ) -> None:
         for arg, x in (("obs_dim", obs_dim), ("n_trials", n_trials), ("n_actions", n_actions)):
             if not isinstance(x, numbers.Integral) or isinstance(x, bool) or x < 1:
                 raise ValueError(f"Invalid {arg} value: {x!r} (expected an int >= 1) for JSJLearner")
-        if not is_real(gamma_t) or not 0.0 <= gamma_t <= 1.0:
-            raise ValueError(f"Invalid gamma_t value: {gamma_t!r} (expected a number in [0, 1])")
-        if not is_real(increment) or not math.isfinite(increment) or increment <= 0:
-            raise ValueError(f"Invalid increment value: {increment!r} (expected a finite number > 0)")
+        per_trial = dict(n=int(n_trials), device=torch.empty(0, device=device).device, what="trial")
+        gamma_t = check_per_agent("gamma_t", gamma_t, lambda v: (v >= 0) & (v <= 1), "a number in [0, 1]", **per_trial)
+        increment = check_per_agent("increment", increment, lambda v: finite(v) & (v > 0), "a finite number > 0",
+                                    **per_trial)
         dtype = torch.get_default_dtype() if dtype is None else dtype
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"Invalid dtype value: {dtype!r} (expected a floating dtype)")
         K, X, A = int(n_trials), int(obs_dim), int(n_actions)
         self.obs_dim, self.n_trials, self.n_actions = X, K, A
-        self.gamma_t, self.increment = float(gamma_t), float(increment)
-        self.generator = make_generator(seed, device)
+        self.gamma_t, self.increment = (x if isinstance(x, Tensor) else float(x) for x in (gamma_t, increment))
+        self.streams = make_streams(seed, K, first_index, dtype=dtype, device=device)
         self.draws = check_draws(draws, "JSJLearner")
         kw = dict(device=device, dtype=dtype)
         self.k_xa = torch.zeros(K, X, A, device=device, dtype=torch.long)
@@ -132,7 +137,7 @@ class JSJLearner(Learner):
         self.v = torch.zeros(K, X, **kw)
         self.weights = torch.full((K, X, A), 1.0 / A, **kw)
         self.reward_mean = torch.zeros(K, **kw)
-        self._increment = torch.full((K, 1), self.increment, **kw)
+        self._increment = torch.as_tensor(self.increment, **kw).expand(K).reshape(K, 1).clone()
         self.step = 0
         self._rows = torch.arange(K, device=self.q.device)
         self._row_offset = self._rows * X  # row k * X + X_t of the [K * X, A] views
@@ -191,14 +196,15 @@ class JSJLearner(Learner):
         self._last = None
 
     @staticmethod
-    def _evaluate(k: Tensor, beta: Tensor, est: Tensor, i: Tensor, delta: Tensor, gamma: float) -> None:
-        """The two branches on ``[K, N]`` tensors, in place; ``i`` ``[K, 1]`` the visited entry."""
+    def _evaluate(k: Tensor, beta: Tensor, est: Tensor, i: Tensor, delta: Tensor, gamma: PerAgent) -> None:
+        """The two branches on ``[K, N]`` tensors, in place; ``i`` ``[K, 1]`` the visited entry;
+        ``gamma`` a number or ``[K]``."""
         k.scatter_add_(1, i, torch.ones_like(i))
         c = k.gather(1, i).to(beta.dtype).reciprocal_()  # 1 / k_t at the visited entry
         keep = 1.0 - c  # 1 - 1/k_t
         est_prev = est.gather(1, i)
         # every other entry: beta = gamma beta_prev; est = est_prev + beta (r - rbar)
-        beta.mul_(gamma)
+        beta.mul_(per_agent(gamma, beta))
         est.addcmul_(beta, delta)
         # the visited entry: beta = (1 - 1/k) (gamma beta_prev) + 1/k; est = (1 - 1/k) est_prev + beta (r - rbar)
         beta_vis = beta.gather(1, i).mul_(keep).add_(c)
@@ -221,7 +227,7 @@ class JSJLearner(Learner):
     def state_dict(self) -> dict[str, Any]:
         state: dict[str, Any] = {key: getattr(self, key).clone() for key in _STATE_KEYS}
         state["step"] = self.step
-        state["generator"] = self.generator.get_state()
+        state["streams"] = self.streams.state_dict()
         if self._last is not None:  # a checkpoint taken between act and learn
             state["last_obs_index"], state["last_action"] = (t.clone() for t in self._last)
         return state
@@ -237,7 +243,7 @@ class JSJLearner(Learner):
         for key in _STATE_KEYS:
             getattr(self, key).copy_(state[key])
         self.step = int(state["step"])
-        self.generator.set_state(state["generator"])
+        self.streams.load_state_dict(state["streams"])
         self._last = None
         if "last_action" in state:
             self._last = (state["last_obs_index"].to(self.q.device), state["last_action"].to(self.q.device))
