@@ -166,6 +166,31 @@ def _splitmix64(seeds: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
+SIMD_ISAS = ("generic", "avx2", "avx512")  # narrowest first; "generic": the compiler's default target
+
+
+def _simd_isa(lib: Any, suffix: str, simd: bool | str) -> str | None:
+    """Which build of the SIMD SGA kernel to call: the widest this CPU runs and the library has
+    (``simd=True``), the one named (one of :data:`SIMD_ISAS`), or none (``simd=False``: the
+    scalar kernel). A named build the CPU or the library lacks is a ValueError."""
+    if simd is False:
+        return None
+    if not hasattr(lib, f"sga_simd_crawler_run{suffix}"):  # built by a compiler without vector extensions
+        if simd is True:
+            return None
+        raise ValueError(f"Invalid simd value: {simd!r} (this kernel library has no SIMD kernel; use simd=False)")
+    isa_fn = getattr(lib, f"torchsga_simd_isa{suffix}")
+    isa_fn.restype = _I
+    runs = SIMD_ISAS[: int(isa_fn()) + 1]
+    available = [isa for isa in runs if isa == "generic" or hasattr(lib, f"sga_simd_crawler_run{suffix}_{isa}")]
+    if simd is True:
+        return available[-1]
+    if simd not in available:
+        raise ValueError(f"Invalid simd value: {simd!r} (expected True, False or one of {', '.join(available)}: "
+                         "the instruction sets this CPU runs and the kernel library was built for)")
+    return simd
+
+
 class _FusedCrawler:
     """What every fused kernel shares: the crawler's state, the per-trial random streams, the curve
     and logging accumulators. Subclasses add the learner's tensors (:meth:`_learner_args`)."""
@@ -175,7 +200,8 @@ class _FusedCrawler:
     #: history windows (envs.history.HistoryWindow of cells) this kernel runs
     supports_history = False
 
-    def __init__(self, env: Any, learner: Any, *, threads: int | None = None, flush_denormals: bool = True) -> None:
+    def __init__(self, env: Any, learner: Any, *, threads: int | None = None, flush_denormals: bool = True,
+                 simd: bool | str = True) -> None:
         from envs import Crawler
         from envs.history import HistoryWindow
 
@@ -204,9 +230,21 @@ class _FusedCrawler:
             raise NotApplicable(_build.load_error or "the fused kernel could not be built")
         suffix = "_f32" if env.dtype == torch.float32 else "_f64"
         _check_struct_layouts(lib, suffix)
-        self._fn = getattr(lib, f"{self.kind}_crawler_run{suffix}")
+        if self.kind != "sga" and simd is not True and simd is not False:
+            raise ValueError(f"Invalid simd value: {simd!r} (expected True or False: only the SGA kernel has SIMD builds)")
+        self.isa = _simd_isa(lib, suffix, simd) if self.kind == "sga" else None
+        self.simd = self.isa is not None
+        if self.simd:
+            variant = suffix + ("" if self.isa == "generic" else f"_{self.isa}")
+            self._fn = getattr(lib, f"sga_simd_crawler_run{variant}")
+            lanes = getattr(lib, f"sga_simd_lanes{variant}")
+            lanes.restype = _I
+            self.lanes = int(lanes())
+        else:
+            self._fn = getattr(lib, f"{self.kind}_crawler_run{suffix}")
+            self.lanes = 1
         self._fn.argtypes = _ARGTYPES[self.kind]
-        self._fn.restype = None
+        self._fn.restype = _I if self.simd else None
         self.openmp = bool(getattr(lib, "torchsga_openmp", False))
         self.env, self.learner = env, learner
         self.threads = threads
@@ -289,8 +327,10 @@ class _FusedCrawler:
                          bin_size=curve.bin_size, bins_out=ptr(bins), log_acc=ptr(log_acc), rewards=ptr(rewards),
                          **{f"hp_{name}": ptr(hyper.get(name)) for name in HYPERPARAMETERS})
         with torch.no_grad():
-            self._fn(ctypes.byref(params), K, n, threads, *[ptr(a) if isinstance(a, Tensor) else a for a in head],
-                     ctypes.byref(common))
+            status = self._fn(ctypes.byref(params), K, n, threads,
+                              *[ptr(a) if isinstance(a, Tensor) else a for a in head], ctypes.byref(common))
+        if status:  # the SIMD kernel changes nothing when it cannot allocate its lane buffers
+            raise MemoryError(f"the fused SIMD kernel could not allocate its buffers for obs_dim {self.env.obs_dim}")
         self.learner.after_external_steps(n)
         if self.window is not None:  # the kernel wrote the window; the caller's tensor (which may be the
             caller_obs.copy_(obs.view(K, -1))  # window's own view, a harmless self-copy) gets the new observation
@@ -314,6 +354,14 @@ class FusedSGACrawler(_FusedCrawler):
         env: an :class:`envs.Crawler` (after ``reset``), ``max_steps=None``.
         learner: an :class:`~torchsga.learners.SGALearner` built by ``SGALearner.bernoulli``.
         threads: OpenMP threads (default ``torch.get_num_threads()``).
+        simd: ``True`` (default): the SIMD kernel, several trials per vector register, in the widest
+            build this CPU runs (``"avx512"``, ``"avx2"`` or ``"generic"``; :attr:`isa`, with
+            :attr:`lanes` trials per group); a name: that build; ``False``: the scalar kernel.
+            Every build gives the same bits (tests/test_fast_simd.py), and a trial's numbers
+            depend on its own stream only, never on K or on the lane it lands in. The scalar
+            kernel draws the same random numbers but computes exp, log, sin and cos with libm,
+            so its runs differ from the SIMD kernel's in the last bits (and a trajectory may then
+            part).
         flush_denormals: run the kernel with flush-to-zero / denormals-are-zero (x86 MXCSR, set on
             entry and restored on exit, so nothing outside the call changes). Traces of cells left
             unvisited decay geometrically into float32 subnormals after about 830 steps, which
