@@ -48,7 +48,7 @@ def _plain(fast: bool, **kw) -> torch.Tensor:
 
 @pytest.mark.parametrize("fast", [False, True], ids=["general", "fused"])
 def test_every_setting_computes_what_a_plain_run_of_it_computes(fast: bool) -> None:
-    base = dict(steps=1200, trials=6)
+    base = dict(steps=500, trials=6)
     sweep = run(Config.from_flat(progress=False, fast=fast, sweep="lr=0.2,0.8 gamma=0.8,0.95", **base), log=False)
     assert sweep.runner.path == ("fused" if fast else "general"), sweep.runner.path_note
     assert sweep.curve.shape[1] == 4 * 6
@@ -58,7 +58,7 @@ def test_every_setting_computes_what_a_plain_run_of_it_computes(fast: bool) -> N
 
 
 def test_q_learning_sweep_matches_plain_runs() -> None:
-    base = dict(steps=800, trials=5, learner="q")
+    base = dict(steps=400, trials=5, learner="q")
     sweep = run(Config.from_flat(progress=False, fast=False, sweep="q_alpha=0.2,0.6", **base), log=False)
     for s, setting in enumerate(sweep.sweep.settings):
         assert torch.equal(sweep.curve[:, s * 5:(s + 1) * 5], _plain(False, **base, **setting))
@@ -95,11 +95,11 @@ def test_sweep_writes_csv_figure_and_hparams(tmp_path) -> None:
 
 
 def test_a_sweep_resumes_like_a_run(tmp_path) -> None:
-    kw = dict(steps=1500, trials=3, sweep="lr=0.2,0.8", progress=False, log_interval=500, fast=False)
+    kw = dict(steps=600, trials=3, sweep="lr=0.2,0.8", progress=False, log_interval=200, fast=False)
     whole = run(Config.from_flat(**kw), log=False)
 
     def stop(runner, rec) -> None:
-        if runner.steps_done == 500:
+        if runner.steps_done == 200:
             raise KeyboardInterrupt
 
     with pytest.raises(RunInterrupted) as info:

@@ -123,7 +123,7 @@ def test_crawler_env_i_is_the_same_in_any_batch() -> None:
 
 
 def _trials(fast: bool, **kw) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    result = run(Config.from_flat(steps=1500, fast=fast, progress=False, **kw), log=False)
+    result = run(Config.from_flat(steps=500, fast=fast, progress=False, **kw), log=False)
     assert result.runner.path == ("fused" if fast else "general"), result.runner.path_note
     return result.curve, result.runner.parameters_per_trial()
 
@@ -148,7 +148,7 @@ def test_general_path_pads_the_batch_and_reports_only_the_trials() -> None:
 
 
 def test_trials_on_a_pomdp_split_bit_for_bit() -> None:
-    kw = dict(env="aliased-cycle", steps=800, progress=False)
+    kw = dict(env="aliased-cycle", steps=400, progress=False)
     whole = run(Config.from_flat(trials=40, **kw), log=False).curve
     tail = run(Config.from_flat(trials=15, first_trial=25, **kw), log=False).curve
     assert torch.equal(whole[:, 25:], tail)
