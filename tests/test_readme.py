@@ -43,9 +43,10 @@ def test_ci_runs_the_readme_test_command():
 def test_readme_paper_summary_matches_the_committed_report():
     readme = (ROOT / "README.md").read_text()
     report = (ROOT / "reports" / "paper" / "REPORT.md").read_text()
-    verdicts = re.findall(r"\*\*(holds|does not hold|inconclusive)\*\* \|$", report, flags=re.M)
+    claims = report.split("## The paper's claims")[1].split("\n## ")[0]  # not the tuned comparison's verdicts
+    verdicts = re.findall(r"\*\*(holds|does not hold|inconclusive)\*\* \|$", claims, flags=re.M)
     assert len(verdicts) == 10
-    m = re.search(r"(\w+) hold, (\w+) are inconclusive and (\w+) does not hold", readme)
+    m = re.search(r"(\w+) hold, (\w+) (?:are|is) inconclusive and (\w+) (?:does|do) not hold", readme)
     words = {"one": 1, "two": 2, "three": 3, "four": 4, "five": 5, "six": 6, "seven": 7, "eight": 8}
     assert m and [words[w] for w in m.groups()] == [verdicts.count(v) for v in ("holds", "inconclusive", "does not hold")]
     wall = re.search(r"Wall time of the whole experiment: ([0-9.]+) s", report).group(1)
