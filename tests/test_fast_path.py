@@ -3,6 +3,8 @@
 import pytest
 import torch
 
+from _helpers import ReplayPolicyUniforms
+
 from envs import Crawler
 from envs._crawler_core import env_step
 from torchsga._primitives import index_to_bits
@@ -20,23 +22,6 @@ def _draws(n, K, seed, dtype=F64):
     u = torch.rand(n, K, 4, generator=g, dtype=dtype)
     z = torch.randn(n, K, 2, generator=g, dtype=dtype)
     return torch.cat([u, z], dim=-1)  # policy u1, u2, motor u1, u2, sensor z1, z2
-
-
-class _Replay:
-    """A draw source (torchsga._primitives.DrawSource) for the library's own learners: step t's
-    policy uniforms of the fused kernel's draws [n, K, 6], columns 0..w-1 for a [K, w] request
-    (SGA asks for u1, u2; Q-learning and JSJ for u1, as the kernel reads them)."""
-
-    def __init__(self, draws):
-        self.draws, self.t = draws, 0
-
-    def uniform(self, shape):
-        u = self.draws[self.t, :, : shape[-1]]
-        self.t += 1
-        return u.reshape(shape)
-
-    def normal(self, shape):
-        raise AssertionError("the learners draw no normals")
 
 
 class _CoreCrawler:
@@ -58,7 +43,7 @@ def _general_path(env, learner, obs, draws, steps=None):
     """The library's own learner (act / learn, its action draws replayed from ``draws``) on the
     crawler's core fed the same draws; ``env`` is a _CoreCrawler or a HistoryWindow around one.
     Returns the last observation and the rewards [steps, K]."""
-    learner.draws = _Replay(draws)
+    learner.draws = ReplayPolicyUniforms(draws)
     rewards = []
     for _ in range(draws.shape[0] if steps is None else steps):
         action = learner.act(obs)
@@ -159,7 +144,7 @@ def test_fused_kernel_equals_the_librarys_learner_on_the_same_draws_in_float64(l
     assert torch.allclose(bins, rewards_g.view(n // 50, 50, K).mean(1), atol=1e-9)
     assert torch.allclose(log_acc, rewards_g.sum(0), atol=1e-9)
     # the learner goes on through its general act / learn from the state the kernel left
-    l_f.draws = _Replay(draws)
+    l_f.draws = ReplayPolicyUniforms(draws)
     a = l_f.act(o_f)
     l_f.learn(torch.zeros(K, dtype=F64), o_f)
     assert a.shape[0] == K
@@ -199,7 +184,7 @@ def _float32_worst(learner, observation, m, baseline, *, wrong=1.0, K=12, n=400,
     S, X = p.substeps, abs(p.joint_x) + p.upper_arm + p.forearm
     draws = _draws(n, K, seed=5, dtype=torch.float32)
     driven, core = _core(env_g, draws)
-    l_g.draws = _Replay(draws)
+    l_g.draws = ReplayPolicyUniforms(draws)
     engine = fused_engine(env_f, l_f, **({} if learner != "sga" else {"simd": simd}))
     curve, log_acc = BinnedCurve(50, K), torch.zeros(K, dtype=F64)
     same = torch.ones(K, dtype=torch.bool)  # no differing action yet

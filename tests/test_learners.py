@@ -6,6 +6,8 @@ import math
 import pytest
 import torch
 
+from _helpers import same_state
+
 from envs.pomdp import POMDPEnv, two_state_switch
 from torchsga import CategoricalPolicy, SGAOptimizer
 from torchsga.learners import JSJLearner, Learner, LinearQLearner, SGALearner, TabularQLearner
@@ -219,18 +221,9 @@ def test_a_draw_source_replaces_the_streams_for_actions_and_bad_ones_are_refused
         assert torch.equal(a_low, torch.ones(3, 2, dtype=F64)) and torch.equal(a_high, torch.zeros(3, 2, dtype=F64))
     else:
         assert a_low.tolist() == [0, 0, 0] and a_high.tolist() == [3, 3, 3]
-    assert _same_state(low.streams.state_dict(), state)
+    assert same_state(low.streams.state_dict(), state)
     plain = make(None)
     assert low.randomness is low.draws and plain.randomness is plain.streams
     assert not any(isinstance(v, _Constant) for v in low.state_dict().values())
     with pytest.raises(TypeError, match=r"Invalid draws value for .*: 3 \(expected None or an object with uniform"):
         make(3)
-
-
-def _same_state(a, b) -> bool:
-    """Two nested state dicts (tensors, numbers, dicts) hold equal values."""
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(_same_state(a[k], b[k]) for k in a)
-    if isinstance(a, torch.Tensor):
-        return torch.equal(a, b)
-    return a == b

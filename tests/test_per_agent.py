@@ -12,6 +12,8 @@ import io
 import pytest
 import torch
 
+from _helpers import ReplayPolicyUniforms
+
 from torchsga import BernoulliPolicy, SGAOptimizer, sga
 from torchsga.learners import BoltzmannSchedule, JSJLearner, LinearQLearner, TabularQLearner
 
@@ -428,21 +430,6 @@ def test_fused_kernels_per_trial_settings_equal_scalar_runs_bit_for_bit(case, ob
     assert not torch.equal(scalar[0][first][1], batched[first][1]), "the settings matter"
 
 
-class _PolicyUniforms:
-    """Step t's policy uniforms (columns 0..w-1) of the kernel's draws [n, K, 6], for a [K, w] request."""
-
-    def __init__(self, draws):
-        self.draws, self.t = draws, 0
-
-    def uniform(self, shape):
-        u = self.draws[self.t, :, : shape[-1]]
-        self.t += 1
-        return u.reshape(shape)
-
-    def normal(self, shape):
-        raise AssertionError("the learners draw no normals")
-
-
 @pytest.mark.parametrize("case, observation", [("sga", 4), ("sga-running", "continuous"), ("q", 4), ("jsj", 3)])
 def test_fused_kernels_with_per_trial_settings_equal_the_librarys_learners_in_float64(case, observation):
     """The [K] settings reach the kernel as the library's learners read them: the library's own act /
@@ -467,7 +454,7 @@ def test_fused_kernels_with_per_trial_settings_equal_the_librarys_learners_in_fl
                                   temperature=BoltzmannSchedule(s["numerator"], 100.0), dtype=F64)
     else:
         learner = JSJLearner(env.obs_dim, K, dtype=F64, **FUSED[case])
-    learner.draws = _PolicyUniforms(draws)
+    learner.draws = ReplayPolicyUniforms(draws)
     state, rewards = env.state, []
     for t in range(n):
         action = learner.act(obs)

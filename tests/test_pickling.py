@@ -6,6 +6,8 @@ import pickle
 import pytest
 import torch
 
+from _helpers import same_state
+
 from envs import Crawler, POMDPEnv, aliased_cycle, two_state_switch
 from envs.history import HistoryWindow
 
@@ -49,7 +51,7 @@ def test_a_copy_after_reset_and_steps_steps_identically(name, clone):
     inner, twin_inner = getattr(env, "env", env), getattr(twin, "env", twin)
     assert twin_inner.streams is not inner.streams
     assert twin_inner.streams._kinds["uniform"].gens[0] is not inner.streams._kinds["uniform"].gens[0]
-    assert _same_state(twin_inner.streams.state_dict(), inner.streams.state_dict())
+    assert same_state(twin_inner.streams.state_dict(), inner.streams.state_dict())
     _step_both(env, twin, _actions(env, 12))
 
 
@@ -75,12 +77,3 @@ def test_the_gymnasium_adapters_pickle_and_step_identically(make):
     for action in actions[1:]:
         for x, y in zip(env.step(action)[:4], twin.step(action)[:4]):
             assert np.array_equal(x, y)
-
-
-def _same_state(a, b) -> bool:
-    """Two nested state dicts (tensors, numbers, dicts) hold equal values."""
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(_same_state(a[k], b[k]) for k in a)
-    if isinstance(a, torch.Tensor):
-        return torch.equal(a, b)
-    return a == b

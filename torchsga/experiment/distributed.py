@@ -61,10 +61,10 @@ from torch import Tensor
 
 from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint
 from torchsga.experiment.config import Config, ConfigError
-from torchsga.experiment.factory import rows
-from torchsga.experiment.curve import BinnedCurve, ScalarHistory
+from torchsga.experiment.curve import BinnedCurve
 from torchsga.experiment.episodes import EpisodeLog
-from torchsga.experiment.runner import HISTORY_RECORDS, Runner, RunResult, _loop, interval_scalars
+from torchsga.experiment.factory import rows
+from torchsga.experiment.runner import Runner, RunResult, _loop, interval_scalars, restored_history
 
 __all__ = ["Group", "PeerError", "ShardedRunner", "block", "init_from_env", "run_sharded", "DEFAULT_TIMEOUT"]
 
@@ -403,13 +403,7 @@ def run_sharded(config: Config, group: Group, *, log: bool = True, progress: boo
     ckpt = load_checkpoint(resume, config, world_size=group.world) if resume else None
     runner = ShardedRunner(config, group)
     try:
-        history = ScalarHistory(max_records=HISTORY_RECORDS)
-        if ckpt is not None:
-            try:
-                runner.load_state_dict(ckpt)
-                history.load_state_dict(ckpt["history"])
-            except (KeyError, TypeError, ValueError, RuntimeError) as e:
-                raise CheckpointError(f"Checkpoint {resume} does not fit this run ({type(e).__name__}: {e})") from None
+        history = restored_history(runner, ckpt, resume)
         run_dir, lock = None, None
         if log:  # rank 0 claims the folder (or takes the resumed run's lock); the others learn where, or why not
             error: Exception | None = None

@@ -447,9 +447,9 @@ def run(
             runner.env.close()
 
 
-def _run(config: Config, runner: Runner, ckpt: dict[str, Any] | None, log: bool, progress: bool | None,
-         on_interval: Callable[[Runner, dict[str, float]], None] | None) -> RunResult:
-    resume = config.run.resume
+def restored_history(runner: Any, ckpt: dict[str, Any] | None, resume: str) -> ScalarHistory:
+    """A run's scalar history, with ``runner`` and the history restored from ``ckpt`` if given (a
+    checkpoint that does not fit is a :class:`CheckpointError` naming ``resume``)."""
     history = ScalarHistory(max_records=HISTORY_RECORDS)
     if ckpt is not None:
         try:
@@ -457,6 +457,13 @@ def _run(config: Config, runner: Runner, ckpt: dict[str, Any] | None, log: bool,
             history.load_state_dict(ckpt["history"])
         except (KeyError, TypeError, ValueError, RuntimeError) as e:
             raise CheckpointError(f"Checkpoint {resume} does not fit this run ({type(e).__name__}: {e})") from None
+    return history
+
+
+def _run(config: Config, runner: Runner, ckpt: dict[str, Any] | None, log: bool, progress: bool | None,
+         on_interval: Callable[[Runner, dict[str, float]], None] | None) -> RunResult:
+    resume = config.run.resume
+    history = restored_history(runner, ckpt, resume)
     resumed = ckpt is not None
     if not log:
         return _loop(config, runner, history, None, resumed, progress, on_interval)
