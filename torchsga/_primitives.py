@@ -243,11 +243,6 @@ class TrialStreams:
     def __repr__(self) -> str:
         return f"TrialStreams(seed={self.seed}, n={self.n}, first={self.first}, dtype={self.dtype}, device={self.device})"
 
-    @property
-    def is_contiguous(self) -> bool:
-        """Whether the rows are the global indices ``first .. first + n - 1`` in order."""
-        return isinstance(self._rows, slice)
-
     def uniform(self, shape: tuple[int, ...]) -> Tensor:
         """U[0, 1) numbers of ``shape`` (``shape[0] == n``), the next ones of each row's stream."""
         return self._take("uniform", shape)

@@ -116,16 +116,6 @@ def episode_ends(terminated: Tensor | None, truncated: Tensor | None) -> Tensor 
     return terminated | truncated
 
 
-def make_generator(seed: int | None, device: torch.device | str | None = None) -> torch.Generator:
-    """A generator on ``device``, seeded with ``seed`` (fresh entropy when ``None``)."""
-    g = torch.Generator(device=device if device is not None else "cpu")
-    if seed is None:
-        g.seed()
-    else:
-        g.manual_seed(seed)
-    return g
-
-
 def make_streams(seed: int | None, n: int, first_index: Any = 0, *, dtype: torch.dtype | None = None,
                  device: torch.device | str | None = None) -> TrialStreams:
     """The learner's streams: row ``i`` (trial or environment ``first_index + i``, or
