@@ -51,9 +51,18 @@ def build_parser() -> argparse.ArgumentParser:
         "env's preset, then --config FILE, then the flags.",
     )
     parser.add_argument("--config", metavar="FILE", help="TOML file with the tables below ([run], [sga], ...)")
-    parser.add_argument("--experiment", choices=["paper"], default=None,
-                        help="run a preset experiment instead: 'paper' reproduces section 4.3 into reports/paper/")
-    parser.add_argument("--out", default="reports/paper", help="output folder of --experiment paper")
+    parser.add_argument("--experiment", choices=["paper", "peers"], default=None,
+                        help="run a preset experiment instead: 'paper' reproduces section 4.3 into reports/paper/; "
+                        "'peers' compares SGA with Stable-Baselines3 PPO and A2C into reports/peers/ (the peers extra)")
+    parser.add_argument("--out", default=None, help="output folder of --experiment (default: reports/<experiment>)")
+    peers = parser.add_argument_group("--experiment peers")
+    peers.add_argument("--workers", type=int, default=2, help="runs at a time, each in its own process (default: 2)")
+    peers.add_argument("--peer-seeds", type=int, nargs="+", default=None, metavar="SEED",
+                       help="the reported seeds (default: 2001-2010; seeds used for tuning are refused)")
+    peers.add_argument("--peer-budgets", default="", metavar="TASK=STEPS,...",
+                       help="other env-step budgets, e.g. 'cartpole=600' (default: each task's own)")
+    peers.add_argument("--peer-cache", default="runs/peers-cache",
+                       help="folder of finished runs, reused by a rerun (default: runs/peers-cache)")
     for section, cls, prefix in SECTIONS:
         group = parser.add_argument_group(f"[{section}]", (cls.__doc__ or "").strip())
         hints = typing.get_type_hints(cls)
@@ -76,7 +85,7 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namesp
     bad setting."""
     parser = build_parser()
     ns = parser.parse_args(argv)
-    reserved = {"config", "experiment", "out"}
+    reserved = {"config", "experiment", "out", "workers", "peer_seeds", "peer_budgets", "peer_cache"}
     given = check_flat({k: v for k, v in vars(ns).items() if k not in reserved}, source="the command line")
     file_values = read_toml(ns.config) if ns.config else {}
     merged = {**file_values, **given}
@@ -147,9 +156,22 @@ def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespac
         from torchsga.experiment.paper import run_paper
 
         try:
-            run_paper(ns.out, base=config)
+            run_paper(ns.out or "reports/paper", base=config)
         except ConfigError as e:
             parser.error(str(e))
+        return 0
+    if ns.experiment == "peers":
+        if group is not None:
+            parser.error("--experiment peers starts its own processes (--workers): start it without torchrun")
+        from torchsga.experiment.peers import REPORTED_SEEDS, parse_budgets, run_peers
+
+        try:
+            budgets = parse_budgets(ns.peer_budgets)
+            result = run_peers(ns.out or "reports/peers", seeds=tuple(ns.peer_seeds or REPORTED_SEEDS),
+                               budgets=budgets, workers=ns.workers, cache=ns.peer_cache)
+        except (ConfigError, ValueError) as e:
+            parser.error(str(e))
+        print(f"report: {result['path']}")
         return 0
     from torchsga.experiment.runner import RunInterrupted, run
     from torchsga.optim import NonFiniteRewardError
