@@ -237,7 +237,8 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
             "only (imports and process start excluded); peak memory is the process's maximum resident set "
             "(Python, torch and the libraries included).", "",
             "| task | method | runs | wall per run, median (s) | wall per env step (µs) | CPU per env step (µs) "
-            "| threads | peak memory, max (MB) |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+            "| threads | peak memory, max (MB) | grown during the run (imports of its libraries included), max (MB) |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     per_step: dict[tuple[str, str], float] = {}
     for task in tasks.values():
         for mk in methods:
@@ -251,7 +252,8 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
             per_step[(task.key, mk)] = us
             cost.append(f"| {task.title} | {METHODS[mk].title} | {len(rs)} | {np.median(wall):.1f} | {us:,.0f} | "
                         f"{np.median(cpu / steps) * 1e6:,.0f} | {max(r['threads'] for r in rs)} | "
-                        f"{max(r['peak_rss_mb'] for r in rs):,.0f} |")
+                        f"{max(r['peak_rss_mb'] for r in rs):,.0f} | "
+                        f"{max(r['peak_rss_mb'] - r['start_rss_mb'] for r in rs):,.0f} |")
     cost.append("")
     example = {t.key: (300_000 if t.episodic else 100_000) for t in tasks.values()}
     projected = sum(us * 1e-6 * example[tk] * len(seeds) for (tk, _), us in per_step.items())
