@@ -7,27 +7,27 @@ any object with this interface: the shipped :class:`~envs.Crawler`, :class:`~env
 :class:`~envs.gym_vector.GymVectorEnv`, or a user's own class (register it with
 :func:`envs.register` to train it through ``train.py --env``).
 
-=====================  ==========================  ============================================
-member                 shape / type                meaning
-=====================  ==========================  ============================================
-``num_envs``           ``int``                     ``N``, the batch of environments
-``obs_dim``            ``int``                     length of one (flat) observation
-``num_actions``        ``int`` or ``None``         discrete actions ``0 .. A-1``; ``None`` for
-                                                   continuous actions
-``action_dim``         ``int`` or ``None``         continuous action size; ``None`` if discrete
-``action_low/high``    ``[action_dim]`` or None    bounds of continuous actions (may be +-inf)
-``device``, ``dtype``  torch device / float dtype  where observations and rewards live
-``one_hot_obs``        ``bool``                    every observation is one-hot (tabular
-                                                   learners need that)
-``reset(seed=None)``   ``-> (obs, info)``          ``obs`` ``[N, obs_dim]``; ``seed`` reseeds the
-                                                   env's own generator
-``step(action)``       ``-> (obs, reward,``        ``reward`` ``[N]``; ``terminated``,
-                       ``terminated, truncated,``  ``truncated`` ``[N]`` bool
-                       ``info)``
-``state_dict()``       ``dict``                    everything to resume bit-identically
-``load_state_dict(d)``                             restore it
-``close()``                                        release resources; ``step`` then raises
-=====================  ==========================  ============================================
+======================  ==========================  ==============================================
+member                  shape / type                meaning
+======================  ==========================  ==============================================
+``num_envs``            ``int``                     ``N``, the batch of environments
+``obs_dim``             ``int``                     length of one (flat) observation
+``num_actions``         ``int`` or ``None``         discrete actions ``0 .. A-1``; ``None`` for
+                                                    continuous actions
+``action_dim``          ``int`` or ``None``         continuous action size; ``None`` if discrete
+``action_low/high``     ``[action_dim]`` or None    bounds of continuous actions (may be +-inf)
+``device``, ``dtype``   torch device / float dtype  where observations and rewards live
+``one_hot_obs``         ``bool``                    every observation is one-hot (tabular
+                                                    learners need that)
+``reset(seed=None)``    ``-> (obs, info)``          ``obs`` ``[N, obs_dim]``; ``seed`` reseeds the
+                                                    env's own generator
+``step(action)``        ``-> (obs, reward,``        ``reward`` ``[N]``; ``terminated``,
+                        ``terminated, truncated,``  ``truncated`` ``[N]`` bool
+                        ``info)``
+``state_dict()``        ``dict``                    everything to resume bit-identically
+``load_state_dict(d)``                              restore it
+``close()``                                         release resources; ``step`` then raises
+======================  ==========================  ==============================================
 
 Actions: discrete envs take ``[N]`` integer indices; an env whose ``num_actions`` is ``2**m`` also
 takes ``[N, m]`` bits ``(y_1, .., y_m)`` with ``a = sum_j y_j 2**(m-1-j)`` (the crawler's

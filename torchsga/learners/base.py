@@ -35,15 +35,16 @@ class Learner(ABC):
     it, e.g. the fused kernel's, so that the library's own learner and the kernel see the same
     numbers. The draw source is not part of :meth:`state_dict`.
 
-    ===============  ====================  ===============================================
-    method           shapes                meaning
-    ===============  ====================  ===============================================
-    ``act``          ``[K, obs_dim]`` ->   an action per trial: ``[K, m]`` bits or ``[K]``
-                                           indices (the crawler accepts both)
-    ``learn``        ``[K]``, ``[K, obs_dim]``, ``[K]``, ``[K]`` -> None
-    ``action_probs`` ``[K, obs_dim]`` ->   ``[K, n_actions]`` over action indices
-    ``metrics``      -> ``{name: [K]}``    per-trial diagnostics (entropy, norms)
-    ===============  ====================  ===============================================
+    ================  ===========================  ===============================================
+    method            shapes                       meaning
+    ================  ===========================  ===============================================
+    ``act``           ``[K, obs_dim]`` ->          an action per trial: ``[K, m]`` bits or ``[K]``
+                                                   indices (the crawler accepts both)
+    ``learn``         ``[K]``, ``[K, obs_dim]``,   reward, next observation, terminated,
+                      ``[K]``, ``[K]`` -> None     truncated
+    ``action_probs``  ``[K, obs_dim]`` ->          ``[K, n_actions]`` over action indices
+    ``metrics``       -> ``{name: [K]}``           per-trial diagnostics (entropy, norms)
+    ================  ===========================  ===============================================
     """
 
     #: short name used in run names and reports ("sga", "q", "jsj")

@@ -54,19 +54,19 @@ class JSJLearner(Learner):
     and :math:`\pi(a \mid X) = w(X, a) / \sum_u w(X, u)`, with :math:`w = 1/A` (0.25 for the
     crawler's four actions) and :math:`k = \beta = Q = V = 0` at the start.
 
-    ==============  ==================  ===================================================
-    symbol          shape               meaning
-    ==============  ==================  ===================================================
-    ``obs``         ``[K, obs_dim]``    one-hot cells :math:`X`
-    ``k_xa``        ``[K, X, A]``       visit counts :math:`k_t(X, a)` (int64)
-    ``k_x``         ``[K, X]``          visit counts :math:`k_t(X)` (int64)
-    ``beta_xa``     ``[K, X, A]``       traces :math:`\beta_t(X, a)`
-    ``beta_x``      ``[K, X]``          traces :math:`\beta_t(X)`
-    ``q``           ``[K, X, A]``       :math:`Q_t(X, a)`
-    ``v``           ``[K, X]``          :math:`V_t(X)`
-    ``weights``     ``[K, X, A]``       :math:`w(X, a)`; each row sums to 1, so it is :math:`\pi`
-    ``reward_mean`` ``[K]``             :math:`\bar r_t`
-    ==============  ==================  ===================================================
+    ===============  ==================  ===================================================
+    symbol           shape               meaning
+    ===============  ==================  ===================================================
+    ``obs``          ``[K, obs_dim]``    one-hot cells :math:`X`
+    ``k_xa``         ``[K, X, A]``       visit counts :math:`k_t(X, a)` (int64)
+    ``k_x``          ``[K, X]``          visit counts :math:`k_t(X)` (int64)
+    ``beta_xa``      ``[K, X, A]``       traces :math:`\beta_t(X, a)`
+    ``beta_x``       ``[K, X]``          traces :math:`\beta_t(X)`
+    ``q``            ``[K, X, A]``       :math:`Q_t(X, a)`
+    ``v``            ``[K, X]``          :math:`V_t(X)`
+    ``weights``      ``[K, X, A]``       :math:`w(X, a)`; each row sums to 1, so it is :math:`\pi`
+    ``reward_mean``  ``[K]``             :math:`\bar r_t`
+    ===============  ==================  ===================================================
 
     Args:
         obs_dim: number of cells ``X``.

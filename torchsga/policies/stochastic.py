@@ -10,11 +10,11 @@ paper's 100 trials) in one module. Summing the log-probabilities over agents and
 log-probability depends on agent ``k``'s slice of the weights only.
 
 ================  ==========================================  ==================================
-symbol            shape (one agent / ``n_agents=K``)           meaning
+symbol            shape (one agent / ``n_agents=K``)          meaning
 ================  ==========================================  ==================================
-``obs``           ``[*B, in]`` / ``[K, *B, in]``               observation(s), float
-``action``        see each policy                              sampled from ``forward(obs)``
-``log_prob``      ``[*B]`` / ``[K, *B]``                       summed over action components
+``obs``           ``[*B, in]`` / ``[K, *B, in]``              observation(s), float
+``action``        see each policy                             sampled from ``forward(obs)``
+``log_prob``      ``[*B]`` / ``[K, *B]``                      summed over action components
 ================  ==========================================  ==================================
 """
 
@@ -40,13 +40,13 @@ class BernoulliPolicy(nn.Module):
     Equation 3). For the crawler, ``n_outputs=2`` gives the two motor commands ``(y1, y2)``.
 
     ==========  ==============================================  =================================
-    symbol      shape (one agent / ``n_agents=K``)               meaning
+    symbol      shape (one agent / ``n_agents=K``)              meaning
     ==========  ==============================================  =================================
-    ``weight``  ``[in, n_outputs]`` / ``[K, in, n_outputs]``     :math:`w_{ij}`, uniform
-                                                                 in ``+-init_scale`` at start
-    ``obs``     ``[*B, in]`` / ``[K, *B, in]``                   :math:`x_i` (one-hot cells or
-                                                                 continuous readings)
-    ``action``  ``[*B, n_outputs]`` / ``[K, *B, n_outputs]``     :math:`y_j \in \{0, 1\}`, float
+    ``weight``  ``[in, n_outputs]`` / ``[K, in, n_outputs]``    :math:`w_{ij}`, uniform
+                                                                in ``+-init_scale`` at start
+    ``obs``     ``[*B, in]`` / ``[K, *B, in]``                  :math:`x_i` (one-hot cells or
+                                                                continuous readings)
+    ``action``  ``[*B, n_outputs]`` / ``[K, *B, n_outputs]``    :math:`y_j \in \{0, 1\}`, float
     ==========  ==============================================  =================================
 
     ``forward`` returns ``Independent(Bernoulli(logits=x W), 1)``.
@@ -90,13 +90,13 @@ class BernoulliPolicy(nn.Module):
 class CategoricalPolicy(nn.Module):
     r"""A categorical policy over ``n_actions`` discrete actions, with linear or MLP logits.
 
-    ==========  ==========================================  =====================================
-    symbol      shape (one agent / ``n_agents=K``)           meaning
-    ==========  ==========================================  =====================================
-    ``obs``     ``[*B, in]`` / ``[K, *B, in]``               observation
+    ==========  ============================================  =====================================
+    symbol      shape (one agent / ``n_agents=K``)            meaning
+    ==========  ============================================  =====================================
+    ``obs``     ``[*B, in]`` / ``[K, *B, in]``                observation
     ``logits``  ``[*B, n_actions]`` / ``[K, *B, n_actions]``  unnormalized log-probabilities
-    ``action``  ``[*B]`` / ``[K, *B]``                       integer action index
-    ==========  ==========================================  =====================================
+    ``action``  ``[*B]`` / ``[K, *B]``                        integer action index
+    ==========  ============================================  =====================================
 
     ``hidden_sizes=()`` gives linear logits :math:`x W + b`; ``(64, 64)`` an MLP with ``activation``
     between layers. The output layer starts uniform in ``+-init_scale`` (a near-uniform policy).
@@ -137,13 +137,13 @@ class GaussianPolicy(nn.Module):
     The paper (Section 5) notes that SGA handles continuous actions by taking :math:`\pi` as a
     density; ``log_prob`` is then the log-density summed over action components.
 
-    ===========  ============================================  ==================================
-    symbol       shape (one agent / ``n_agents=K``)             meaning
-    ===========  ============================================  ==================================
-    ``obs``      ``[*B, in]`` / ``[K, *B, in]``                 observation
+    ===========  ==============================================  ===================================
+    symbol       shape (one agent / ``n_agents=K``)              meaning
+    ===========  ==============================================  ===================================
+    ``obs``      ``[*B, in]`` / ``[K, *B, in]``                  observation
     ``log_std``  ``[action_dim]`` / ``[K, action_dim]``          learned, starts at ``init_log_std``
     ``action``   ``[*B, action_dim]`` / ``[K, *B, action_dim]``  real-valued
-    ===========  ============================================  ==================================
+    ===========  ==============================================  ===================================
     """
 
     #: parameters used by broadcasting over the batch; torchsga.func.per_env_grads replaces them

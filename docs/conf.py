@@ -1,0 +1,63 @@
+"""Sphinx configuration of the torchsga documentation.
+
+Build: ``sphinx-build -W -b html docs docs/_build/html`` (warnings are errors), from the repository root,
+with the ``docs`` extra installed (``pip install -e ".[docs]"``).
+"""
+
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # torchsga and envs from this checkout, installed or not
+
+import torchsga  # noqa: E402
+
+project = "torchsga"
+author = "torchsga developers"
+copyright = "torchsga developers"
+release = version = torchsga.__version__
+
+extensions = [
+    "myst_parser",
+    "sphinx.ext.autodoc",
+    "sphinx.ext.napoleon",
+    "sphinx.ext.mathjax",
+    "sphinx.ext.viewcode",
+    "sphinx_copybutton",
+]
+
+source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
+root_doc = "index"
+exclude_patterns = ["_build", "README.md"]
+
+myst_enable_extensions = ["dollarmath", "colon_fence"]
+myst_heading_anchors = 3
+
+autodoc_member_order = "bysource"
+autodoc_typehints = "description"
+autodoc_class_signature = "mixed"
+autodoc_inherit_docstrings = False  # torch.nn.Module's docstrings are torch's, not this project's
+napoleon_google_docstring = True
+napoleon_numpy_docstring = False
+napoleon_use_rtype = False
+
+html_theme = "furo"
+html_title = f"torchsga {release}"
+html_static_path = []
+copybutton_prompt_text = r"^\$ "
+copybutton_prompt_is_regexp = True
+
+# Gymnasium's env docstrings use Markdown-style section lines ("## Description"); in reST they become rubrics.
+_SECTION = re.compile(r"^(\s*)## (.+)$")
+
+
+def _sections_to_rubrics(app, what, name, obj, options, lines):
+    for i, line in enumerate(lines):
+        m = _SECTION.match(line)
+        if m:
+            lines[i] = f"{m.group(1)}.. rubric:: {m.group(2)}"
+
+
+def setup(app):
+    app.connect("autodoc-process-docstring", _sections_to_rubrics)
