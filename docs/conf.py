@@ -4,6 +4,7 @@ Build: ``sphinx-build -W -b html docs docs/_build/html`` (warnings are errors), 
 with the ``docs`` extra installed (``pip install -e ".[docs]"``).
 """
 
+import os
 import re
 import sys
 from pathlib import Path
@@ -59,5 +60,25 @@ def _sections_to_rubrics(app, what, name, obj, options, lines):
             lines[i] = f"{m.group(1)}.. rubric:: {m.group(2)}"
 
 
+# Pages that include a committed file from elsewhere in the repository (reports/paper/REPORT.md,
+# benchmarks/README.md): its links to other files next to it (``[curves.csv](curves.csv)``) are made
+# download links of those files, since the page is rendered from docs/guides/, not from the file's folder.
+_FILE_LINK = re.compile(r"(?<!!)\[([^\]]+)\]\((?!https?:|#)([^)\s]+)\)")
+
+
+def _included_file_links(app, relative_path, parent_docname, content):
+    folder = (Path(app.srcdir) / relative_path).parent
+
+    def link(m):
+        target = folder / m.group(2)
+        if target.suffix == ".md" or not target.is_file():
+            return m.group(0)
+        page_folder = (Path(app.srcdir) / app.env.docname).parent  # the page that includes the file
+        return f"[{m.group(1)}]({os.path.relpath(target, page_folder)})"
+
+    content[0] = _FILE_LINK.sub(link, content[0])
+
+
 def setup(app):
     app.connect("autodoc-process-docstring", _sections_to_rubrics)
+    app.connect("include-read", _included_file_links)
