@@ -24,7 +24,7 @@ opt = SGAOptimizer(policy.parameters(), lr=0.4, gamma=0.9, baseline=0.01)
 
 obs, _ = env.reset()
 rewards = []
-for t in range(2_000):
+for t in range(1_000):
     dist = policy(obs[0])
     action = dist.sample()
     opt.zero_grad()
@@ -33,6 +33,6 @@ for t in range(2_000):
     opt.step(reward=reward[0])  # D = e + gamma D;  W += lr (1 - gamma) (r - b) D
     rewards.append(reward.item())
 
-print(f"mean reward per step, last 1,000 steps: {sum(rewards[-1000:]) / 1000:.3f} "
+print(f"mean reward per step, last 500 steps: {sum(rewards[-500:]) / 500:.3f} "
       "(uniform random 0.333, best memory-less policy 0.600)")
 print(f"P(action 0 | aliased observation) = {policy(torch.tensor([1.0, 0.0])).probs[0]:.2f} (best 0.5)")

@@ -25,7 +25,7 @@ opt = torch.optim.Adam(policy.parameters(), lr=0.01)  # any torch optimizer take
 
 obs, _ = env.reset()
 rewards = []
-for t in range(500):
+for t in range(300):
     dist = policy(obs)
     action = dist.sample()
     elig = per_env_grads(policy, obs, action)  # {name: [N, *p.shape]}: each env's d/dW ln pi(a_n | o_n)
@@ -34,5 +34,5 @@ for t in range(500):
     opt.step()  # W += lr-scaled (1 - gamma) mean_n[(r_n - b) D_n], through Adam
     rewards.append(reward.mean().item())
 
-print(f"mean reward per step, last 200 steps x {N} envs: {sum(rewards[-200:]) / 200:.3f} "
+print(f"mean reward per step, last 100 steps x {N} envs: {sum(rewards[-100:]) / 100:.3f} "
       "(uniform random 0.333, best memory-less policy 0.600)")
