@@ -258,7 +258,7 @@ def test_the_train_summary_the_docs_quote_is_what_train_py_prints(tmp_path, caps
 
 @pytest.mark.parametrize("page", [DOCS / "guides" / "paper.md", ROOT / "README.md"], ids=lambda p: p.name)
 def test_the_paper_summary_matches_the_committed_report(page):
-    text = read(page)
+    text = " ".join(read(page).split())  # sentences wrap across lines
     report = read(ROOT / "reports" / "paper" / "REPORT.md")
     claims = report.split("## The paper's claims")[1].split("\n## ")[0]  # not the tuned comparison's verdicts
     verdicts = re.findall(r"\*\*(holds|does not hold|inconclusive)\*\* \|$", claims, flags=re.M)
