@@ -4,7 +4,7 @@ against a uniform random policy.
 Prints, per seed, the mean return of the first and of the last 100 episodes (95% t-intervals) and
 that of a uniform random policy (actions uniform in [-2, 2], 400 episodes) with the difference's 95%
 Welch interval, and draws the learning
-curves against the random policy's band (docs/img/pendulum_seeds.png, shown in the README). The
+curves against the random policy's band (docs/img/pendulum_seeds.png, shown in docs/guides/gymnasium.md). The
 defaults are ``PRESETS[("Pendulum-v1", "shared")]`` in torchsga/experiment/config.py.
 
     python benchmarks/pendulum.py               # a few minutes on 2 cores

@@ -1,5 +1,5 @@
 """Runs over 2 processes (gloo on 127.0.0.1, a free port), started from pytest with a time bound:
-torchrun's variables are set by hand, so no torchrun agent is needed (README shows torchrun itself).
+torchrun's variables are set by hand, so no torchrun agent is needed (docs/guides/torchrun.md shows torchrun itself).
 
 * trials mode: the merged curves, final values, weights, every logged record and the summary
   equal the one-process run bit for bit, on the general and on the fused path;
