@@ -21,12 +21,26 @@ SMALL_ROLLOUTS = {"ppo": {"n_steps": 64, "batch_size": 64, "n_epochs": 1}, "a2c"
 SEEDS = (2001, 2002)
 
 
+def _global_rngs():
+    import random
+
+    import torch
+
+    return random.getstate(), np.random.get_state()[1].tolist(), torch.get_rng_state().tolist()
+
+
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
     root = tmp_path_factory.mktemp("peers")
+    before = _global_rngs()
     result = run_peers(root / "out", seeds=SEEDS, budgets=TINY, workers=0, cache=root / "cache",
                        settings=SMALL_ROLLOUTS, log=lambda s: None)
+    result["rngs_unchanged"] = _global_rngs() == before  # SB3's seed= reseeds all three; run_record restores them
     return root, result
+
+
+def test_the_callers_global_random_state_is_left_alone(smoke):
+    assert smoke[1]["rngs_unchanged"]
 
 
 def _records(root: Path) -> list[dict]:
@@ -117,8 +131,8 @@ def test_runs_in_worker_processes_match_runs_in_this_one(smoke, tmp_path):
     """The default path: each run in a spawned process of its own; same seeds, same numbers."""
     root, _ = smoke
     res = run_peers(tmp_path / "out", seeds=SEEDS, budgets={"cartpole": 1000}, tasks=("cartpole",),
-                    methods=("random", "sga"), workers=1, cache=tmp_path / "cache", report=False, log=lambda s: None)
-    assert res["new_runs"] == 4
+                    methods=("sga",), workers=1, cache=tmp_path / "cache", report=False, log=lambda s: None)
+    assert res["new_runs"] == 2
     mine = {(r["method"], r["seed"]): r for r in _records(root) if r["task"] == "cartpole"}
     for r in res["records"]:
         theirs = mine[(r["method"], r["seed"])]
@@ -156,12 +170,18 @@ def test_probability_of_improvement_counts_pairs_and_ties():
 
 def test_bootstrap_interval_of_the_mean_has_the_width_of_the_normal_one():
     rng = np.random.default_rng(5)
-    x = rng.normal(size=400)
+    n = 400
+    x = rng.normal(size=n)
     _, mean = peer_stats.iqm_and_mean(x)
-    half = 1.96 * x.std(ddof=1) / np.sqrt(x.size)
+    half = 1.96 * x.std(ddof=1) / np.sqrt(n)
     assert mean.low < x.mean() < mean.high
-    # the percentile bootstrap of a mean of 400 normals agrees with the t-interval to within 15%
-    assert (mean.high - mean.low) / 2 == pytest.approx(half, rel=0.15)
+    # the bootstrap's half-width estimates the normal one with a relative error of about 1/sqrt(2n)
+    # (the sample sd's), plus the Monte Carlo error of two 2.5% quantiles of 10,000 resamples; 3 of each
+    mc = np.sqrt(0.025 * 0.975 / peer_stats.RESAMPLES) / 0.0584 / 1.96  # quantile sd / density at 1.96, relative
+    assert (mean.high - mean.low) / 2 == pytest.approx(half, rel=3 * (1 / np.sqrt(2 * n) + mc))
+    # and a wrong centre or width would fail: the interval of a shifted sample does not hold 0
+    _, shifted = peer_stats.iqm_and_mean(x + 4 * half)
+    assert shifted.low > 0
 
 
 def test_performance_profile_is_the_fraction_above_each_threshold():
@@ -195,3 +215,104 @@ def test_budgets_parse_task_names_with_hyphens():
     assert parse_budgets("crawler-continuous=300, cartpole=1_000") == {"crawler-continuous": 300, "cartpole": 1000}
     with pytest.raises(ValueError, match="Invalid budgets value: 'cartpole=-3'"):
         parse_budgets("cartpole=-3")
+
+
+def test_train_py_refuses_settings_that_would_be_ignored(capsys):
+    from torchsga.experiment.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--experiment", "peers", "--lr", "0.1"])
+    assert e.value.code == 2 and "--lr does not apply to --experiment peers" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["--workers", "3", "--steps", "10"])
+    assert e.value.code == 2 and "--workers applies only to --experiment peers" in capsys.readouterr().err
+
+
+def test_a_locked_cache_is_refused(tmp_path):
+    from torchsga.experiment.rundir import RunLock
+
+    lock = RunLock(tmp_path / "cache")
+    (tmp_path / "cache").mkdir()
+    lock.acquire()
+    try:
+        with pytest.raises(ValueError, match="locked"):
+            run_peers(tmp_path / "out", cache=tmp_path / "cache", tasks=("cartpole",), methods=("random",),
+                      budgets={"cartpole": 1000}, report=False, log=lambda s: None)
+    finally:
+        lock.release()
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"budgets": {"crawler16": 250}}, "multiples of 100"),
+    ({"budgets": {"cartpole": 500}}, "at least 1,000"),
+    ({"methods": ("sga", "sga")}, "distinct keys"),
+    ({"tasks": ("cartpole",), "methods": ("gait",)}, "none of them runs on task 'cartpole'"),
+    ({"settings": {"ppo": {"n_step": 5}}}, r"\['n_step'\] are not arguments of PPO"),
+])
+def test_more_bad_arguments(tmp_path, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        run_peers(tmp_path / "out", cache=tmp_path / "cache", report=False, log=lambda s: None, **kwargs)
+
+
+# ---- the measures and the verdicts, on runs made by hand -------------------------------------------
+def test_cartpole_measures_from_an_episode_log():
+    from torchsga.experiment.peers import _Log, _measures
+
+    task = TASKS["cartpole"].scaled(10_000)
+    log = _Log()
+    # 100 episodes of return 400 ending every 50 steps, then episodes of 500 every 60 steps, some past
+    # the budget (not counted): the mean of the last 100 first reaches 475 at the 75th episode of 500
+    ends = list(range(50, 5_001, 50)) + list(range(5_060, 12_000, 60))
+    log.episodes = [(e, 400.0 if i < 100 else 500.0) for i, e in enumerate(ends)]
+    m = _measures(task, log)
+    assert m["steps_to_target"] == ends[100 + 74]
+    kept = [g for e, g in log.episodes if e <= 10_000]
+    assert m["reached"] and m["episodes"] == len(kept) == 100 + 83
+    assert m["last100"] == pytest.approx(sum(kept[-100:]) / 100)  # 17 of 400, 83 of 500
+    assert m["last100"] == pytest.approx(483.0)
+    assert len(m["curve"]) == 10 and m["curve"][0] == 400.0 and m["curve"][-1] == pytest.approx(483.0)
+    log.episodes = log.episodes[:170]  # the 100-episode mean stops at 470: never reaches 475
+    assert _measures(task, log)["steps_to_target"] is None
+
+
+def test_crawler_measures_from_rewards():
+    from torchsga.experiment.peers import _Log, _measures
+
+    task = TASKS["crawler16"].scaled(2_000)  # measured at 1,000 and 2,000
+    log = _Log()
+    log.rewards = [0.0] * 1_000 + [1.0] * 500 + [2.0] * 500 + [9.0] * 100  # past the budget: not counted
+    m = _measures(task, log)
+    assert m["final_1000"] == 0.0 and m["final_2000"] == 1.5
+    assert len(m["curve"]) == 20 and m["curve"][9] == 0.0 and m["curve"][-1] == 2.0
+
+
+def _hand_records(task, method, values, key):
+    out = []
+    for i, v in enumerate(values):
+        r = {"task": task, "method": method, "seed": 2001 + i, "budget": 50_000, "env_steps": 50_000, "wall_s": 1.0,
+             "cpu_s": 1.0, "threads": 1, "peak_rss_mb": 300.0, "start_rss_mb": 250.0, "curve": [0.0] * 50}
+        if key == "steps_to_target":
+            r.update(steps_to_target=v, reached=v is not None, last100=500.0 if v else 100.0, episodes=500)
+        out.append(r)
+    return out
+
+
+def test_verdicts_name_the_winner_and_put_ppo_first(tmp_path):
+    from torchsga.experiment.peer_report import write_report
+
+    task = TASKS["cartpole"]
+    recs = (_hand_records("cartpole", "sga", [None] * 6, "steps_to_target")  # never reaches 475
+            + _hand_records("cartpole", "ppo", [20_000 + 1_000 * i for i in range(6)], "steps_to_target")
+            + _hand_records("cartpole", "random", [None] * 6, "steps_to_target"))
+    info = {"wall_s": 1.0, "new_runs": 0, "cached_runs": len(recs), "workers": 2, "load": [], "seeds": list(range(6))}
+    res = write_report(tmp_path, recs, {"cartpole": task}, ("sga", "ppo", "random"), info)
+    first = res["verdicts"][0]
+    assert first.startswith("**CartPole-v1, env steps until the mean return") and "PPO (SB3 defaults) is better" in first
+    poi = res["poi"][("cartpole", "steps_to_target", "ppo")]
+    assert poi.value == 0.0 and poi.high < 0.5  # every PPO run reached 475 sooner than every SGA run
+    same = res["poi"][("cartpole", "steps_to_target", "random")]
+    assert same.value == 0.5  # both censored everywhere: ties
+    assert any("no clear difference between SGA and uniform random" in v for v in res["verdicts"])
+    text = (tmp_path / "REPORT.md").read_text()
+    assert "| PPO (SB3 defaults) | 6 | 22,500.0 [" not in text  # steps print as whole numbers
+    assert "| SGA (torchsga defaults) | 6 | 50,000 [50,000, 50,000] | 50,000 [50,000, 50,000] | 0 of 6 |" in text

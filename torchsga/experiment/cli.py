@@ -79,13 +79,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: the options that are not Config fields
+_RESERVED = frozenset({"config", "experiment", "out", "workers", "peer_seeds", "peer_budgets", "peer_cache"})
+
+
 def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namespace]:
     """Defaults (or, with ``--resume``, the checkpoint's settings), then the preset of the env and
     mode for the settings not given, then the TOML file, then the flags; raises ConfigError on a
     bad setting."""
     parser = build_parser()
     ns = parser.parse_args(argv)
-    reserved = {"config", "experiment", "out", "workers", "peer_seeds", "peer_budgets", "peer_cache"}
+    reserved = _RESERVED
     given = check_flat({k: v for k, v in vars(ns).items() if k not in reserved}, source="the command line")
     file_values = read_toml(ns.config) if ns.config else {}
     merged = {**file_values, **given}
@@ -160,9 +164,17 @@ def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespac
         except ConfigError as e:
             parser.error(str(e))
         return 0
+    peer_flags = [f"--{k.replace('_', '-')}" for k in ("workers", "peer_seeds", "peer_budgets", "peer_cache")
+                  if getattr(ns, k) != parser.get_default(k)]
+    if peer_flags and ns.experiment != "peers":
+        parser.error(f"{', '.join(peer_flags)} applies only to --experiment peers")
     if ns.experiment == "peers":
         if group is not None:
             parser.error("--experiment peers starts its own processes (--workers): start it without torchrun")
+        ignored = [f"--{k.replace('_', '-')}" for k in vars(ns) if k not in _RESERVED]
+        if ignored or ns.config:
+            parser.error(f"{', '.join(ignored) or '--config'} does not apply to --experiment peers: its methods run "
+                         "with their own defaults (change budgets with --peer-budgets, seeds with --peer-seeds)")
         from torchsga.experiment.peers import REPORTED_SEEDS, parse_budgets, run_peers
 
         try:
@@ -171,6 +183,10 @@ def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespac
                                budgets=budgets, workers=ns.workers, cache=ns.peer_cache)
         except (ConfigError, ValueError) as e:
             parser.error(str(e))
+        except KeyboardInterrupt:
+            print(f"{parser.prog}: interrupted; the finished runs are kept in {ns.peer_cache}: the same command goes on",
+                  file=sys.stderr)
+            return 130
         print(f"report: {result['path']}")
         return 0
     from torchsga.experiment.runner import RunInterrupted, run

@@ -45,9 +45,11 @@ def task_measures(task: PeerTask) -> list[tuple[str, str, bool]]:
              True) for b in task.measure_at]
 
 
-def _scores(recs: list[dict[str, Any]], key: str, task: PeerTask) -> np.ndarray:
+def _scores(recs: list[dict[str, Any]], key: str, task: PeerTask, censored: int = 0) -> np.ndarray:
+    """The runs' ``key``; a run that never reached the target scores ``budget + censored``."""
     if key == "steps_to_target":
-        return np.asarray([r[key] if r[key] is not None else task.budget for r in recs], dtype=np.float64)
+        return np.asarray([r[key] if r[key] is not None else task.budget + censored for r in recs],
+                          dtype=np.float64)
     return np.asarray([r[key] for r in recs], dtype=np.float64)
 
 
@@ -189,9 +191,13 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
                 sec += [f"Probability that a run of SGA does better ({better}) than a run of the other method "
                         "(ties count one half), with its 95% bootstrap interval:", "",
                         "| SGA against | P(SGA better) [95% CI] | verdict |", "|---|---:|---|"]
-                sga = scores["sga"] if higher else -scores["sga"]
+                # lower is better: compare negated scores; a censored run ranks below one that reached the
+                # target at the budget's last step (budget + 1)
+                ranked = {mk: -_scores(recs[mk], key, task, censored=1) if not higher else scores[mk]
+                          for mk in present}
+                sga = ranked["sga"]
                 for mk in [m for m in RIVAL_ORDER if m in present]:
-                    rival = scores[mk] if higher else -scores[mk]
+                    rival = ranked[mk]
                     poi = probability_of_improvement(sga, rival)
                     results["poi"][(task.key, key, mk)] = poi
                     word = _verdict_word(poi, min(len(sga), len(rival)))
@@ -231,13 +237,18 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
     results["verdicts"] = [v for _, v in verdicts]
 
     # ---- costs
-    cost = ["## Cost", "",
-            "Measured in the same runs, one process per run, one torch thread each "
-            f"({info['workers'] or 1} run(s) at a time on this machine). Wall and CPU time cover the training "
-            "only (imports and process start excluded); peak memory is the process's maximum resident set "
-            "(Python, torch and the libraries included).", "",
+    if info["workers"]:
+        how = (f"Measured in the same runs: each run in a process of its own, {info['workers']} at a time, with "
+               "torch set to one thread. Wall and CPU time cover the run from the import of its method's libraries "
+               "(about a second) to its end, process start excluded; peak memory is the process's maximum resident "
+               "set (Python, torch and the libraries included).")
+    else:
+        how = ("Measured in the same runs, one after another in one process (workers=0), torch set to one thread. "
+               "Wall and CPU time cover each run; the process's peak memory is shared by all its runs, so the "
+               "memory columns are not per run here.")
+    cost = ["## Cost", "", how, "",
             "| task | method | runs | wall per run, median (s) | wall per env step (µs) | CPU per env step (µs) "
-            "| threads | peak memory, max (MB) | grown during the run (imports of its libraries included), max (MB) |",
+            "| torch threads | peak memory, max (MB) | grown during the run (its libraries' imports included), max (MB) |",
             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     per_step: dict[tuple[str, str], float] = {}
     for task in tasks.values():
@@ -292,8 +303,9 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
              f"- Reported seeds: {', '.join(map(str, seeds))}. Every method runs every seed; no run is dropped.",
              "- Seeds on which a default used here was chosen (none of them is reported): "
              + "; ".join(f"{k}: {_seed_list(v)}" for k, v in TUNING_SEEDS.items())
-             + ". SB3's defaults and the RL Zoo's hyperparameters were chosen by their authors, not on these tasks' "
-               "reported seeds.",
+             + ". SB3's defaults and the RL Zoo's hyperparameters were chosen by their authors, on seeds unknown to "
+               "us. The Zoo's `lin_` schedules decay linearly to 0 over the run's budget (the Zoo's own runs are "
+               "100,000 steps long).",
              "- SGA runs this library's own crawler env (the model behind the Gymnasium id, with the same "
              "observations, actions and rewards); SB3 and the random policy on CartPole run the Gymnasium ids.",
              f"- Statistics (torchsga/experiment/peer_stats.py): interquartile mean (IQM, the mean of the middle "

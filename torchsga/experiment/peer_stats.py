@@ -41,11 +41,12 @@ class Estimate:
 def _fmt(x: float) -> str:
     if not np.isfinite(x):
         return "n/a"
-    return f"{x:,.0f}" if abs(x) >= 100 else f"{x:.3f}"
+    return f"{x:,.0f}" if abs(x) >= 1_000 else f"{x:.3f}" if abs(x) < 10 else f"{x:.1f}"
 
 
 def iqm(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    """The interquartile mean: the mean of the middle 50% of the values (25% trimmed each side)."""
+    """The interquartile mean: the mean of the values left when 25% are trimmed from each end
+    (``scipy.stats.trim_mean(x, 0.25)``, as rliable computes it; of 10 runs, the middle 6)."""
     from scipy.stats import trim_mean
 
     return trim_mean(x, 0.25, axis=axis)

@@ -18,13 +18,11 @@ takes the finished ones from the cache (keyed by the run's full settings). The r
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import json
-import math
 import os
-import platform
 import resource
+import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -180,13 +178,22 @@ def _sb3_run(task: PeerTask, method: PeerMethod, seed: int) -> _Log:
     return log
 
 
-def _sga_run(task: PeerTask, seed: int) -> _Log:
+def _sga_config(task: PeerTask, seed: int) -> Any:
+    """The config an SGA run of ``task`` uses: ``train.py``'s defaults for the env, at the budget."""
     from torchsga.experiment.config import Config
+
+    if task.episodic:
+        return Config.for_env(task.env_id, seed=seed, steps=task.budget, progress=False, threads=1)
+    return Config.for_env("crawler", observation=task.observation, trials=1, seed=seed, steps=task.budget,
+                          progress=False, threads=1, curve_bin=CURVE_BIN)
+
+
+def _sga_run(task: PeerTask, seed: int) -> _Log:
     from torchsga.experiment.runner import run
 
     log = _Log()
+    cfg = _sga_config(task, seed)
     if task.episodic:
-        cfg = Config.for_env(task.env_id, seed=seed, steps=task.budget, progress=False, threads=1)
         result = run(cfg, log=False)
         eps = result.runner.episodes.episodes
         # the library's episodes log the standard return as the length (sutton_barto_reward=True)
@@ -195,8 +202,6 @@ def _sga_run(task: PeerTask, seed: int) -> _Log:
                                                                eps.column("length").tolist())]
         log.steps = int(result.runner.steps_done)  # env steps, all environments together
     else:
-        cfg = Config.for_env("crawler", observation=task.observation, trials=1, seed=seed, steps=task.budget,
-                             progress=False, threads=1, curve_bin=CURVE_BIN)
         result = run(cfg, log=False)
         bins = result.curve[:, 0].double().tolist()  # mean reward per step of each 100-step bin
         log.rewards = [r for r in bins for _ in range(CURVE_BIN)]
@@ -271,10 +276,15 @@ def _measures(task: PeerTask, log: _Log) -> dict[str, Any]:
 
 
 def run_record(task: PeerTask, method: PeerMethod, seed: int) -> dict[str, Any]:
-    """Run ``method`` on ``task`` with ``seed`` in this process; its measures and costs."""
+    """Run ``method`` on ``task`` with ``seed`` in this process; its measures and costs. The
+    process's torch thread count and global RNGs (Python's, NumPy's, torch's: SB3's ``seed=``
+    reseeds all three) are restored afterwards."""
+    import random
+
     import torch
 
     threads_before = torch.get_num_threads()
+    rngs = random.getstate(), np.random.get_state(), torch.get_rng_state()
     torch.set_num_threads(1)
     try:
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -292,6 +302,9 @@ def run_record(task: PeerTask, method: PeerMethod, seed: int) -> dict[str, Any]:
         threads = torch.get_num_threads()
     finally:
         torch.set_num_threads(threads_before)
+        random.setstate(rngs[0])
+        np.random.set_state(rngs[1])
+        torch.set_rng_state(rngs[2])
     rec = {"task": task.key, "method": method.key, "seed": seed, "budget": task.budget, "env_steps": log.steps,
            "wall_s": wall, "cpu_s": cpu, "threads": threads, "peak_rss_mb": rss / 1024, "start_rss_mb": rss0 / 1024}
     rec.update(_measures(task, log))
@@ -311,16 +324,33 @@ def _versions() -> dict[str, str]:
     return out
 
 
+def _sources_hash(*packages: str) -> str:
+    """A hash of the Python and C sources of ``packages`` (folders of this repository)."""
+    root = Path(__file__).resolve().parents[2]
+    h = hashlib.sha1()
+    for pkg in packages:
+        for f in sorted((root / pkg).rglob("*")):
+            if f.suffix in (".py", ".c") and "__pycache__" not in f.parts:
+                h.update(str(f.relative_to(root)).encode())
+                h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+#: the version of a run's record (its measures' code); a change makes every run of this library's
+#: methods, and SB3's on the crawler, run again (SB3's CartPole runs keep the key they were made with)
+RECORD_VERSION = 1
+
+
 def _run_key(task: PeerTask, method: PeerMethod, seed: int) -> str:
     # what changes the run's numbers, not the words around it: titles and notes may change
     spec: dict[str, Any] = {"env": [task.env_id, task.env_kwargs, task.budget, list(task.measure_at)],
                             "method": [method.key, method.settings], "seed": seed, "versions": _versions()}
-    if method.key == "sga":
-        from torchsga.experiment.config import Config
-
-        cfg = (Config.for_env(task.env_id, seed=seed, steps=task.budget) if task.episodic else
-               Config.for_env("crawler", observation=task.observation, trials=1, seed=seed, steps=task.budget))
-        spec["config"] = cfg.to_dict()
+    if method.key in ("sga", "random", "gait"):  # this library's code and its measures make the numbers
+        spec["code"] = [RECORD_VERSION, _sources_hash("torchsga", "envs")]
+        if method.key == "sga":
+            spec["config"] = _sga_config(task, seed).to_dict()
+    elif task.env_id.startswith("torchsga/"):  # SB3 on the crawler: the env's code
+        spec["code"] = [RECORD_VERSION, _sources_hash("envs")]
     blob = json.dumps(spec, sort_keys=True, default=str).encode()
     return hashlib.sha1(blob).hexdigest()[:12]
 
@@ -334,7 +364,11 @@ def _write_json(path: Path, data: Any) -> None:
 
 def _job(job: tuple[PeerTask, PeerMethod, int, str]) -> dict[str, Any]:
     task, method, seed, path = job
-    rec = run_record(task, method, seed)
+    try:
+        rec = run_record(task, method, seed)
+    except Exception as e:
+        raise RuntimeError(f"the run of {method.key} on {task.key} with seed {seed} failed: "
+                           f"{type(e).__name__}: {e}") from e
     _write_json(Path(path), rec)
     return rec
 
@@ -382,36 +416,103 @@ def run_peers(
     records). ``budgets`` changes tasks' budgets (``{key: steps}``); ``settings`` changes SB3 methods'
     settings (``{"ppo": {"n_steps": 128}}``: a smoke test's tiny rollouts; the report lists them)."""
     seeds = _check_seeds(seeds)
-    if not isinstance(workers, int) or workers < 0:
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 0:
         raise ValueError(f"Invalid workers value: {workers!r} (expected an int >= 0)")
-    chosen = {k: TASKS[k] for k in (tasks or tuple(TASKS))} if all(k in TASKS for k in (tasks or ())) else None
-    if chosen is None:
-        raise ValueError(f"Invalid tasks value: {tasks!r} (expected keys of TASKS: {sorted(TASKS)})")
+    chosen = _check_tasks(tasks, budgets)
+    ms = tuple(methods or METHODS)
+    if any(m not in METHODS for m in ms) or len(set(ms)) != len(ms):
+        raise ValueError(f"Invalid methods value: {ms!r} (expected distinct keys of METHODS: {sorted(METHODS)})")
+    for task in chosen.values():
+        if not any(task.key in METHODS[m].tasks for m in ms):
+            raise ValueError(f"Invalid methods value: {ms!r}: none of them runs on task {task.key!r}")
+    chosen_methods = _check_settings(settings)
+    out = Path(out)
+    cache = Path(cache) if cache is not None else Path("runs") / "peers-cache"
+    from torchsga.experiment.preflight import check_folder
+    from torchsga.experiment.rundir import RunLock
+
+    check_folder(out, "out")
+    check_folder(cache, "cache")
+    cache.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(cache)  # one experiment at a time writes a cache (a second is refused, naming the first)
+    lock.acquire()
+    previous = signal.getsignal(signal.SIGTERM) if _main_thread() else None
+    if previous is not None:
+        signal.signal(signal.SIGTERM, _terminate)  # SIGTERM as Ctrl-C: the pool is torn down, finished runs kept
+    try:
+        records, info = _run_jobs(chosen, ms, chosen_methods, seeds, workers, cache, log)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+        lock.release()
+    if not report:
+        return {"records": records, **info}
+    from torchsga.experiment.peer_report import write_report
+
+    return write_report(out, records, chosen, ms, info)
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+#: the smallest budgets a task takes: the crawler's curves are 100-step bins; CartPole's SGA runs
+#: 32 environments, whose first episodes end after about 300 env steps
+_MIN_BUDGET = {False: CURVE_BIN, True: 1_000}
+
+
+def _check_tasks(tasks: tuple[str, ...] | None, budgets: dict[str, int] | None) -> dict[str, PeerTask]:
+    keys = tuple(tasks or TASKS)
+    if not keys or any(k not in TASKS for k in keys) or len(set(keys)) != len(keys):
+        raise ValueError(f"Invalid tasks value: {tasks!r} (expected distinct keys of TASKS: {sorted(TASKS)})")
+    chosen = {k: TASKS[k] for k in keys}
     for k, b in (budgets or {}).items():
-        if k not in chosen or not isinstance(b, int) or b < 1:
-            raise ValueError(f"Invalid budgets value: {k!r}: {b!r} (expected a task of {sorted(chosen)}: an int >= 1)")
-        chosen[k] = chosen[k].scaled(b)
-    ms = methods or tuple(METHODS)
-    if any(m not in METHODS for m in ms):
-        raise ValueError(f"Invalid methods value: {ms!r} (expected keys of METHODS: {sorted(METHODS)})")
-    chosen_methods = dict(METHODS)
+        if k not in chosen or not isinstance(b, int) or isinstance(b, bool):
+            raise ValueError(f"Invalid budgets value: {k!r}: {b!r} (expected a task of {sorted(chosen)}: an int)")
+        task = chosen[k].scaled(b)
+        lo = _MIN_BUDGET[task.episodic]
+        if b < lo or (not task.episodic and any(m % CURVE_BIN for m in task.measure_at)):
+            raise ValueError(f"Invalid budgets value: {k!r}: {b!r} (expected at least {lo:,}"
+                             + ("" if task.episodic else f", with measure points {task.measure_at} multiples of "
+                                f"{CURVE_BIN}") + ")")
+        chosen[k] = task
+    return chosen
+
+
+def _check_settings(settings: dict[str, dict[str, Any]] | None) -> dict[str, PeerMethod]:
+    chosen = dict(METHODS)
     for mk, extra in (settings or {}).items():
         if mk not in ("ppo", "ppo-zoo", "a2c") or not isinstance(extra, dict):
             raise ValueError(f"Invalid settings value: {mk!r}: {extra!r} (expected a dict of keyword arguments "
                              "for one of 'ppo', 'ppo-zoo', 'a2c')")
-        m = METHODS[mk]
-        chosen_methods[mk] = PeerMethod(m.key, m.title, m.tasks, {**m.settings, **extra}, m.source)
-    out = Path(out)
-    cache = Path(cache) if cache is not None else Path("runs") / "peers-cache"
-    from torchsga.experiment.preflight import check_folder
+        import inspect
 
-    check_folder(out, "out")
-    check_folder(cache, "cache")
+        import stable_baselines3 as sb3
+
+        known = set(inspect.signature(sb3.A2C if mk == "a2c" else sb3.PPO).parameters) | {"n_envs"}
+        unknown = sorted(set(extra) - known)
+        if unknown:
+            raise ValueError(f"Invalid settings value: {mk!r}: {unknown} are not arguments of "
+                             f"{'A2C' if mk == 'a2c' else 'PPO'} (expected some of {sorted(known)})")
+        m = METHODS[mk]
+        chosen[mk] = PeerMethod(m.key, m.title, m.tasks, {**m.settings, **extra}, m.source)
+    return chosen
+
+
+def _run_jobs(chosen: dict[str, PeerTask], ms: tuple[str, ...], methods: dict[str, PeerMethod],
+              seeds: tuple[int, ...], workers: int, cache: Path, log: Callable[[str], None]
+              ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     t_all = time.perf_counter()
     jobs, records = [], []
     for task in chosen.values():
         for mk in ms:
-            method = chosen_methods[mk]
+            method = methods[mk]
             if task.key not in method.tasks:
                 continue
             for seed in seeds:
@@ -440,18 +541,16 @@ def run_peers(
             records.append(rec)
             log(f"[{done}/{len(jobs)}] {rec['task']:18s} {rec['method']:8s} seed {rec['seed']}: {_headline(rec)} "
                 f"({rec['wall_s']:.1f} s)")
+    except KeyboardInterrupt:
+        log(f"peers: interrupted; {done} of {len(jobs)} new runs are in {cache}: the same command goes on from there")
+        raise
     finally:
         if pool is not None:
             pool.terminate()
             pool.join()
-    wall = time.perf_counter() - t_all
-    info = {"wall_s": wall, "new_runs": len(jobs), "cached_runs": len(records) - len(jobs), "workers": workers,
-            "load": loads, "seeds": list(seeds), "methods": chosen_methods}
-    if not report:
-        return {"records": records, **info}
-    from torchsga.experiment.peer_report import write_report
-
-    return write_report(out, records, chosen, ms, info)
+    info = {"wall_s": time.perf_counter() - t_all, "new_runs": len(jobs), "cached_runs": len(records) - len(jobs),
+            "workers": workers, "load": loads, "seeds": list(seeds), "methods": methods}
+    return records, info
 
 
 def _headline(rec: dict[str, Any]) -> str:
