@@ -137,6 +137,8 @@ class SharedConfig:
                         choices=("sga", "sgd", "adam", "rmsprop"))
     optim_kwargs: str = _f("", "keyword arguments of the torch optimizer, e.g. betas=(0.9, 0.99)")
     max_grad_norm: float = _f(0.0, "clip the direction's norm to this (0: no clipping)", "finite>=0")
+    entropy_coef: float = _f(0.0, "add this times the gradient of the policy's mean entropy to the SGA direction "
+                             "(0: none, plain SGA)", "finite>=0")
 
 
 @dataclass

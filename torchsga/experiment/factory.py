@@ -280,7 +280,8 @@ def _shared(config: Config, env: Any, device: torch.device, dtype: torch.dtype, 
     else:
         policy = GaussianPolicy(env.obs_dim, env.action_dim, hidden, init_log_std=config.policy.init_log_std, **net)
     return SharedPolicyLearner(policy, _optimizer(config, policy), env.num_envs, gamma=s.gamma, baseline=s.baseline,
-                               max_grad_norm=config.shared.max_grad_norm, seed=streams["action"], first_index=first)
+                               max_grad_norm=config.shared.max_grad_norm, entropy_coef=config.shared.entropy_coef,
+                               seed=streams["action"], first_index=first)
 
 
 def _optimizer(config: Config, policy: torch.nn.Module) -> torch.optim.Optimizer:

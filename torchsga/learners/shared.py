@@ -26,12 +26,24 @@ class SharedPolicyLearner(Learner):
     optimizers), clips its norm if asked, and steps ``optimizer``. Where an episode ended
     (``terminated | truncated``) the environment's trace is cleared after its final reward.
 
+    With ``entropy_coef`` :math:`\beta > 0` the direction also climbs the policy's mean entropy at
+    the observations it acted on:
+
+    .. math::
+        \Delta = (1-\gamma)\,\mathrm{mean}_n[(r_n - b_n) D_n]
+                 + \beta\, \nabla_W \mathrm{mean}_n H(\pi(\cdot, W, X_n))
+
+    (not in the paper: a common remedy, here against the policy turning near-deterministic before
+    it is good, see benchmarks/cartpole_collapse.py). The entropy gradient is taken by autograd in
+    :meth:`act`, at the weights that chose the actions.
+
     Args:
         policy: an ``nn.Module`` returning a distribution for observations ``[N, obs_dim]``.
         optimizer: any ``torch.optim.Optimizer`` over ``policy.parameters()`` (``SGD(lr)`` is SGA).
         num_envs: ``N``.
         gamma, baseline: the traces' discount and baseline (a number or ``"running"``).
         max_grad_norm: clip the direction's norm to this before the step (0: no clipping).
+        entropy_coef: :math:`\beta`, the weight of the entropy term in the direction (0: none, SGA).
         seed: seeds the per-environment streams of the action draws (``None``: fresh entropy).
         first_index: the global index of environment 0 (its action stream is that index's, so
             environments sharded across processes draw what one process would).
@@ -41,21 +53,26 @@ class SharedPolicyLearner(Learner):
     mode = "shared"
 
     def __init__(self, policy: nn.Module, optimizer: torch.optim.Optimizer, num_envs: int, *, gamma: float = 0.9,
-                 baseline: float | str = 0.0, max_grad_norm: float = 0.0, seed: int | None = None,
-                 first_index: int = 0) -> None:
+                 baseline: float | str = 0.0, max_grad_norm: float = 0.0, entropy_coef: float = 0.0,
+                 seed: int | None = None, first_index: int = 0) -> None:
         if getattr(policy, "n_agents", None) is not None:
             raise ValueError(f"Invalid policy: a shared policy has no agent dimension, got n_agents={policy.n_agents}")
         if not isinstance(optimizer, torch.optim.Optimizer):
             raise TypeError(f"Invalid optimizer: expected a torch.optim.Optimizer, got {type(optimizer).__name__}")
         if not max_grad_norm >= 0:
             raise ValueError(f"Invalid max_grad_norm value: {max_grad_norm!r} (expected a number >= 0)")
+        if not (isinstance(entropy_coef, (int, float)) and not isinstance(entropy_coef, bool)
+                and 0 <= entropy_coef < float("inf")):
+            raise ValueError(f"Invalid entropy_coef value: {entropy_coef!r} (expected a finite number >= 0)")
         self.policy, self.optimizer = policy, optimizer
         self.n_trials = int(num_envs)  # the batch it acts on: N environments, one policy
         self.traces = EligibilityTraces(policy.named_parameters(), n_envs=self.n_trials, gamma=gamma, baseline=baseline)
         self.max_grad_norm = float(max_grad_norm)
+        self.entropy_coef = float(entropy_coef)
         p0 = next(policy.parameters())
         self.streams = make_streams(seed, self.n_trials, first_index, dtype=p0.dtype, device=p0.device)
         self._elig: dict[str, Tensor] | None = None
+        self._entropy_grad: list[Tensor] | None = None
         self.last_grad_norm: float | None = None
         #: called with this learner once the direction of its environments is in ``.grad``, before
         #: clipping and the step: a run sharded over processes puts the mean over every process's
@@ -65,7 +82,14 @@ class SharedPolicyLearner(Learner):
     def act(self, obs: Tensor) -> Tensor:
         from torchsga.func import per_env_grads
 
-        dist = self.policy(obs)
+        if self.entropy_coef:
+            with torch.enable_grad():
+                dist = self.policy(obs)
+                params = [p for p in self.policy.parameters() if p.requires_grad]
+                grads = torch.autograd.grad(dist.entropy().mean(), params, allow_unused=True)
+            self._entropy_grad = [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads)]
+        else:
+            dist = self.policy(obs)
         action = sample(dist, self.streams)
         self._elig = per_env_grads(self.policy, obs, action)
         return action
@@ -77,6 +101,11 @@ class SharedPolicyLearner(Learner):
         done = episode_ends(terminated, truncated)
         self.traces.step(reward.to(self.traces.traces[0].dtype), self._elig, done=done)
         self._elig = None
+        if self._entropy_grad is not None:  # .grad = -direction (descent optimizers)
+            params = [p for p in self.policy.parameters() if p.requires_grad]
+            for p, g in zip(params, self._entropy_grad):
+                p.grad.sub_(g, alpha=self.entropy_coef)
+            self._entropy_grad = None
         if self.direction_hook is not None:
             self.direction_hook(self)
         if self.max_grad_norm > 0:
