@@ -1,5 +1,5 @@
 """What benchmarks/cartpole.py and benchmarks/pendulum.py share: the command line (--seeds, --out,
---set), one training run per seed with train.py's defaults for the env, and the figure's frame."""
+--threads, --set), one training run per seed with train.py's defaults for the env, and the figure's frame."""
 
 from __future__ import annotations
 
@@ -22,9 +22,14 @@ def parse_args(description: str, seeds: list[int], figure: str, **extra: dict[st
     for name, kwargs in extra.items():
         p.add_argument(name, **kwargs)
     p.add_argument("--out", default=str(ROOT / "docs" / "img" / figure))
+    p.add_argument("--threads", type=int, default=0, help="torch threads of this process (0: torch's default)")
     p.add_argument("--set", default="", metavar="KEY=VALUE,...",
                    help="change settings of the defaults, e.g. \"num_envs=16, lr=0.01\" (no figure is drawn)")
     a = p.parse_args()
+    if a.threads:
+        import torch
+
+        torch.set_num_threads(a.threads)
     a.overrides = parse_kwargs(a.set, "--set")
     if a.overrides:
         print(f"defaults changed: {a.overrides}")

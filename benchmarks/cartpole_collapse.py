@@ -90,7 +90,8 @@ def record(config: Config, every: int, stop: bool) -> dict[str, Any]:
             series["direction"].append(sum(norms) / len(norms))
             series["zero_direction"].append(sum(n == 0.0 for n in norms) / len(norms))
             norms.clear()
-            series["weight_norm"].append(math.sqrt(sum(float(p.double().pow(2).sum()) for p in learner.policy.parameters())))
+            series["weight_norm"].append(math.sqrt(sum(float(p.detach().double().pow(2).sum())
+                                                        for p in learner.policy.parameters())))
             for k, v in adam_state(learner.optimizer).items():
                 series[k].append(v)
             n = len(eps)
@@ -109,32 +110,38 @@ def record(config: Config, every: int, stop: bool) -> dict[str, Any]:
             "episodes": len(eps), "steps": runner.steps_done}
 
 
-def plot(runs: dict[int, dict[str, Any]], out: str, title: str) -> None:
+#: the settings of train.py's CartPole defaults before issue 16 that differ from today's (Adam's eps)
+BEFORE = {"optim_kwargs": "betas=(0.9, 0.99)"}
+
+
+def plot(runs: dict[str, dict[str, Any]], out: str, title: str) -> None:
     from torchsga.plots.figures import agg_figure
 
-    fig = agg_figure((9, 9.5), dpi=100)
+    fig = agg_figure((9, 11), dpi=100)
     panels = [("length_100", "episode length\n(mean of last 100)", False),
               ("entropy", "policy entropy\n(nats, mean over envs)", False),
               ("saturated", "share of envs with\nmax prob == 1.0 (float32)", False),
               ("direction", "|SGA direction|\n(mean per step)", True),
-              ("exp_avg", "|Adam exp_avg| (solid),\nsqrt(sum exp_avg_sq) (dashed)", True),
-              ("step", "|Adam update|\nlr m_hat/(sqrt(v_hat)+eps)", True)]
+              ("exp_avg_sq", "sqrt(sum Adam exp_avg_sq)\n(the normalizer)", True),
+              ("step", "|Adam update|\nlr m_hat/(sqrt(v_hat)+eps)", True),
+              ("weight_norm", "|policy weights|", False)]
     axes = fig.subplots(len(panels), 1, sharex=True)
-    for (seed, r), color in zip(runs.items(), ("tab:red", "tab:blue", "tab:green", "tab:orange")):
+    styles = (("tab:red", "-"), ("tab:blue", "-"), ("tab:green", "--"), ("tab:orange", "--"))
+    for (name, r), (color, ls) in zip(runs.items(), styles):
         s = r["series"]
         hit = r["hit"]
-        label = f"seed {seed}: " + (f"475 at {hit:,} steps" if hit is not None else
-                                     f"475 not reached (final {r['final']:.1f})")
+        label = f"{name}: " + (f"475 at {hit:,} steps" if hit is not None else f"475 not reached (final {r['final']:.1f})")
         for ax, (key, ylabel, log) in zip(axes, panels):
-            ax.plot(s["steps"], s[key], color=color, lw=1.0, label=label)
-            if key == "exp_avg":
-                ax.plot(s["steps"], s["exp_avg_sq"], color=color, lw=1.0, ls="--")
+            if key not in s:  # a record saved before the series existed
+                continue
+            ax.plot(s["steps"], s[key], color=color, ls=ls, lw=0.9, label=label)
             if log:
                 ax.set_yscale("log")
+                ax.set_ylim(1e-9, 1.0)  # below: the moments of a long run with no failure, decaying to 0
             ax.set_ylabel(ylabel, fontsize=8)
             ax.grid(alpha=0.3)
     axes[0].axhline(475, color="0.4", ls=":", lw=1)
-    axes[0].legend(fontsize=8, loc="center right")
+    axes[0].legend(fontsize=8, loc="upper right")
     axes[0].set_title(title, fontsize=10)
     axes[-1].set_xlabel("environment steps")
     fig.tight_layout()
@@ -144,14 +151,18 @@ def plot(runs: dict[int, dict[str, Any]], out: str, title: str) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, nargs="+", default=[7, 1])
+    p.add_argument("--seeds", type=int, nargs="+", default=[9, 1])
+    p.add_argument("--before", action="store_true",
+                   help=f"run --seeds with the defaults before issue 16 ({BEFORE}), then --set")
+    p.add_argument("--also", type=int, nargs="*", default=[], metavar="SEED",
+                   help="also run these seeds with today's defaults (and --set), drawn dashed")
     p.add_argument("--set", default="", metavar="KEY=VALUE,...", help="change settings of the defaults")
     p.add_argument("--every", type=int, default=10, help="vector steps between records")
     p.add_argument("--stop", action="store_true", help="end a run once the 100-episode mean reaches 475")
     p.add_argument("--no-plot", action="store_true")
     p.add_argument("--out", default=str(ROOT / "docs" / "img" / "cartpole_collapse.png"))
     p.add_argument("--threads", type=int, default=1, help="torch threads for this process (0: torch's default)")
-    p.add_argument("--save", default="", metavar="DIR", help="also write each seed's record to DIR/seed<seed>.json")
+    p.add_argument("--save", default="", metavar="DIR", help="also write each run's record to DIR/<name>.json")
     p.add_argument("--load", default="", metavar="DIR", help="plot the records --save wrote there instead of running")
     a = p.parse_args()
     if a.threads:
@@ -159,28 +170,34 @@ def main() -> None:
     overrides = parse_kwargs(a.set, "--set")
     if overrides:
         print(f"defaults changed: {overrides}")
-    runs = {}
+    base = "earlier defaults" if a.before else "defaults"
+    plan = [(f"seed {seed}, {base}", seed, {**(BEFORE if a.before else {}), **overrides}) for seed in a.seeds]
+    plan += [(f"seed {seed}, defaults", seed, overrides) for seed in a.also]
+    title = ("CartPole-v1, train.py " + ("defaults before issue 16 (Adam eps 1e-8)" if a.before else "defaults")
+             + (" and today's (dashed)" if a.before and a.also else "") + (f", {a.set}" if a.set else ""))
+    runs: dict[str, dict[str, Any]] = {}
     if a.load:
-        runs = {seed: json.loads((Path(a.load) / f"seed{seed}.json").read_text()) for seed in a.seeds}
-        plot(dict(list(runs.items())[:2]), a.out, "CartPole-v1, train.py defaults" + (f", {a.set}" if a.set else ""))
+        for name, _, _ in plan:
+            runs[name] = json.loads((Path(a.load) / f"{name.replace(' ', '_').replace(',', '')}.json").read_text())
+        plot(runs, a.out, title)
         return
-    print(f"{'seed':>5} {'env steps to 475':>17} {'final mean of 100':>18} {'episodes':>9} {'wall (s)':>9}"
+    print(f"{'run':>32} {'env steps to 475':>17} {'final mean of 100':>18} {'episodes':>9} {'wall (s)':>9}"
           f" {'min entropy':>12} {'max saturated':>14}", flush=True)
-    for seed in a.seeds:
-        cfg = Config.for_env("CartPole-v1", seed=seed, progress=False, **overrides)
+    for name, seed, settings in plan:
+        cfg = Config.for_env("CartPole-v1", seed=seed, progress=False, **settings)
         r = record(cfg, a.every, a.stop)
-        runs[seed] = r
+        runs[name] = r
         if a.save:
             Path(a.save).mkdir(parents=True, exist_ok=True)
-            (Path(a.save) / f"seed{seed}.json").write_text(json.dumps(r))
+            (Path(a.save) / f"{name.replace(' ', '_').replace(',', '')}.json").write_text(json.dumps(r))
         s = r["series"]
-        print(f"{seed:>5} {r['hit'] if r['hit'] is not None else 'not reached':>17} {r['final']:>18.1f} "
+        print(f"{name:>32} {r['hit'] if r['hit'] is not None else 'not reached':>17} {r['final']:>18.1f} "
               f"{r['episodes']:>9,} {r['wall']:>9.1f} {min(s['entropy']):>12.2e} {max(s['saturated']):>14.2f}",
               flush=True)
     reached = sum(r["hit"] is not None and r["hit"] <= 300_000 for r in runs.values())
-    print(f"\n{reached} of {len(runs)} seeds reached a mean of 475 over 100 episodes within 300,000 env steps")
+    print(f"\n{reached} of {len(runs)} runs reached a mean of 475 over 100 episodes within 300,000 env steps")
     if not a.no_plot:
-        plot(dict(list(runs.items())[:2]), a.out, "CartPole-v1, train.py defaults" + (f", {a.set}" if a.set else ""))
+        plot(runs, a.out, title)
 
 
 if __name__ == "__main__":
