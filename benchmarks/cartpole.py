@@ -1,49 +1,71 @@
-"""CartPole-v1 with the defaults ``python train.py --env CartPole-v1`` uses, 5 seeds.
+"""CartPole-v1 with the defaults ``python train.py --env CartPole-v1`` uses, on 20 held-out seeds.
 
 Prints, per seed, the environment step at which the mean standard return of the last 100 episodes
-first reaches 475 and its final value after 300,000 steps, and draws the 5 learning curves
-(docs/img/cartpole_seeds.png, shown in the README). The defaults (``PRESETS[("CartPole-v1", "shared")]`` in
-torchsga/experiment/config.py): 32 environments sharing a 4-32-2 tanh MLP categorical policy,
-per-environment traces with gamma = 0.99 and baseline 0, the SGA direction through Adam (lr 0.01,
-betas (0.9, 0.99)), and Gymnasium's ``sutton_barto_reward=True`` (0 per step, -1 when the pole falls). CartPole's
-standard return is +1 per step, so it equals the episode length, which is what is reported.
+first reaches 475, its final value after 300,000 steps and the wall time, then how many seeds
+reached 475; draws the learning curves (docs/img/cartpole_seeds.png, shown in the README).
 
-    python benchmarks/cartpole.py               # about 1-5 minutes on 2 cores
+Seeds: the defaults were chosen on the TUNING seeds 1-20 (``--tuning``; seeds 1-10 chose the
+earlier defaults, 11-20 were added in issue 16 when Adam's eps was chosen) and are reported on the
+HELD-OUT seeds 2001-2020 (the default), which played no part in choosing them.
+
+The defaults (``PRESETS[("CartPole-v1", "shared")]`` in torchsga/experiment/config.py): 32
+environments sharing a 4-32-2 tanh MLP categorical policy, per-environment traces with gamma = 0.99
+and baseline 0, the SGA direction through Adam (lr 0.01, betas (0.9, 0.99), eps 3e-4), and
+Gymnasium's ``sutton_barto_reward=True`` (0 per step, -1 when the pole falls). CartPole's standard
+return is +1 per step, so it equals the episode length, which is what is reported. Why eps = 3e-4
+rather than torch's 1e-8: benchmarks/cartpole_collapse.py.
+
+    python benchmarks/cartpole.py               # held-out seeds 2001-2020, about 20-30 minutes on one core
+    python benchmarks/cartpole.py --tuning      # tuning seeds 1-20 (figure: docs/img/cartpole_tuning_seeds.png)
 """
 
 from __future__ import annotations
 
-from _gym_seeds import figure, parse_args, save, train
+from _gym_seeds import ROOT, figure, parse_args, save, train
 
 from torchsga.experiment.episodes import first_step_reaching, moving_mean
 
+TUNING = list(range(1, 21))
+HELD_OUT = list(range(2001, 2021))
+
 
 def main() -> None:
-    a = parse_args(__doc__.splitlines()[0], [1, 2, 3, 4, 5], "cartpole_seeds.png")
+    a = parse_args(__doc__.splitlines()[0], HELD_OUT, "cartpole_seeds.png",
+                   **{"--tuning": dict(action="store_true", help="run the tuning seeds 1-20 instead")})
+    if a.tuning:
+        a.seeds = TUNING
+        if a.out == str(ROOT / "docs" / "img" / "cartpole_seeds.png"):
+            a.out = str(ROOT / "docs" / "img" / "cartpole_tuning_seeds.png")
+    which = "tuning" if a.seeds == TUNING else "held-out" if a.seeds == HELD_OUT else "given"
     curves, hits = {}, {}
-    print(f"{'seed':>4} {'env steps to 475':>17} {'final mean of 100':>18} {'episodes':>9} {'wall (s)':>9}")
+    print(f"{which} seeds: {a.seeds}")
+    print(f"{'seed':>5} {'env steps to 475':>17} {'final mean of 100':>18} {'episodes':>9} {'wall (s)':>9}", flush=True)
     for seed in a.seeds:
         result, wall = train("CartPole-v1", seed, a.overrides)
         eps = result.runner.episodes.episodes
         hit = first_step_reaching(eps, 475.0, column="length")
         hits[seed] = hit
         curves[seed] = [t.numpy() for t in moving_mean(eps, "length")]
-        print(f"{seed:>4} {hit if hit is not None else 'not reached':>17} {result.final_mean:>18.1f} {len(eps):>9,} {wall:>9.1f}")
+        print(f"{seed:>5} {hit if hit is not None else 'not reached':>17} {result.final_mean:>18.1f} {len(eps):>9,} "
+              f"{wall:>9.1f}", flush=True)
     reached = sum(h is not None and h <= 300_000 for h in hits.values())
-    print(f"\n{reached} of {len(a.seeds)} seeds reached a mean of 475 over 100 episodes within 300,000 env steps")
+    print(f"\n{reached} of {len(a.seeds)} {which} seeds reached a mean of 475 over 100 episodes within 300,000 env steps")
     if a.overrides:
         return
     fig, ax = figure()
     for i, (seed, (x, y)) in enumerate(curves.items()):
         hit = hits[seed]
-        label = f"seed {seed}: 475 at {hit:,} steps" if hit is not None else f"seed {seed}: 475 not reached"
-        line, = ax.plot(x, y, lw=1.4, alpha=0.9, ls=("-", "--", "-.", ":", "-")[i % 5], label=label)
+        missed = hit is None
+        label = f"seed {seed}: 475 not reached" if missed else ("reached 475" if i == min(
+            j for j, s in enumerate(curves) if hits[s] is not None) else None)
+        line, = ax.plot(x, y, lw=1.6 if missed else 0.9, alpha=1.0 if missed else 0.6,
+                        color=None if missed else "tab:blue", label=label)
         if hit is not None:
-            ax.plot([hit], [475], marker="o", ms=5, color=line.get_color())
+            ax.plot([hit], [475], marker="o", ms=3, color=line.get_color())
     ax.axhline(475, color="0.4", ls=":", lw=1)
     ax.set_xlim(0, max(300_000, max(float(x[-1]) for x, _ in curves.values() if len(x))))
-    save(fig, ax, a.out, "CartPole-v1: SGA with per-env traces through Adam, train.py defaults\n"
-                         "(curves that reach 500 overlap there)")
+    save(fig, ax, a.out, f"CartPole-v1, train.py defaults, {which} seeds {a.seeds[0]}-{a.seeds[-1]}: "
+                         f"{reached} of {len(a.seeds)} reach 475\n(dots: where the mean of 100 episodes first reaches 475)")
 
 
 if __name__ == "__main__":

@@ -61,3 +61,23 @@ def test_entropy_coef_is_validated(bad):
     policy = CategoricalPolicy(4, 3, hidden_sizes=(5,))
     with pytest.raises(ValueError, match=r"Invalid entropy_coef value: .*expected a finite number >= 0"):
         SharedPolicyLearner(policy, torch.optim.SGD(policy.parameters(), lr=0.1), 2, entropy_coef=bad)
+
+
+def test_cartpole_defaults_reach_the_optimizer_and_entropy_coef_reaches_the_learner():
+    """train.py --env CartPole-v1's Adam gets eps=3e-4 (benchmarks/cartpole_collapse.py: why) and
+    --entropy-coef gets to the learner, which then changes the weights."""
+    from torchsga.experiment import Config, Runner
+
+    runner = Runner(Config.for_env("CartPole-v1", num_envs=2, steps=40, progress=False))
+    group = runner.learner.optimizer.param_groups[0]
+    assert isinstance(runner.learner.optimizer, torch.optim.Adam)
+    assert group["eps"] == 3e-4 and group["betas"] == (0.9, 0.99) and runner.learner.entropy_coef == 0.0
+    runner.env.close()
+    weights = []
+    for coef in (0.0, 0.01):
+        r = Runner(Config.for_env("CartPole-v1", num_envs=2, steps=40, entropy_coef=coef, progress=False))
+        assert r.learner.entropy_coef == coef
+        r.advance(5)  # CartPole's reward is 0 until a pole falls: the entropy term alone moves the weights
+        weights.append(torch.cat([p.detach().flatten() for p in r.learner.policy.parameters()]))
+        r.env.close()
+    assert not torch.equal(weights[0], weights[1])

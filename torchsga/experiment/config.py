@@ -414,7 +414,10 @@ def applies(config: Config, key: str) -> bool:
 #: defaults that ``train.py --env ID`` uses for these ids, per mode (any flag or file setting overrides
 #: them); chosen by benchmarks/cartpole.py and benchmarks/pendulum.py, documented in README.md
 PRESETS: dict[tuple[str, str], dict[str, Any]] = {
-    ("CartPole-v1", "shared"): dict(num_envs=32, hidden_sizes="32", optimizer="adam", optim_kwargs="betas=(0.9, 0.99)",
+    # Adam's eps 3e-4 (not torch's 1e-8) chosen on tuning seeds 1-20 against the collapse of issue 16
+    # (benchmarks/cartpole_collapse.py); reported on held-out seeds 2001-2020 (benchmarks/cartpole.py)
+    ("CartPole-v1", "shared"): dict(num_envs=32, hidden_sizes="32", optimizer="adam",
+                                    optim_kwargs="betas=(0.9, 0.99), eps=3e-4",
                                     lr=0.01, gamma=0.99, baseline=0.0, env_kwargs="sutton_barto_reward=True",
                                     steps=300_000, target_return=475.0, report="length", log_interval=2_000),
     # lr and gamma chosen on seed 1 (10 trials x 10,000 steps, lr 0.4-20, gamma 0.8-0.99; README.md)

@@ -33,9 +33,11 @@ class SharedPolicyLearner(Learner):
         \Delta = (1-\gamma)\,\mathrm{mean}_n[(r_n - b_n) D_n]
                  + \beta\, \nabla_W \mathrm{mean}_n H(\pi(\cdot, W, X_n))
 
-    (not in the paper: a common remedy, here against the policy turning near-deterministic before
-    it is good, see benchmarks/cartpole_collapse.py). The entropy gradient is taken by autograd in
-    :meth:`act`, at the weights that chose the actions.
+    (not in the paper: a common remedy against a policy turning near-deterministic before it is
+    good). The entropy gradient is taken by autograd in :meth:`act`, at the weights that chose the
+    actions. On CartPole-v1 (issue 16, benchmarks/cartpole_collapse.py) it stopped the collapse of
+    tuning seed 9 but, at 1e-4 to 1e-3, held the entropy so high that 475 was not reached within
+    300,000 steps; the defaults use Adam's ``eps`` instead and leave it at 0.
 
     Args:
         policy: an ``nn.Module`` returning a distribution for observations ``[N, obs_dim]``.
