@@ -14,10 +14,24 @@ every ``--every`` vector steps (default 10 = 320 env steps with 32 envs):
 * ``length``: the mean length of the episodes that ended since the last record, and the 100-episode mean.
 
 With ``--stop`` a run ends once the 100-episode mean reaches 475 (for screening settings: the steps to
-475 do not change, only the final mean is not measured). Prints a line per seed and, without ``--no-plot``,
-draws the first two seeds' series (docs/img/cartpole_collapse.png).
+475 do not change, only the final mean is not measured). Prints a line per run (with the median norms
+of the direction and of Adam's update over the first 20,000 env steps) and, without ``--no-plot``,
+draws every run's series (docs/img/cartpole_collapse.png, in the README).
 
-    python benchmarks/cartpole_collapse.py --seeds 7 1     # a failing and a passing seed
+What it shows (issue 16): with the defaults before issue 16 (Adam's eps 1e-8, ``--before``) tuning
+seed 9 collapses at about 19,000 steps to a policy that pushes one way (episodes of 9.4 steps, entropy
+near 0) and, after two partial recoveries (episodes of about 50 steps), ends there at 9.3, while
+seed 1 learns. Adam divides the direction by the root of its own running
+second moment, so its update has about the same size (median norm 0.04 over the first 20,000 steps)
+whatever the evidence, a burst of failures after a quiet stretch or a few noisy ones: lr 0.01 per
+weight and step. A few dozen such steps flip the policy to one action; there the eligibilities are
+about 1 - pi, near 0, the direction is 30 to 100,000 times smaller, and the policy at times rounds to
+probability 1.0 in float32, where they are exactly 0. With eps 3e-4 (today's default; about 3 times
+the direction's typical root mean square per weight) a small direction takes a proportionally small
+step (median update norm 0.008 on seed 9), the entropy stays near 0.5 and the same seed reaches 475.
+
+    python benchmarks/cartpole_collapse.py --before --seeds 9 1 --also 9   # the figure, about 4 minutes
+    python benchmarks/cartpole_collapse.py --seeds 1 2 3 --stop --no-plot  # screen today's defaults
 """
 
 from __future__ import annotations
@@ -114,6 +128,15 @@ def record(config: Config, every: int, stop: bool) -> dict[str, Any]:
 BEFORE = {"optim_kwargs": "betas=(0.9, 0.99)"}
 
 
+EARLY = 20_000
+
+
+def early_median(series: dict[str, list[float]], key: str) -> float:
+    """The median of ``series[key]`` over the records of the first :data:`EARLY` env steps."""
+    values = sorted(v for step, v in zip(series["steps"], series[key]) if step <= EARLY and not math.isnan(v))
+    return values[len(values) // 2] if values else math.nan
+
+
 def plot(runs: dict[str, dict[str, Any]], out: str, title: str) -> None:
     from torchsga.plots.figures import agg_figure
 
@@ -182,7 +205,7 @@ def main() -> None:
         plot(runs, a.out, title)
         return
     print(f"{'run':>32} {'env steps to 475':>17} {'final mean of 100':>18} {'episodes':>9} {'wall (s)':>9}"
-          f" {'min entropy':>12} {'max saturated':>14}", flush=True)
+          f" {'min entropy':>12} {'max saturated':>14} {'|direction|*':>13} {'|update|*':>10}", flush=True)
     for name, seed, settings in plan:
         cfg = Config.for_env("CartPole-v1", seed=seed, progress=False, **settings)
         r = record(cfg, a.every, a.stop)
@@ -192,10 +215,11 @@ def main() -> None:
             (Path(a.save) / f"{name.replace(' ', '_').replace(',', '')}.json").write_text(json.dumps(r))
         s = r["series"]
         print(f"{name:>32} {r['hit'] if r['hit'] is not None else 'not reached':>17} {r['final']:>18.1f} "
-              f"{r['episodes']:>9,} {r['wall']:>9.1f} {min(s['entropy']):>12.2e} {max(s['saturated']):>14.2f}",
-              flush=True)
+              f"{r['episodes']:>9,} {r['wall']:>9.1f} {min(s['entropy']):>12.2e} {max(s['saturated']):>14.2f} "
+              f"{early_median(s, 'direction'):>13.2e} {early_median(s, 'step'):>10.2e}", flush=True)
     reached = sum(r["hit"] is not None and r["hit"] <= 300_000 for r in runs.values())
     print(f"\n{reached} of {len(runs)} runs reached a mean of 475 over 100 episodes within 300,000 env steps")
+    print(f"*: median over the records of the first {EARLY:,} env steps (norm of the direction, of Adam's update)")
     if not a.no_plot:
         plot(runs, a.out, title)
 
