@@ -324,13 +324,18 @@ def _versions() -> dict[str, str]:
     return out
 
 
+#: sources that only summarize runs: a change to them reruns nothing
+_REPORT_ONLY = ("peer_report.py", "peer_stats.py")
+
+
 def _sources_hash(*packages: str) -> str:
-    """A hash of the Python and C sources of ``packages`` (folders of this repository)."""
+    """A hash of the Python and C sources of ``packages`` (folders of this repository), but for the
+    report's own modules."""
     root = Path(__file__).resolve().parents[2]
     h = hashlib.sha1()
     for pkg in packages:
         for f in sorted((root / pkg).rglob("*")):
-            if f.suffix in (".py", ".c") and "__pycache__" not in f.parts:
+            if f.suffix in (".py", ".c") and "__pycache__" not in f.parts and f.name not in _REPORT_ONLY:
                 h.update(str(f.relative_to(root)).encode())
                 h.update(f.read_bytes())
     return h.hexdigest()[:16]
