@@ -61,7 +61,7 @@ def test_every_task_method_and_seed_ran_once_and_is_cached(smoke):
 def test_report_has_every_part(smoke):
     root, result = smoke
     text = (root / "out" / "REPORT.md").read_text()
-    for part in ("## Protocol", "## Verdicts", "## Cost", "Wall time of the whole experiment:", "Reported seeds: 2001, 2002",
+    for part in ("## Protocol", "## Verdicts", "## Cost", "- Time: this invocation took", "Reported seeds: 2001, 2002",
                  "Seeds on which a default used here was chosen"):
         assert part in text, part
     for task in TASKS.values():
@@ -120,9 +120,9 @@ def test_a_rerun_takes_the_runs_from_the_cache(smoke, tmp_path):
     again = run_peers(tmp_path / "out", seeds=SEEDS, budgets=TINY, workers=0, cache=root / "cache",
                       settings=SMALL_ROLLOUTS, log=lambda s: None)
     text = (tmp_path / "out" / "REPORT.md").read_text()
-    assert f"(0 runs run now on 1 process(es), {len(_records(root))} taken from the run cache)" in text
+    assert f"(0 runs run now on 1 process(es), {len(_records(root))} taken from the run cache, made" in text
     # only the experiment's own wall time and the load while runs ended (none ended now) differ
-    strip = lambda t: re.sub(r"(- Wall time of the whole experiment:|One-minute load average).*\n", "", t)  # noqa: E731
+    strip = lambda t: re.sub(r"(- Time: this invocation took|One-minute load average).*\n", "", t)  # noqa: E731
     assert strip(text).rstrip() == strip((root / "out" / "REPORT.md").read_text()).rstrip()
     assert again["verdicts"] == smoke[1]["verdicts"]
 
