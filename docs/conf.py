@@ -79,6 +79,14 @@ def _included_file_links(app, relative_path, parent_docname, content):
     content[0] = _FILE_LINK.sub(link, content[0])
 
 
+def _no_type_docstring(app, what, name, obj, options, lines):
+    """Module data with no ``#:`` comment would show its type's docstring (a dict's, say): drop it;
+    the page's own text describes the name."""
+    if what == "data" and lines and type(obj).__doc__ and "\n".join(lines).strip() == type(obj).__doc__.strip():
+        lines[:] = []
+
+
 def setup(app):
+    app.connect("autodoc-process-docstring", _no_type_docstring)
     app.connect("autodoc-process-docstring", _sections_to_rubrics)
     app.connect("include-read", _included_file_links)
