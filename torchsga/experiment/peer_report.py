@@ -201,12 +201,19 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
                     poi = probability_of_improvement(sga, rival)
                     results["poi"][(task.key, key, mk)] = poi
                     word = _verdict_word(poi, min(len(sga), len(rival)))
+                    if key == "steps_to_target" and not any(r["reached"] for r in recs["sga"] + recs[mk]):
+                        word = "none"
                     text = {"sga": "SGA better", "rival": f"{METHODS[mk].title} better",
-                            "neither": "no clear difference", "few": f"none: fewer than {MIN_RUNS} runs"}[word]
+                            "neither": "no clear difference", "few": f"none: fewer than {MIN_RUNS} runs",
+                            "none": f"neither reached {CARTPOLE_TARGET:g} in any run"}[word]
                     sec.append(f"| {METHODS[mk].title} | {poi} | {text} |")
                     short = what.split(" (")[0]
-                    rank = {"rival": 0 if mk.startswith("ppo") else 1, "neither": 2, "sga": 3, "few": 4}[word]
-                    if word == "few":
+                    rank = {"rival": 0 if mk.startswith("ppo") else 1, "neither": 2, "sga": 3, "few": 4, "none": 4}[word]
+                    if word == "none":
+                        verdicts.append((rank, f"{task.title}, {short}: no verdict on SGA against {METHODS[mk].title}: "
+                                               f"no run of either reached {CARTPOLE_TARGET:g} within "
+                                               f"{task.budget:,} env steps."))
+                    elif word == "few":
                         verdicts.append((rank, f"{task.title}, {short}: no verdict on SGA against "
                                                f"{METHODS[mk].title} from {min(len(sga), len(rival))} runs."))
                     elif word == "rival":
@@ -251,6 +258,7 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
             "| torch threads | peak memory, max (MB) | grown during the run (its libraries' imports included), max (MB) |",
             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     per_step: dict[tuple[str, str], float] = {}
+    cpu_step: dict[tuple[str, str], float] = {}
     for task in tasks.values():
         for mk in methods:
             rs = _by(records, task.key, mk)
@@ -261,16 +269,18 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
             cpu = np.asarray([r["cpu_s"] for r in rs])
             us = float(np.median(wall / steps) * 1e6)
             per_step[(task.key, mk)] = us
+            cpu_step[(task.key, mk)] = float(np.median(cpu / steps) * 1e6)
             cost.append(f"| {task.title} | {METHODS[mk].title} | {len(rs)} | {np.median(wall):.1f} | {us:,.0f} | "
                         f"{np.median(cpu / steps) * 1e6:,.0f} | {max(r['threads'] for r in rs)} | "
                         f"{max(r['peak_rss_mb'] for r in rs):,.0f} | "
                         f"{max(r['peak_rss_mb'] - r['start_rss_mb'] for r in rs):,.0f} |")
     cost.append("")
     example = {t.key: (300_000 if t.episodic else 100_000) for t in tasks.values()}
-    projected = sum(us * 1e-6 * example[tk] * len(seeds) for (tk, _), us in per_step.items())
+    projected = sum(us * 1e-6 * example[tk] * len(seeds) for (tk, _), us in cpu_step.items())
     cost.append(f"At the budgets the issue gave as examples (100,000 env steps on the crawler, 300,000 on "
-                f"CartPole-v1), {len(seeds)} seeds each, these per-step costs come to {projected / 3600:.1f} hours "
-                "of runs on this machine, one at a time.")
+                f"CartPole-v1), {len(seeds)} seeds each, these CPU times per env step come to "
+                f"{projected / 3600:.1f} hours of CPU time on this machine, about {projected / 7200:.1f} hours with "
+                "two runs at a time on its two cores.")
     cost.append("")
     load = info.get("load") or []
     if load:
@@ -309,10 +319,11 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
              + ". SB3's defaults and the RL Zoo's hyperparameters were chosen by their authors, on seeds unknown to "
                "us. The Zoo's `lin_` schedules decay linearly to 0 over the run's budget (the Zoo's own runs are "
                "100,000 steps long).",
-             "- SGA runs this library's own crawler env (the model behind the Gymnasium id, with the same "
-             "observations, actions and rewards); SB3 and the random policy on CartPole run the Gymnasium ids.",
-             f"- Statistics (torchsga/experiment/peer_stats.py): interquartile mean (IQM, the mean of the middle "
-             f"50% of runs) and mean, each with a 95% percentile-bootstrap interval from `scipy.stats.bootstrap` "
+             "- On the crawler, SGA, the random policy and the gait run this library's own crawler env (the model "
+             "behind the Gymnasium id, with the same observations, actions and rewards), SB3 runs the Gymnasium id; "
+             "on CartPole-v1 every method runs Gymnasium's env (SGA through its vector env, 32 at a time).",
+             f"- Statistics (torchsga/experiment/peer_stats.py): interquartile mean (IQM: the mean once 25% of the "
+             f"runs are trimmed from each end, as rliable computes it) and mean, each with a 95% percentile-bootstrap interval from `scipy.stats.bootstrap` "
              f"({RESAMPLES:,} resamples; each task on its own, i.e. the stratified bootstrap of Agarwal et al. 2021). "
              "The probability of improvement P(SGA better) is the chance that a random run of SGA beats a random "
              "run of the other method; its interval resamples each method's runs on their own. A verdict names a "
