@@ -4,12 +4,13 @@ and costs) and ``curves.csv`` (every run's learning curve)."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
 import platform
 import time
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, Iterator
 
 import numpy as np
 
@@ -332,7 +333,8 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
     verdict_lines = ["## Verdicts", "", "Where a rival beats SGA it is listed first.", ""]
     verdict_lines += [f"- {v}" for v in results["verdicts"]] + [""]
     text = "\n".join(head + verdict_lines + task_sections + cost)
-    _atomic_text(out / "REPORT.md", text + "\n")
+    with _replaced(out / "REPORT.md") as f:
+        f.write(text + "\n")
     _write_csvs(out, records, tasks)
     results["report_s"] = time.perf_counter() - t0
     results["per_step_us"] = per_step
@@ -347,9 +349,13 @@ def _seed_list(seeds: tuple[int, ...]) -> str:
     return ", ".join(map(str, s))
 
 
-def _atomic_text(path: Path, text: str) -> None:
+@contextlib.contextmanager
+def _replaced(path: Path) -> Iterator[IO[str]]:
+    """A text file to write that becomes ``path`` only once it is complete (a pid-named
+    temporary file beside it, then ``os.replace``)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
+    with tmp.open("w", newline="") as f:
+        yield f
     os.replace(tmp, path)
 
 
@@ -357,20 +363,16 @@ def _write_csvs(out: Path, records: list[dict[str, Any]], tasks: dict[str, PeerT
     keys = sorted({k for r in records for k in r if k != "curve"})
     first = ["task", "method", "seed"]
     cols = first + [k for k in keys if k not in first]
-    tmp = out / f".runs.csv.{os.getpid()}.tmp"
-    with tmp.open("w", newline="") as f:
+    ordered = sorted(records, key=lambda r: (r["task"], r["method"], r["seed"]))
+    with _replaced(out / "runs.csv") as f:
         w = csv.DictWriter(f, fieldnames=cols)
         w.writeheader()
-        for r in sorted(records, key=lambda r: (r["task"], r["method"], r["seed"])):
+        for r in ordered:
             w.writerow({k: r.get(k) for k in cols})
-    os.replace(tmp, out / "runs.csv")
-    tmp = out / f".curves.csv.{os.getpid()}.tmp"
-    with tmp.open("w", newline="") as f:
+    with _replaced(out / "curves.csv") as f:
         w = csv.writer(f)
         w.writerow(["task", "method", "seed", "step", "value"])
-        for r in sorted(records, key=lambda r: (r["task"], r["method"], r["seed"])):
-            task = tasks[r["task"]]
-            unit = EPISODE_GRID if task.episodic else CURVE_BIN
+        for r in ordered:
+            unit = EPISODE_GRID if tasks[r["task"]].episodic else CURVE_BIN
             for i, v in enumerate(r["curve"]):
                 w.writerow([r["task"], r["method"], r["seed"], (i + 1) * unit, f"{v:.6g}"])
-    os.replace(tmp, out / "curves.csv")
