@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["DrawSource", "Randomness", "TrialStreams", "is_real", "bits_to_index", "index_to_bits", "uniform",
-           "normal", "categorical_sample", "row_seed", "row_streams"]
+           "normal", "categorical_sample", "row_seed", "row_streams", "check_generator_state"]
 
 
 def is_real(x: Any) -> bool:
@@ -284,14 +284,45 @@ class TrialStreams:
         """Restore a :meth:`state_dict` of streams of as many rows: like a generator's ``set_state``,
         the saved seed and row indices replace this object's (a ``ValueError`` before any change if
         the row count differs or the state is malformed)."""
-        n = int(state["n"])
-        if n != self.n:
-            raise ValueError(f"Invalid state_dict: streams of {n} rows, expected {self.n}")
-        twin = TrialStreams(int(state["seed"]), indices=state["indices"].tolist(), dtype=self.dtype, device=self.device,
-                            columns=self.columns)
+        n, seed, indices = state["n"], state["seed"], state["indices"]
+        if n != self.n or isinstance(n, bool):
+            raise ValueError(f"Invalid state_dict: streams of {n!r} rows, expected {self.n}")
+        if not isinstance(seed, int) or isinstance(seed, bool):
+            raise ValueError(f"Invalid state_dict: seed is {seed!r}, expected an int in [0, 2**64)")
+        if not isinstance(indices, Tensor) or indices.dtype != torch.int64 or indices.shape != (self.n,):
+            got = f"a {indices.dtype} tensor of shape {tuple(indices.shape)}" if isinstance(indices, Tensor) else repr(indices)
+            raise ValueError(f"Invalid state_dict: indices is {got}, expected an int64 tensor of shape ({self.n},)")
+        twin = TrialStreams(seed, indices=indices.tolist(), dtype=self.dtype, device=self.device, columns=self.columns)
         for kind, buf in twin._kinds.items():
             buf.load_state_dict(state[kind], kind, twin)
         self.__dict__.update(twin.__dict__)
+
+
+#: torch's CPU generator state (``get_state()``, uint8): Mersenne Twister words at these bytes, as uint64s
+_MT_WORDS = slice(24, 24 + 624 * 8)
+_CPU_STATE_BYTES = 5056
+
+
+def check_generator_state(state: Any, name: str, device: torch.device | str = "cpu") -> None:
+    """Raise ValueError naming ``name`` unless ``state`` can be a ``torch.Generator``'s on
+    ``device`` that draws numbers: a uint8 tensor, and on the CPU 5056 bytes whose 624 Mersenne
+    Twister words are 32-bit and not all zero (a zero state draws 0 forever: every uniform 0.0,
+    every normal 0.0). Other devices' states are checked by ``set_state``."""
+    if not isinstance(state, Tensor) or state.dtype != torch.uint8 or state.ndim != 1:
+        got = f"a {state.dtype} tensor of shape {tuple(state.shape)}" if isinstance(state, Tensor) else repr(state)
+        raise ValueError(f"Invalid state_dict: {name} is {got}, expected a 1-d uint8 tensor (Generator.get_state())")
+    if torch.device(device).type != "cpu":
+        return
+    if state.numel() != _CPU_STATE_BYTES:
+        raise ValueError(f"Invalid state_dict: {name} has {state.numel()} bytes, expected {_CPU_STATE_BYTES} (a CPU "
+                         "generator's state)")
+    words = state[_MT_WORDS].contiguous().view(torch.int64)
+    if bool((words >> 32).any()):
+        raise ValueError(f"Invalid state_dict: {name} holds a Mersenne Twister word beyond 32 bits: not a generator's state")
+    # the 19,937 bits of state: the top bit of word 0 and words 1..623; all zero, the generator draws zeros
+    if not bool(words[1:].any()) and not int(words[0]) & 0x80000000:
+        raise ValueError(f"Invalid state_dict: {name} is degenerate (its Mersenne Twister words are all zero, so it "
+                         "would draw 0 forever): the checkpoint was edited or corrupted")
 
 
 class _Buffer:
@@ -324,16 +355,24 @@ class _Buffer:
 
     def load_state_dict(self, state: dict[str, Any], kind: str, streams: TrialStreams) -> None:
         states = state["states"]
-        if not isinstance(states, Tensor) or states.shape[0] != len(self.gens):
+        if not isinstance(states, Tensor) or states.ndim != 2 or states.shape[0] != len(self.gens):
             raise ValueError(f"Invalid state_dict: {kind} generator states for {len(self.gens)} blocks expected")
-        for g, st in zip(self.gens, states):
-            g.set_state(st.clone())
-        width, pos = int(state["width"]), int(state["pos"])
+        width, pos = state["width"], state["pos"]
+        for name, value in (("width", width), ("pos", pos)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"Invalid state_dict: {kind} {name} is {value!r}, expected an int >= 0")
+        for b, (g, st) in enumerate(zip(self.gens, states)):
+            check_generator_state(st, f"{kind} generator state {b}", g.device)
+            try:
+                g.set_state(st.clone())
+            except RuntimeError as e:  # torch checks the size and the position in the state
+                raise ValueError(f"Invalid state_dict: {kind} generator state {b} is not one of a generator on "
+                                 f"{g.device} ({e})") from None
         if width == 0:
             self.values, self.pos, self.width, self.states = None, 0, 0, None
             return
+        if pos > width:
+            raise ValueError(f"Invalid state_dict: {kind} position {pos} outside its refill of {width}")
         self.states = states.clone()
         self._draw(kind, width, streams)
-        if not 0 <= pos <= width:
-            raise ValueError(f"Invalid state_dict: {kind} position {pos} outside its refill of {width}")
         self.pos = pos

@@ -11,7 +11,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint, saved_config
+from torchsga.experiment.checkpoint import CheckpointError, CheckpointWriteError, load_checkpoint, saved_config
 from torchsga.experiment.config import PRESETS, SECTIONS, Config, ConfigError, check_flat, read_toml, resolve_mode
 
 __all__ = ["build_parser", "parse_config", "main"]
@@ -100,6 +100,7 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namesp
         base.pop("resume", None)
         was = base.get("env", Config().env.id)
         env = merged.get("env", was)  # checked first: the other settings of another env would not apply
+        _check_module_asked(resume, was, merged.get("env"))
         mode = resolve_mode(env, merged.get("mode", base.get("mode", "auto")))
         if env != was or mode != saved.get("mode", mode):
             raise CheckpointError(f"Checkpoint {resume} is of env {was!r} in {saved.get('mode')} mode, "
@@ -112,6 +113,16 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namesp
         mode = resolve_mode(env, merged.get("mode", defaults.run.mode))
         base = {k: v for k, v in PRESETS.get((env, mode), {}).items() if k not in merged}
     return Config().replace(**{**base, **merged}), ns
+
+
+def _check_module_asked(resume: str, saved_env: Any, given_env: Any) -> None:
+    """A checkpoint's env ``module:id`` names a module that resolving it would import: that is done
+    only when the command line (or its TOML file) gives the same id, never on the file's word."""
+    if isinstance(saved_env, str) and ":" in saved_env and given_env is None:
+        module = saved_env.partition(":")[0]
+        raise CheckpointError(f"Checkpoint {resume} is of env {saved_env!r}, which imports the module {module!r}; "
+                              "torchsga does not import a module named inside a checkpoint: if you trust it, resume "
+                              f"with --resume {resume} --env {saved_env}")
 
 
 def _check_resume_folder(resume: str, merged: dict[str, Any]) -> None:
@@ -201,6 +212,11 @@ def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespac
         return e.exit_status  # 128 + the signal's number, as if the signal had ended the process
     except (ConfigError, CheckpointError) as e:
         print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        return 2
+    except CheckpointWriteError as e:  # a full disk, a read-only file system: one line, the resume command
+        how = "python train.py" if group is None else f"torchrun --nproc-per-node {group.world} train.py"
+        resume = f"; when there is room, resume with: {how} --resume {e.path}" if e.path.is_file() else ""
+        print(f"{parser.prog}: error: {e}{resume}", file=sys.stderr)
         return 2
     except NonFiniteRewardError:
         print(f"{parser.prog}: error: the run diverged: a reward is NaN or infinite (the policy's weights or actions "

@@ -140,7 +140,9 @@ class RunLock:
             aside.unlink(missing_ok=True)
 
     def release(self) -> None:
-        """Remove the lock's file if it is still this lock's."""
+        """Remove the lock's file if it is still this lock's. A file system that no longer lets it
+        be removed (read-only now, say) leaves it with a warning: the next run takes it over, as
+        the lock of a process that is no longer running."""
         if not self.held:
             return
         self.held = False
@@ -149,6 +151,9 @@ class RunLock:
                 self.path.unlink()
         except FileNotFoundError:
             pass
+        except OSError as e:
+            warnings.warn(f"torchsga: could not remove the run lock {self.path} ({e.strerror or e}); the next run in "
+                          "this folder takes it over", stacklevel=2)
 
 
 def _alive(pid: int, host: str) -> bool:

@@ -30,7 +30,8 @@ import torch
 from torch import Tensor
 
 from envs.protocol import next_obs_seen
-from torchsga.experiment.checkpoint import CheckpointError, check_like, load_checkpoint, save_checkpoint
+from torchsga.experiment.checkpoint import (CheckpointError, check_like, check_progress, load_checkpoint,
+                                            save_checkpoint)
 from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.curve import BinnedCurve, ScalarHistory
 from torchsga.experiment.episodes import EpisodeLog, first_step_reaching, per_env_curve
@@ -270,10 +271,15 @@ class Runner:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         check_like(state, {k: v for k, v in self.state_dict().items() if k in ("learner", "env", "obs", "log_acc", "fast")})
+        check_progress(state, rows={"reported": self.n, "batch": self.env.num_envs}, bin_size=self.bin,
+                       optimizer=getattr(self.learner, "optimizer", None))
         self.learner.load_state_dict(state["learner"])
         self.env.load_state_dict(state["env"])
         self.curve.load_state_dict(state["curve"])
         self.episodes.load_state_dict(state["episodes"])
+        if state["episodes_logged"] > len(self.episodes):
+            raise ValueError(f"episodes_logged is {state['episodes_logged']}, expected at most the {len(self.episodes)} "
+                             "episodes the checkpoint holds")
         self._log_acc.copy_(state["log_acc"])
         self._log_count = int(state["log_count"])
         self._episodes_logged = int(state["episodes_logged"])

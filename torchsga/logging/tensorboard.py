@@ -2,14 +2,37 @@
 
 from __future__ import annotations
 
+import functools
 import re
 import time
+import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, TypeVar
 
 from torch import Tensor
 
 __all__ = ["TensorBoardLogger"]
+
+_F = TypeVar("_F", bound=Callable[..., None])
+
+
+def _reported(method: _F) -> _F:
+    """A write that fails (a full disk, a read-only file system: the writer's thread raises its
+    OSError at the next call) is reported once as a warning and turns the logger off; the run goes on."""
+
+    @functools.wraps(method)
+    def write(self: TensorBoardLogger, *args: Any, **kwargs: Any) -> None:
+        if self.failed is not None:
+            return
+        try:
+            method(self, *args, **kwargs)
+        except Exception as e:
+            self.failed = e
+            warnings.warn(f"torchsga: TensorBoard events could not be written to {self.log_dir} ({type(e).__name__}: "
+                          f"{e}): TensorBoard logging stops here; the run goes on (its checkpoints and final files "
+                          "are written apart from it)", stacklevel=2)
+
+    return write  # type: ignore[return-value]
 
 
 class TensorBoardLogger:
@@ -18,6 +41,9 @@ class TensorBoardLogger:
     ``purge_step``: a resumed run's first step after its checkpoint; TensorBoard then hides the
     events of earlier files at that step and after (those a killed run wrote after its checkpoint),
     so each step of a tag is shown once.
+
+    A failed write is reported once (a warning) and ends the logging, not the run: ``failed`` then
+    holds the error.
     """
 
     def __init__(self, log_dir: str | Path, purge_step: int | None = None) -> None:
@@ -25,8 +51,11 @@ class TensorBoardLogger:
 
         if purge_step is not None:
             _after_earlier_event_files(Path(log_dir))
+        self.log_dir = Path(log_dir)
+        self.failed: Exception | None = None
         self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
 
+    @_reported
     def config(self, config: dict[str, Any], metric_tags: list[str]) -> None:
         """The configuration as a markdown table (``config``) and as TensorBoard hparams."""
         from torch.utils.tensorboard.summary import hparams
@@ -37,20 +66,24 @@ class TensorBoardLogger:
         for summary in hparams(hp, {tag: 0.0 for tag in metric_tags}):
             self.writer.file_writer.add_summary(summary)
 
+    @_reported
     def hparams_runs(self, entries: list[tuple[str, dict[str, Any], dict[str, float]]]) -> None:
         """One TensorBoard HParams entry per ``(run_name, hparams, metrics)``, each in the sub-folder
         ``run_name`` of the log folder, so the HParams dashboard compares them (a sweep's settings)."""
         for run_name, hp, metrics in entries:
             self.writer.add_hparams(hp, metrics, run_name=run_name)
 
+    @_reported
     def scalars(self, step: int, values: dict[str, float]) -> None:
         for tag, value in values.items():
             self.writer.add_scalar(tag, value, step)
 
+    @_reported
     def histograms(self, step: int, tensors: dict[str, Tensor]) -> None:
         for tag, t in tensors.items():
             self.writer.add_histogram(tag, t.detach().float().cpu(), step)
 
+    @_reported
     def figure(self, tag: str, figure: Any, step: int) -> None:
         """``figure`` (a matplotlib ``Figure``, whether pyplot knows it or not) as an image, rendered
         by Agg; the figure is neither closed nor given to pyplot."""
@@ -58,12 +91,23 @@ class TensorBoardLogger:
 
         self.writer.add_image(tag, figure_rgb(figure), step, dataformats="HWC")
 
+    @_reported
     def flush(self) -> None:
         """Write every event so far to disk (before a checkpoint: the events up to it survive a kill)."""
         self.writer.flush()
 
     def close(self) -> None:
-        self.writer.flush()
+        self.flush()
+        if self.failed is None:
+            self._close_writer()
+            return
+        try:
+            self.writer.close()
+        except Exception:  # a writer that failed already: that error was reported
+            pass
+
+    @_reported
+    def _close_writer(self) -> None:
         self.writer.close()
 
 
