@@ -13,7 +13,7 @@ import torch
 
 from torchsga.experiment import CheckpointError, Config, load_checkpoint, run
 from torchsga.experiment import preflight
-from torchsga.experiment.checkpoint import FORMAT, VERSION
+from torchsga.experiment.checkpoint import save_checkpoint
 from torchsga.experiment.cli import main
 from torchsga.experiment.runner import Runner
 from torchsga.optim import SGAOptimizer
@@ -65,7 +65,7 @@ def _files(tmp_path: Path) -> dict[str, Path]:
     (tmp_path / "a_folder").mkdir()
     (tmp_path / "latin1.toml").write_bytes(b'[log]\nrun_name = "caf\xe9"\n')
     crafted = tmp_path / "crafted.pt"
-    torch.save({"format": FORMAT, "version": VERSION}, crafted)
+    save_checkpoint(crafted, {})  # a valid checksum over nothing
     return {"file": tmp_path / "a_file", "folder": tmp_path / "a_folder", "latin1": tmp_path / "latin1.toml",
             "crafted": crafted, "logs": tmp_path / "logs"}
 
@@ -181,7 +181,7 @@ def test_a_non_finite_checkpoint_is_refused_naming_the_tensor(tmp_path, crawler_
     else:
         node[path[-1]] = float("inf")
     bad = tmp_path / "nan.pt"
-    torch.save(data, bad)
+    save_checkpoint(bad, data)  # edited, then sealed with a valid checksum
     name = ".".join(map(str, path))
     with pytest.raises(CheckpointError, match=rf"Checkpoint .*nan\.pt: {re.escape(name)} has a non-finite value"):
         load_checkpoint(bad)
@@ -191,7 +191,7 @@ def test_a_checkpoint_of_the_wrong_shape_is_refused_naming_the_tensor(tmp_path, 
     data = torch.load(crawler_ckpt, weights_only=True)
     data["learner"]["policy"]["linear.weight"] = torch.zeros(2, 9, 2)
     bad = tmp_path / "shape.pt"
-    torch.save(data, bad)
+    save_checkpoint(bad, data)  # edited, then sealed with a valid checksum
     cfg = Config.from_flat(trials=2, steps=200, summary_window=100, hist_interval=0, progress=False, resume=str(bad))
     with pytest.raises(CheckpointError, match=r"does not fit this run .*learner\.policy\.linear\.weight is a "
                                               r"torch\.float32 tensor of shape \(2, 9, 2\), expected torch\.float32 of "
@@ -203,7 +203,7 @@ def test_a_crafted_checkpoint_without_its_fields_is_refused(tmp_path, crawler_ck
     data = torch.load(crawler_ckpt, weights_only=True)
     del data["learner"], data["curve"]
     bad = tmp_path / "partial.pt"
-    torch.save(data, bad)
+    save_checkpoint(bad, data)  # edited, then sealed with a valid checksum
     cfg = Config.from_flat(trials=2, steps=200, summary_window=100, progress=False, resume=str(bad))
     with pytest.raises(CheckpointError, match=r"partial\.pt lacks the field\(s\) learner, curve of a run checkpoint"):
         run(cfg, log=False)

@@ -1,6 +1,7 @@
-"""Faults a run must survive (issue 14): signals, kill -9 after a time-based checkpoint, concurrent
-runs and resumes of one folder, stale locks, a full disk at the checkpoint write; each resumed run
-equals the uninterrupted one bit for bit, and TensorBoard shows each step once."""
+"""Faults a run must survive: signals, kill -9 after a time-based checkpoint, concurrent runs and
+resumes of one folder, stale locks, a full disk (also inside torch's zip writer) or a file system
+turned read-only at the checkpoint write, TensorBoard write failures; each resumed run equals the
+uninterrupted one bit for bit, and TensorBoard shows each step once."""
 
 import errno
 import os
@@ -230,8 +231,8 @@ def test_a_full_disk_at_the_checkpoint_write_keeps_the_previous_checkpoint(tmp_p
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     monkeypatch.setattr(checkpoint_module.torch, "save", save_then_fill_the_disk)
-    with pytest.raises(OSError, match=r"Could not write the checkpoint \S+checkpoint\.pt \(No space left on device\); "
-                                      r"the previous checkpoint, if any, is intact") as info:
+    with pytest.raises(OSError, match=r"Could not write the checkpoint (\S+checkpoint\.pt) \(No space left on device\); "
+                                      r"the last checkpoint, \1, is intact") as info:
         run(_tiny(tmp_path, run_name="r", checkpoint_interval=100))
     assert info.value.errno == errno.ENOSPC
     monkeypatch.undo()
@@ -292,3 +293,121 @@ def test_sighup_and_a_second_signal_in_process_and_handlers_restored(tmp_path):
     with pytest.raises(RunInterrupted, match=r"interrupted by SIGTERM at step 200: no checkpoint saved$"):
         run(resume.replace(resume=""), log=False, on_interval=lambda r, rec: r.steps_done == 200 and os.kill(
             os.getpid(), signal.SIGTERM))
+
+
+class _FillingDisk:
+    """A file whose disk is full after ``room`` more bytes: a write beyond raises ENOSPC, as write(2) does."""
+
+    def __init__(self, fh, room: int) -> None:
+        self.fh, self.room = fh, room
+
+    def write(self, data) -> int:
+        n = memoryview(data).nbytes
+        if n > self.room:
+            self.room = 0
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self.room -= n
+        return self.fh.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self.fh, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.fh.close()
+
+
+CKPT_ARGS = ["--trials", "2", "--steps", "300", "--checkpoint-interval", "100", "--log-interval", "100", "--curve-bin",
+             "100", "--summary-window", "100", "--hist-interval", "0", "--no-progress"]
+
+
+def _files_opened_by_checkpoints(monkeypatch, after_first):
+    """Checkpoint files open as usual the first time, then through ``after_first(path, mode)``."""
+    import builtins
+
+    import torchsga.experiment.checkpoint as checkpoint_module
+
+    opened = []
+
+    def opener(path, mode="r", *args, **kwargs):
+        opened.append(path)
+        return builtins.open(path, mode, *args, **kwargs) if len(opened) == 1 else after_first(path, mode)
+
+    monkeypatch.setattr(checkpoint_module, "open", opener, raising=False)
+
+
+def test_a_disk_filling_inside_torchs_zip_writer_is_one_clear_error_and_the_run_resumes(tmp_path, capsys, monkeypatch):
+    import builtins
+
+    # torch's zip writer turns the write's OSError into "unexpected pos ...": the error must still say what happened
+    _files_opened_by_checkpoints(monkeypatch, lambda path, mode: _FillingDisk(builtins.open(path, mode), room=64))
+    assert main(["--logdir", str(tmp_path), "--run-name", "r", *CKPT_ARGS]) == 2
+    err = capsys.readouterr().err
+    ckpt = re.escape(str(tmp_path / "r" / "checkpoint.pt"))
+    assert re.fullmatch(rf"train\.py: error: Could not write the checkpoint {ckpt} \(No space left on device\); the last "
+                        rf"checkpoint, {ckpt}, is intact; once the folder can be written again, resume with: "
+                        rf"python train\.py --resume {ckpt}\n", err), err
+    monkeypatch.undo()
+    folder = tmp_path / "r"
+    assert load_checkpoint(folder / "checkpoint.pt")["steps_done"] == 100
+    assert not list(folder.glob(".*tmp")) and not (folder / LOCK_NAME).exists()
+    assert main(["--resume", str(folder / "checkpoint.pt"), "--no-progress"]) == 0
+    assert load_checkpoint(folder / "checkpoint.pt")["steps_done"] == 300
+
+
+def test_a_file_system_turned_read_only_mid_run_is_one_clear_error_and_the_run_resumes(tmp_path, capsys, monkeypatch):
+    from tensorboard.summary.writer.record_writer import RecordWriter
+
+    read_only = []
+
+    def erofs(*args, **kwargs):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+
+    def remount_read_only(path, mode):
+        read_only.append(True)  # from now on, nothing under tmp_path can be written or removed
+        erofs()
+
+    real_write, real_unlink = RecordWriter.write, Path.unlink
+    monkeypatch.setattr(RecordWriter, "write", lambda self, data: erofs() if read_only else real_write(self, data))
+    monkeypatch.setattr(Path, "unlink", lambda self, missing_ok=False: erofs() if read_only and tmp_path in self.parents
+                        else real_unlink(self, missing_ok=missing_ok))
+    _files_opened_by_checkpoints(monkeypatch, remount_read_only)
+    with pytest.warns(UserWarning) as warned:
+        assert main(["--logdir", str(tmp_path), "--run-name", "r", *CKPT_ARGS]) == 2
+    err = capsys.readouterr().err
+    ckpt = tmp_path / "r" / "checkpoint.pt"
+    assert re.fullmatch(rf"train\.py: error: Could not write the checkpoint {re.escape(str(ckpt))} \(Read-only file "
+                        rf"system\); the last checkpoint, .*, is intact; once the folder can be written again, resume with: .*\n", err), err
+    messages = [str(w.message) for w in warned]  # reported, not raised: the lock that stays, TensorBoard if it wrote
+    assert all("Read-only file system" in m for m in messages), messages
+    assert any(re.match(r"torchsga: could not remove the run lock .*the next run in this folder takes it over", m)
+               for m in messages), messages
+    monkeypatch.undo()  # the file system is writable again, and the process that held the lock has ended:
+    (tmp_path / "r" / LOCK_NAME).unlink()
+    assert load_checkpoint(ckpt)["steps_done"] == 100
+    assert main(["--resume", str(ckpt), "--no-progress"]) == 0
+    assert load_checkpoint(ckpt)["steps_done"] == 300
+
+
+def test_tensorboard_write_failures_are_reported_once_and_the_run_finishes(tmp_path, monkeypatch):
+    from tensorboard.summary.writer.record_writer import RecordWriter
+
+    real_write, writes, thread_errors = RecordWriter.write, [], []
+
+    def fill_the_disk_after_five(self, data):
+        writes.append(1)
+        if len(writes) > 5:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(self, data)
+
+    monkeypatch.setattr(RecordWriter, "write", fill_the_disk_after_five)
+    monkeypatch.setattr(threading, "excepthook", thread_errors.append)
+    with pytest.warns(UserWarning, match=r"TensorBoard events could not be written to \S+ \(OSError: \[Errno 28\] No "
+                                         r"space left on device\): TensorBoard logging stops here; the run goes on") as w:
+        result = run(_tiny(tmp_path, run_name="tb", checkpoint_interval=100))
+    assert len([x for x in w if "TensorBoard" in str(x.message)]) == 1
+    assert not thread_errors  # the writer's thread did not die with a traceback on the terminal
+    assert result.runner.steps_done == 300 and (tmp_path / "tb" / "curve.csv").is_file()
+    assert load_checkpoint(tmp_path / "tb" / "checkpoint.pt")["steps_done"] == 300

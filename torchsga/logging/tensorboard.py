@@ -17,8 +17,9 @@ _F = TypeVar("_F", bound=Callable[..., None])
 
 
 def _reported(method: _F) -> _F:
-    """A write that fails (a full disk, a read-only file system: the writer's thread raises its
-    OSError at the next call) is reported once as a warning and turns the logger off; the run goes on."""
+    """A write that fails (a full disk, a read-only file system: an error raised here, or kept by
+    the record guard of the writer's thread) is reported once as a warning and turns the logger
+    off; the run goes on."""
 
     @functools.wraps(method)
     def write(self: TensorBoardLogger, *args: Any, **kwargs: Any) -> None:
@@ -26,10 +27,13 @@ def _reported(method: _F) -> _F:
             return
         try:
             method(self, *args, **kwargs)
+            error = self._records.error if self._records is not None else None
         except Exception as e:
-            self.failed = e
-            warnings.warn(f"torchsga: TensorBoard events could not be written to {self.log_dir} ({type(e).__name__}: "
-                          f"{e}): TensorBoard logging stops here; the run goes on (its checkpoints and final files "
+            error = e
+        if error is not None:
+            self.failed = error
+            warnings.warn(f"torchsga: TensorBoard events could not be written to {self.log_dir} "
+                          f"({type(error).__name__}: {error}): TensorBoard logging stops here; the run goes on (its checkpoints and final files "
                           "are written apart from it)", stacklevel=2)
 
     return write  # type: ignore[return-value]
@@ -54,6 +58,7 @@ class TensorBoardLogger:
         self.log_dir = Path(log_dir)
         self.failed: Exception | None = None
         self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
+        self._records = _GuardedRecords.install(self.writer)
 
     @_reported
     def config(self, config: dict[str, Any], metric_tags: list[str]) -> None:
@@ -109,6 +114,49 @@ class TensorBoardLogger:
     @_reported
     def _close_writer(self) -> None:
         self.writer.close()
+
+
+class _GuardedRecords:
+    """Stands between TensorBoard's event-file writer thread and its record writer: an OSError of a
+    write is kept in ``error`` (and the later writes dropped) instead of ending that thread with a
+    traceback on the terminal; the logger reports it at its next call."""
+
+    def __init__(self, records: Any) -> None:
+        self.records, self.error = records, None
+
+    @classmethod
+    def install(cls, writer: Any) -> _GuardedRecords | None:
+        """Put a guard over ``writer``'s record writer (None where this TensorBoard has no such part)."""
+        async_writer = getattr(getattr(writer.file_writer, "event_writer", None), "_async_writer", None)
+        worker = getattr(async_writer, "_worker", None)
+        if not (hasattr(async_writer, "_writer") and getattr(worker, "_record_writer", None) is async_writer._writer):
+            return None
+        guard = cls(async_writer._writer)
+        async_writer._writer = worker._record_writer = guard  # the writer's flush and its thread's writes
+        return guard
+
+    def _do(self, name: str, *args: Any) -> None:
+        if self.error is None:
+            try:
+                getattr(self.records, name)(*args)
+            except OSError as e:
+                self.error = e
+
+    def write(self, data: bytes) -> None:
+        self._do("write", data)
+
+    def flush(self) -> None:
+        self._do("flush")
+
+    def close(self) -> None:
+        try:
+            self.records.close()
+        except OSError as e:
+            self.error = self.error or e
+
+    @property
+    def closed(self) -> bool:
+        return self.records.closed
 
 
 def _after_earlier_event_files(log_dir: Path) -> None:
