@@ -96,7 +96,13 @@ class BinnedCurve:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state["bin_size"] != self.bin_size or state["acc"].shape != self._acc.shape:
             raise ValueError("curve state does not match this curve's bin size or number of trials")
-        bins = state["bins"].to(torch.float64)
+        bins, count = state["bins"], state["count"]
+        if not isinstance(bins, Tensor) or bins.ndim != 2 or bins.shape[1] != self.n_trials:
+            got = f"shape {tuple(bins.shape)}" if isinstance(bins, Tensor) else type(bins).__name__
+            raise ValueError(f"Invalid curve state: bins has {got}, expected a tensor [bins, {self.n_trials}]")
+        if not isinstance(count, int) or isinstance(count, bool) or not 0 <= count < self.bin_size:
+            raise ValueError(f"Invalid curve state: count is {count!r}, expected an int in [0, {self.bin_size})")
+        bins = bins.to(torch.float64)
         self._store = torch.zeros(max(self._store.shape[0], bins.shape[0]), self.n_trials, dtype=torch.float64)
         self._n = 0
         self._append(bins)
@@ -188,9 +194,18 @@ class ScalarHistory:
         """Restore :meth:`state_dict`'s output. A bounded history given more than ``max_records``
         records (a checkpoint of an unbounded or larger one) keeps every other one, doubling the
         stride, until they fit: what it would have kept had it seen them."""
-        values = state["values"]
-        offered = int(state.get("offered", values.shape[0]))
-        stride = int(state.get("stride", 1))
+        values, tags = state["values"], state["tags"]
+        if not isinstance(tags, list) or not all(isinstance(t, str) for t in tags):
+            raise ValueError(f"Invalid history state: tags is {tags!r:.100}, expected a list of strings")
+        if (not isinstance(values, Tensor) or values.dtype != torch.float64 or values.ndim != 2
+                or values.shape[1] != len(tags)):
+            got = f"a {values.dtype} tensor of shape {tuple(values.shape)}" if isinstance(values, Tensor) else repr(values)
+            raise ValueError(f"Invalid history state: values is {got:.100}, expected a float64 tensor [records, "
+                             f"{len(tags)}] (one column per tag)")
+        offered, stride = state.get("offered", values.shape[0]), state.get("stride", 1)
+        for name, value, low in (("offered", offered, values.shape[0]), ("stride", stride, 1)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ValueError(f"Invalid history state: {name} is {value!r}, expected an int >= {low}")
         while self.max_records is not None and values.shape[0] > self.max_records:
             values, stride = values[::2], 2 * stride
         n = values.shape[0]

@@ -62,8 +62,14 @@ class EpisodeLog:
         return {"return": self._return.clone(), "length": self._length.clone(), "episodes": self.episodes.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state["return"].shape != self._return.shape:
-            raise ValueError(f"Invalid episode state: {tuple(state['return'].shape)} for {self.num_envs} envs")
+        for key, mine in (("return", self._return), ("length", self._length)):
+            t = state[key]
+            if not isinstance(t, torch.Tensor) or t.shape != mine.shape or t.dtype != mine.dtype:
+                got = f"a {t.dtype} tensor of shape {tuple(t.shape)}" if isinstance(t, torch.Tensor) else repr(t)
+                raise ValueError(f"Invalid episode state: {key} is {got:.100}, expected {mine.dtype} of shape "
+                                 f"{tuple(mine.shape)} ({self.num_envs} envs)")
+        if bool((state["length"] < 0).any()):
+            raise ValueError("Invalid episode state: a length is negative")
         self._return.copy_(state["return"])
         self._length.copy_(state["length"])
         self.episodes.load_state_dict(state["episodes"])
