@@ -273,8 +273,11 @@ class Runner:
         check_like(state, {k: v for k, v in self.state_dict().items() if k in ("learner", "env", "obs", "log_acc", "fast")})
         check_progress(state, rows={"reported": self.n, "batch": self.env.num_envs}, bin_size=self.bin,
                        optimizer=getattr(self.learner, "optimizer", None))
-        self.learner.load_state_dict(state["learner"])
-        self.env.load_state_dict(state["env"])
+        for name, part in (("learner", self.learner), ("env", self.env)):
+            try:
+                part.load_state_dict(state[name])
+            except ValueError as e:  # say which part: both hold random streams
+                raise ValueError(f"{name}: {e}") from None
         self.curve.load_state_dict(state["curve"])
         self.episodes.load_state_dict(state["episodes"])
         if state["episodes_logged"] > len(self.episodes):
