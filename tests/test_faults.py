@@ -379,7 +379,8 @@ def test_a_file_system_turned_read_only_mid_run_is_one_clear_error_and_the_run_r
     err = capsys.readouterr().err
     ckpt = tmp_path / "r" / "checkpoint.pt"
     assert re.fullmatch(rf"train\.py: error: Could not write the checkpoint {re.escape(str(ckpt))} \(Read-only file "
-                        rf"system\); the last checkpoint, .*, is intact; once the folder can be written again, resume with: .*\n", err), err
+                        rf"system\); the last checkpoint, .*, is intact; once the folder can be written again, resume "
+                        rf"with: .*\n", err), err
     messages = [str(w.message) for w in warned]  # reported, not raised: the lock that stays, TensorBoard if it wrote
     assert all("Read-only file system" in m for m in messages), messages
     assert any(re.match(r"torchsga: could not remove the run lock .*the next run in this folder takes it over", m)

@@ -89,7 +89,8 @@ EDITS = [
     ("empty optimizer state", [_set("learner", "optimizer", "state", value={})],
      r"learner\.optimizer\.state is empty at step 200: .* would silently reset the traces to zero"),
     ("all-zero generator words", [_set("learner", "streams", "uniform", "states", value=_zero_mt_words)],
-     r"learner: Invalid state_dict: uniform generator state 0 is degenerate \(its Mersenne Twister words are all zero, so it would draw 0 forever\)"),
+     r"learner: Invalid state_dict: uniform generator state 0 is degenerate \(its Mersenne Twister words are all "
+     r"zero, so it would draw 0 forever\)"),
     ("generator word beyond 32 bits", [_set("env", "streams", "normal", "states", value=_wide_mt_word)],
      r"env: Invalid state_dict: normal generator state 0 holds a Mersenne Twister word beyond 32 bits"),
     ("streams seed not an int", [_set("learner", "streams", "seed", value=1.5)],

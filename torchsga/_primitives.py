@@ -290,7 +290,8 @@ class TrialStreams:
         if not isinstance(seed, int) or isinstance(seed, bool):
             raise ValueError(f"Invalid state_dict: seed is {seed!r}, expected an int in [0, 2**64)")
         if not isinstance(indices, Tensor) or indices.dtype != torch.int64 or indices.shape != (self.n,):
-            got = f"a {indices.dtype} tensor of shape {tuple(indices.shape)}" if isinstance(indices, Tensor) else repr(indices)
+            got = (f"a {indices.dtype} tensor of shape {tuple(indices.shape)}" if isinstance(indices, Tensor)
+                   else repr(indices))
             raise ValueError(f"Invalid state_dict: indices is {got}, expected an int64 tensor of shape ({self.n},)")
         twin = TrialStreams(seed, indices=indices.tolist(), dtype=self.dtype, device=self.device, columns=self.columns)
         for kind, buf in twin._kinds.items():
@@ -318,7 +319,8 @@ def check_generator_state(state: Any, name: str, device: torch.device | str = "c
                          "generator's state)")
     words = state[_MT_WORDS].contiguous().view(torch.int64)
     if bool((words >> 32).any()):
-        raise ValueError(f"Invalid state_dict: {name} holds a Mersenne Twister word beyond 32 bits: not a generator's state")
+        raise ValueError(f"Invalid state_dict: {name} holds a Mersenne Twister word beyond 32 bits: not a "
+                         "generator's state")
     # the 19,937 bits of state: the top bit of word 0 and words 1..623; all zero, the generator draws zeros
     if not bool(words[1:].any()) and not int(words[0]) & 0x80000000:
         raise ValueError(f"Invalid state_dict: {name} is degenerate (its Mersenne Twister words are all zero, so it "

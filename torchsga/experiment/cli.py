@@ -215,7 +215,8 @@ def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespac
         return 2
     except CheckpointWriteError as e:  # a full disk, a read-only file system: one line, the resume command
         how = "python train.py" if group is None else f"torchrun --nproc-per-node {group.world} train.py"
-        resume = f"; once the folder can be written again, resume with: {how} --resume {e.path}" if e.path.is_file() else ""
+        resume = f"; once the folder can be written again, resume with: {how} --resume {e.path}" if e.path.is_file() \
+            else ""
         print(f"{parser.prog}: error: {e}{resume}", file=sys.stderr)
         return 2
     except NonFiniteRewardError:

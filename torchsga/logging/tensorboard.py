@@ -33,8 +33,8 @@ def _reported(method: _F) -> _F:
         if error is not None:
             self.failed = error
             warnings.warn(f"torchsga: TensorBoard events could not be written to {self.log_dir} "
-                          f"({type(error).__name__}: {error}): TensorBoard logging stops here; the run goes on (its checkpoints and final files "
-                          "are written apart from it)", stacklevel=2)
+                          f"({type(error).__name__}: {error}): TensorBoard logging stops here; the run goes on "
+                          "(its checkpoints and final files are written apart from it)", stacklevel=2)
 
     return write  # type: ignore[return-value]
 
