@@ -72,24 +72,31 @@ def test_help_lists_every_option():
         assert flag in proc.stdout
 
 
-def test_event_file_scalars_match_the_runners_numbers(tmp_path):
+def test_event_file_scalars_match_the_runners_numbers(tmp_path, monkeypatch):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+    from torchsga.experiment import runner as runner_module
+
+    # the fused path's state figures every 1,000 agent-steps: every 200 steps of these 5 trials
+    monkeypatch.setattr(runner_module, "STATE_AGENT_STEPS", 1_000)
     cfg = Config.from_flat(trials=5, steps=400, log_interval=100, curve_bin=100, summary_window=100, hist_interval=200,
                  logdir=str(tmp_path), run_name="tb", progress=False)
     result = run(cfg)
+    assert result.runner.path == "fused"
     acc = EventAccumulator(str(tmp_path / "tb"), size_guidance={"scalars": 0, "histograms": 0, "images": 0, "tensors": 0})
     acc.Reload()
     tags = acc.Tags()
-    expected = {"charts/mean_reward", "charts/mean_reward_ci95", "charts/body_x_mean", "charts/steps_per_second",
-                "policy/entropy", "policy/weight_norm", "policy/trace_norm", "final/mean_reward"}
-    assert expected <= set(tags["scalars"])
+    every = {"charts/mean_reward", "charts/mean_reward_ci95", "charts/steps_per_second"}
+    state = {"charts/body_x_mean", "policy/entropy", "policy/weight_norm", "policy/trace_norm"}
+    assert every | state | {"final/mean_reward"} <= set(tags["scalars"])
     assert len(result.history) == 4
-    for tag in expected - {"final/mean_reward"}:
+    records = {rec["step"]: rec for rec in result.history}
+    assert [set(records[s]) & state for s in (100, 300)] == [set(), set()]  # no state figures between
+    for tag in every | state:
         events = acc.Scalars(tag)
-        assert [e.step for e in events] == [100, 200, 300, 400]
-        for e, rec in zip(events, result.history):
-            assert e.value == pytest.approx(rec[tag], rel=1e-6, abs=1e-7)
+        assert [e.step for e in events] == ([100, 200, 300, 400] if tag in every else [200, 400])
+        for e in events:
+            assert e.value == pytest.approx(records[e.step][tag], rel=1e-6, abs=1e-7)
     # the logged reward is the mean over trials of the last interval: the curve's bins here
     assert [e.value for e in acc.Scalars("charts/mean_reward")] == pytest.approx(result.curve.mean(1).tolist(), rel=1e-6)
     assert acc.Scalars("final/mean_reward")[0].value == pytest.approx(result.final_mean, rel=1e-6)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -12,6 +13,7 @@ __all__ = ["t_quantile", "mean_ci", "welch_ci"]
 _T975 = {1: 12.7062, 2: 4.3027, 3: 3.1824, 4: 2.7764, 5: 2.5706, 6: 2.4469, 7: 2.3646, 8: 2.3060, 9: 2.2622}
 
 
+@functools.lru_cache(maxsize=256)  # a pure function of its arguments, called for every logged record
 def t_quantile(df: float, level: float = 0.95) -> float:
     """Two-sided Student-t quantile ``t_{(1+level)/2, df}`` (exact table for the 95% level and
     df < 10, otherwise the Cornish-Fisher expansion around the normal quantile, error < 1e-3)."""

@@ -189,7 +189,7 @@ def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespac
             return 130
         print(f"report: {result['path']}")
         return 0
-    from torchsga.experiment.runner import RunInterrupted, run
+    from torchsga.experiment.runner import RunDiverged, RunInterrupted, run
     from torchsga.optim import NonFiniteRewardError
 
     try:
@@ -200,6 +200,9 @@ def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespac
         print(f"\n{e}{resume}", file=sys.stderr)
         return e.exit_status  # 128 + the signal's number, as if the signal had ended the process
     except (ConfigError, CheckpointError) as e:
+        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        return 2
+    except RunDiverged as e:
         print(f"{parser.prog}: error: {e}", file=sys.stderr)
         return 2
     except NonFiniteRewardError:

@@ -116,8 +116,9 @@ class ScalarHistory:
     is kept (the buffer grows by doubling).
 
     Behaves as a sequence of dicts: ``len(h)``, ``h[i]``, ``for rec in h``. A record may lack tags
-    of earlier ones or bring new ones (the episode scalars of a task once its first episode ended):
-    the gaps are NaN.
+    of earlier ones or bring new ones (the episode scalars of a task once its first episode ended;
+    the state figures that the fused path logs at some intervals only): ``h[i]`` has the tags its
+    record had, and :meth:`column` is NaN where a record lacked the tag.
     """
 
     def __init__(self, capacity: int = 64, max_records: int | None = None) -> None:
@@ -128,6 +129,7 @@ class ScalarHistory:
         self.max_records = max_records
         self._capacity = max_records if max_records is not None else max(1, capacity)
         self._store = torch.empty(0, 0, dtype=torch.float64)
+        self._has: list[int] = []  # which tags each stored record had: bit i for self.tags[i]
         self._n = 0
         self.stride = 1  # the records kept are every stride-th of those offered
         self._offered = 0
@@ -153,12 +155,14 @@ class ScalarHistory:
                 thinned = torch.zeros_like(self._store)  # a new buffer: views handed out stay as they were
                 thinned[:half] = self._store[0 : self._n : 2]
                 self._store, self._n, self.stride = thinned, half, 2 * self.stride
+                self._has = self._has[::2]
             else:
                 grown = torch.full((2 * self._n, len(self.tags)), float("nan"), dtype=torch.float64)
                 grown[: self._n] = self._store
                 self._store = grown
         self._store[self._n] = torch.tensor([float(record.get(t, float("nan"))) for t in self.tags],
                                             dtype=torch.float64)
+        self._has.append(sum(1 << i for i, t in enumerate(self.tags) if t in record))
         self._n += 1
 
     def __len__(self) -> int:
@@ -167,8 +171,8 @@ class ScalarHistory:
     def __getitem__(self, i: int) -> dict[str, float]:
         if not -self._n <= i < self._n:
             raise IndexError(i)
-        row = self._store[i % self._n].tolist()
-        rec = dict(zip(self.tags, row))
+        row, has = self._store[i % self._n].tolist(), self._has[i % self._n]
+        rec = {tag: value for j, (tag, value) in enumerate(zip(self.tags, row)) if has >> j & 1}
         rec["step"] = int(rec["step"])
         return rec
 
@@ -182,7 +186,12 @@ class ScalarHistory:
         """``values``: a compact copy of the rows stored (``torch.save`` of a view of the buffer
         would write its unused rows too)."""
         return {"tags": list(self.tags), "values": self._store[: self._n].clone(), "stride": self.stride,
-                "offered": self._offered}
+                "offered": self._offered, "present": self._present()}
+
+    def _present(self) -> Tensor:
+        """``[n, tags]`` bool: which tags each stored record had."""
+        rows = [[bool(h >> j & 1) for j in range(len(self.tags))] for h in self._has]
+        return torch.tensor(rows, dtype=torch.bool).view(self._n, len(self.tags))
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`'s output. A bounded history given more than ``max_records``
@@ -191,13 +200,19 @@ class ScalarHistory:
         values = state["values"]
         offered = int(state.get("offered", values.shape[0]))
         stride = int(state.get("stride", 1))
+        # a history saved before records could lack tags: every tag of every record
+        present = state.get("present", torch.ones(values.shape, dtype=torch.bool))
+        if not isinstance(present, Tensor) or present.shape != values.shape:
+            raise ValueError(f"Invalid history state: present is {getattr(present, 'shape', type(present).__name__)}, "
+                             f"expected a tensor of the values' shape {tuple(values.shape)}")
         while self.max_records is not None and values.shape[0] > self.max_records:
-            values, stride = values[::2], 2 * stride
+            values, present, stride = values[::2], present[::2], 2 * stride
         n = values.shape[0]
         self.tags = list(state["tags"])
         rows = self.max_records if self.max_records is not None else max(64, n)
         self._store = torch.zeros(rows, len(self.tags), dtype=torch.float64)
         self._store[:n] = values
+        self._has = [sum(1 << j for j, kept in enumerate(row) if kept) for row in present.to(torch.bool).tolist()]
         self._n = n
         self.stride = stride
         self._offered = offered

@@ -303,9 +303,9 @@ class ShardedRunner:
         for step, env, ret, length in rows[order].tolist():
             self.episodes.episodes.append({"step": step, "env": env, "return": ret, "length": length})
 
-    def interval_record(self) -> dict[str, float]:
-        """The record of the whole run (every rank's rows), on every rank."""
-        values = _to_cpu(self.local.interval_values())
+    def interval_record(self, state: bool = True) -> dict[str, float]:
+        """The record of the whole run (every rank's rows), on every rank; ``state``: with the state figures."""
+        values = _to_cpu(self.local.interval_values(state))
         gathered = self._all_gather((values, self._new_episodes()), "the gather of the interval's records")
         self._merge_episodes([e for _, e in gathered])
         parts = [v for v, _ in gathered]

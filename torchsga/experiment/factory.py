@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,7 +21,12 @@ import torch
 from torchsga.experiment.config import Config, ConfigError, CrawlerConfig
 from torchsga.learners import Learner
 
-__all__ = ["resolve_device", "make_env", "make_learner", "parse_kwargs", "seeds", "first_index", "rows", "Rows"]
+__all__ = ["resolve_device", "make_env", "make_learner", "parse_kwargs", "seeds", "first_index", "rows", "Rows",
+           "default_threads", "ROWS_PER_THREAD"]
+
+#: trials mode: a run's default is one thread per this many rows (trials x sweep settings), since
+#: below it the work of a step is too small to share (benchmarks/threads.py measures it)
+ROWS_PER_THREAD = 2_000
 
 
 def parse_kwargs(text: str, name: str = "env_kwargs") -> dict[str, Any]:
@@ -115,6 +121,20 @@ def rows(config: Config, pad_to: int = 1) -> Rows:
     indices += [first + K + j for j in range(extra)]
     setting += [len(settings) - 1] * extra
     return Rows(tuple(indices), tuple(setting), tuple(settings), reported)
+
+
+def default_threads(config: Config) -> int:
+    """The torch threads (and the fused kernel's) of a run whose ``run.threads`` is 0. Shared mode:
+    one (a step's tensors are a few environments' small matrices, which threads only split into
+    pieces too small to pay for their hand-off, and which other processes' threads make wait).
+    Trials mode: one per :data:`ROWS_PER_THREAD` rows, at most the CPUs this process may run on."""
+    if config.mode != "trials":
+        return 1
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    return max(1, min(cpus, rows(config).reported // ROWS_PER_THREAD))
 
 
 def make_env(config: Config, device: torch.device, first: int | None = None, layout: Rows | None = None) -> Any:

@@ -17,14 +17,16 @@ shared mode they count environment steps in total (a vector step of ``N`` envs i
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import math
 import signal
 import threading
 import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, NoReturn
+from typing import Any, Callable, Iterator, NoReturn
 
 import torch
 from torch import Tensor
@@ -34,13 +36,14 @@ from torchsga.experiment.checkpoint import CheckpointError, check_like, load_che
 from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.curve import BinnedCurve, ScalarHistory
 from torchsga.experiment.episodes import EpisodeLog, first_step_reaching, per_env_curve
-from torchsga.experiment.factory import make_env, make_learner, resolve_device, rows, seeds
+from torchsga.experiment.factory import default_threads, make_env, make_learner, resolve_device, rows, seeds
 from torchsga.experiment.preflight import check_run
 from torchsga.experiment.rundir import RunLock, claim_run_dir
 from torchsga.experiment.sweep import SweepTable, plot_sensitivity, sweep_table, write_sweep_csv
 from torchsga.stats import mean_ci
 
-__all__ = ["Runner", "RunResult", "RunInterrupted", "run", "HISTORY_RECORDS"]
+__all__ = ["Runner", "RunResult", "RunInterrupted", "RunDiverged", "run", "HISTORY_RECORDS", "STATE_AGENT_STEPS",
+           "state_interval"]
 
 #: At most this many logged records stay in :attr:`RunResult.history` (one per ``log_interval``,
 #: thinned to every 2nd, 4th, ... record on longer runs, so memory stays flat); TensorBoard gets them all.
@@ -51,6 +54,12 @@ HISTORY_RECORDS = 1024
 #: the scalar tail of a vectorized torch kernel, whose transcendental functions (exp, sin) can round
 #: differently from the vector body: a trial's run is then bit-identical whatever the batch's size.
 PAD_ROWS = 32
+
+#: on the fused path with a logging interval of one curve bin (the defaults), the records that carry the
+#: figures of the learner's and the env's state at the interval's end (``policy/*``,
+#: ``charts/body_x_mean``) are at least this many agent-steps (steps x trials) apart, so that the kernel
+#: runs many intervals per call; the reward figures are in every record (:func:`state_interval`)
+STATE_AGENT_STEPS = 200_000
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -73,6 +82,35 @@ class RunInterrupted(KeyboardInterrupt):
         super().__init__(text)
         self.step, self.checkpoint, self.signum, self.saved = step, checkpoint, signum, saved
         self.exit_status = 128 + signum
+
+
+class RunDiverged(RuntimeError):
+    """The learner's weights became NaN or infinite during :func:`run`: found at ``step`` (run-step
+    units; checked after every chunk of steps, so within at most a logging interval or a fraction of
+    a second of it), in the parameters named in ``parameters``. ``setting`` is the learner's step
+    size (e.g. ``sga.lr``), the usual cause; ``checkpoint`` the run's last checkpoint, written while
+    the weights were finite (no checkpoint is written after), or None if it has none."""
+
+    def __init__(self, step: int, parameters: list[str], setting: str, checkpoint: Path | None) -> None:
+        last = (f"the last good checkpoint, {checkpoint}, is kept" if checkpoint is not None
+                else "no checkpoint had been written")
+        super().__init__(f"the run diverged by step {step:,}: the learner's weights ({', '.join(parameters)}) "
+                         f"hold NaN or infinite values; lower the step size {setting} and start again; {last}")
+        self.step, self.parameters, self.setting, self.checkpoint = step, parameters, setting, checkpoint
+
+
+#: each learner's step size: its config section and field (the flag is the flat name, with its prefix)
+STEP_SIZES = {"sga": ("sga", "lr"), "q": ("q", "alpha"), "jsj": ("jsj", "increment")}
+
+
+def step_size(config: Config) -> str:
+    """The learner's step-size setting with its value, as the API and the command line name it."""
+    from torchsga.experiment.config import SECTIONS
+
+    section, name = STEP_SIZES[config.run.learner]
+    prefix = next(p for s, _, p in SECTIONS if s == section)
+    value = getattr(getattr(config, section), name)
+    return f"{section}.{name} (--{(prefix + name).replace('_', '-')}; now {value:g})"
 
 
 class Runner:
@@ -219,25 +257,60 @@ class Runner:
         self.obs = obs
         self._log_count += n
 
-    def interval_record(self) -> dict[str, float]:
-        """Scalars for the steps since the last record (then restarts the interval)."""
-        rec = interval_scalars(self.interval_values(), self.episodes, self._episodes_logged)
+    def interval_record(self, state: bool = True) -> dict[str, float]:
+        """Scalars for the steps since the last record (then restarts the interval); with ``state``
+        also those of the learner's and the env's state now."""
+        rec = interval_scalars(self.interval_values(state), self.episodes, self._episodes_logged)
         self._episodes_logged = len(self.episodes)
         return rec
 
-    def interval_values(self) -> dict[str, Any]:
+    def interval_values(self, state: bool = True) -> dict[str, Any]:
         """The per-trial (per-env) numbers behind :meth:`interval_record`, of the reported rows, and
-        restarts the interval: ``reward`` (each row's mean reward per step since the last record),
-        ``body_x`` (the crawler's), ``metrics`` (the learner's, ``[n]`` or 0-d)."""
-        out: dict[str, Any] = {"reward": self._log_acc / max(self._log_count, 1)}
+        restarts the interval: ``reward`` (each row's mean reward per step since the last record);
+        with ``state`` also ``body_x`` (the crawler's) and ``metrics`` (the learner's, ``[n]`` or 0-d;
+        else empty)."""
+        out: dict[str, Any] = {"reward": self._log_acc / max(self._log_count, 1), "metrics": {}}
+        if state:
+            out.update(self._state_values())
+        self._log_acc.zero_()
+        self._log_count = 0
+        return out
+
+    def _state_values(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
         body_x = getattr(self.env, "body_x", None)
         if isinstance(body_x, Tensor):
             out["body_x"] = body_x[:self.n]
         out["metrics"] = {name: value[:self.n] if self.padded and value.ndim else value
                           for name, value in self.learner.metrics(self.obs).items()}
-        self._log_acc.zero_()
-        self._log_count = 0
         return out
+
+    def batch_records(self, ends: list[int], state: bool) -> list[dict[str, float]]:
+        """The records of the logging intervals that ended at vector steps ``ends`` (ascending)
+        during the :meth:`advance` calls since the last record, for a run whose logging interval is
+        one curve bin (:func:`state_interval`); with ``state`` the last one, which ends at the current
+        step, also carries the state figures. An interval's rewards are its bin's means: the same
+        additions in the same order as the interval's own sums, so the same bits as
+        :meth:`interval_record` gives. Leaves the interval's sums as :meth:`advance` would have."""
+        _, bins = self.curve.values(include_partial=False)  # a view: no copy of the run's bins
+        acc, count = self.curve.accumulator, self.curve.pending_count
+        out = []
+        for j, end in enumerate(ends):
+            # the run's last interval may be partial, as its bin is: the sums of the bin in progress
+            values: dict[str, Any] = {"reward": bins[end // self.bin - 1] if end % self.bin == 0 else acc / count,
+                                      "metrics": {}}
+            if state and j == len(ends) - 1:
+                values.update(self._state_values())
+            out.append(interval_scalars(values, self.episodes, self._episodes_logged))
+            self._episodes_logged = len(self.episodes)
+        self._log_acc.copy_(acc)
+        self._log_count = count
+        return out
+
+    def nonfinite_parameters(self) -> list[str]:
+        """The names of the learner's parameters (:meth:`parameters_per_trial`) that hold NaN or
+        infinity in a reported row."""
+        return [name for name, p in self.parameters_per_trial().items() if not bool(torch.isfinite(p).all())]
 
     def sync(self, chunk: int, stop: bool, due: bool) -> tuple[int, bool, bool]:
         """The loop's decisions after each chunk of steps: the next chunk's size, whether to stop (a
@@ -439,12 +512,28 @@ def run(
         return run_sharded(config, group, log=log, progress=progress, on_interval=on_interval)
     resume = config.run.resume
     ckpt = load_checkpoint(resume, config) if resume else None
-    runner = Runner(config, env)
+    with _torch_threads(config):
+        runner = Runner(config, env)
+        try:
+            return _run(config, runner, ckpt, log, progress, on_interval)
+        finally:
+            if env is None:
+                runner.env.close()
+
+
+@contextlib.contextmanager
+def _torch_threads(config: Config) -> Iterator[None]:
+    """torch's intra-op threads for the run: ``run.threads``, or where it is 0 the default of
+    :func:`~torchsga.experiment.factory.default_threads`; the caller's count is restored after."""
+    before = torch.get_num_threads()
+    threads = config.run.threads or default_threads(config)
+    if threads != before:
+        torch.set_num_threads(threads)
     try:
-        return _run(config, runner, ckpt, log, progress, on_interval)
+        yield
     finally:
-        if env is None:
-            runner.env.close()
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
 
 
 def restored_history(runner: Any, ckpt: dict[str, Any] | None, resume: str) -> ScalarHistory:
@@ -504,6 +593,10 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
 
     lg = config.log
     log_every = runner.vector_steps(lg.log_interval)
+    state_every = state_interval(runner, log_every)
+    # many intervals per call of the kernel, unless a callback is to see the runner at each interval's end
+    batched = state_every > log_every and on_interval is None and hasattr(runner, "batch_records")
+    record_every = state_every if batched else log_every
     ckpt_every = runner.vector_steps(lg.checkpoint_interval) if lg.checkpoint_interval else 0
     hist_every = runner.vector_steps(lg.hist_interval) if lg.hist_interval and logger is not None else 0
     show = lg.progress if progress is None else progress
@@ -516,29 +609,43 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
     with signals:
         try:
             while runner.step < runner.target:
-                stops = [runner.target, _next_multiple(runner.step, log_every)]
+                stops = [runner.target, _next_multiple(runner.step, record_every)]
                 stops += [_next_multiple(runner.step, k) for k in (ckpt_every, hist_every) if k]
-                n = min(min(stops) - runner.step, chunks.size)
+                start = runner.step
+                n = min(min(stops) - start, chunks.size)
                 t0 = time.perf_counter()
                 runner.advance(n)
                 now = time.perf_counter()
                 chunks.took(n, now - t0)
                 step, done = runner.step, runner.steps_done
-                if step % log_every == 0 or step == runner.target:
-                    rec = runner.interval_record()
-                    rec["charts/steps_per_second"] = (done - step_last) / max(now - t_last, 1e-9)
+                if hasattr(runner, "nonfinite_parameters"):  # before anything is logged or saved
+                    _check_finite(runner.nonfinite_parameters(), config, done, ckpt_path)
+                ends = _interval_ends(start, step, log_every, runner.target)
+                state = bool(ends) and ends[-1] == step and (step % state_every == 0 or step == runner.target)
+                if batched:
+                    recs = runner.batch_records(ends, state)
+                else:
+                    recs = [runner.interval_record(state)] if ends else []
+                rate = (done - step_last) / max(now - t_last, 1e-9)  # every record of a chunk: the chunk's rate
+                for end, rec in zip(ends, recs):
+                    if not hasattr(runner, "nonfinite_parameters"):  # a run over several processes: its records
+                        _check_finite([k for k, v in rec.items() if k.startswith("policy/") and not math.isfinite(v)],
+                                      config, done, ckpt_path)
+                    rec["charts/steps_per_second"] = rate
                     if runner.mode == "trials":
-                        rec["charts/agent_steps_per_second"] = rec["charts/steps_per_second"] * runner.n
-                    t_last, step_last = now, done
-                    history.append({"step": done, **rec})
+                        rec["charts/agent_steps_per_second"] = rate * runner.n
+                    history.append({"step": end * runner.unit, **rec})
                     if logger is not None:
-                        logger.scalars(done, rec)
+                        logger.scalars(end * runner.unit, rec)
+                    if on_interval is not None:
+                        on_interval(runner, rec)
+                if recs:
+                    t_last, step_last = now, done
                     if bar is not None:
+                        rec = recs[-1]
                         bar.update(min(done, config.run.steps) - bar.n)
                         key = "charts/mean_return_100" if "charts/mean_return_100" in rec else "charts/mean_reward"
                         bar.set_postfix({key.split("/")[1]: f"{rec[key]:.3f}"})
-                    if on_interval is not None:
-                        on_interval(runner, rec)
                 if hist_every and step % hist_every == 0:
                     logger.histograms(done, {f"weights/{k}": v for k, v in runner.parameters_per_trial().items()})
                 timed = bool(ckpt_seconds) and now - t_saved >= ckpt_seconds
@@ -655,6 +762,32 @@ def _interrupted(step: int, ckpt_path: Path | None, signals: _DeferredSignals, c
 
 def _next_multiple(step: int, k: int) -> int:
     return (step // k + 1) * k
+
+
+def _interval_ends(start: int, stop: int, every: int, target: int) -> list[int]:
+    """The vector steps in ``(start, stop]`` at which a logging interval ends: the multiples of
+    ``every`` and the run's last step ``target``."""
+    ends = list(range(_next_multiple(start, every), stop + 1, every))
+    if stop == target and (not ends or ends[-1] != target):
+        ends.append(target)
+    return ends
+
+
+def state_interval(runner: Any, log_every: int) -> int:
+    """The vector steps between the records that carry the figures of the state (``policy/*``,
+    ``charts/body_x_mean``; the run's last record carries them too): on the fused path with a
+    logging interval of one curve bin, the smallest multiple of ``log_every`` holding
+    :data:`STATE_AGENT_STEPS` agent-steps; elsewhere every record (``log_every``)."""
+    if runner.path != "fused" or log_every != runner.bin:
+        return log_every
+    return log_every * max(1, -(-STATE_AGENT_STEPS // (log_every * runner.n)))
+
+
+def _check_finite(bad: list[str], config: Config, step: int, ckpt_path: Path | None) -> None:
+    """Raise :class:`RunDiverged` if ``bad`` names any parameter (or figure) that is not finite."""
+    if bad:
+        last = ckpt_path if ckpt_path is not None and ckpt_path.is_file() else None
+        raise RunDiverged(step, bad, step_size(config), last)
 
 
 def _progress_bar(show: bool, total: int, initial: int) -> Any:

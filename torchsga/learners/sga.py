@@ -6,6 +6,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.nn import functional as F
 from torch.distributions import Bernoulli, Categorical, Independent
 
 from torchsga._primitives import DrawSource, TrialStreams, index_to_bits
@@ -105,7 +106,12 @@ class SGALearner(Learner):
 
     def metrics(self, obs: Tensor) -> dict[str, Tensor]:
         with torch.no_grad():
-            out = {"entropy": self.policy(obs).entropy()}
+            if type(self.policy) is BernoulliPolicy:  # the distribution's own formula, without building it
+                z = self.policy.logits(obs)
+                entropy = F.binary_cross_entropy_with_logits(z, torch.sigmoid(z), reduction="none").sum(-1)
+            else:
+                entropy = self.policy(obs).entropy()
+            out = {"entropy": entropy}
             params = list(self.policy.parameters())
             out["weight_norm"] = _per_trial_norm(params, self.n_trials)
             traces = [self.optimizer.state[p].get("trace", torch.zeros_like(p)) for p in params]

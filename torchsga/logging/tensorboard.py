@@ -7,9 +7,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+import torch
 from torch import Tensor
 
-__all__ = ["TensorBoardLogger"]
+__all__ = ["TensorBoardLogger", "HISTOGRAM_BINS"]
+
+#: buckets of a weight histogram (TensorBoard's dashboard re-bins what it reads to 30)
+HISTOGRAM_BINS = 64
+#: events that may wait for the writer's thread
+QUEUE_EVENTS = 4096
 
 
 class TensorBoardLogger:
@@ -25,7 +31,10 @@ class TensorBoardLogger:
 
         if purge_step is not None:
             _after_earlier_event_files(Path(log_dir))
-        self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
+        # a queue that holds the events of many records: the writer's thread (which computes each event's
+        # CRC in Python) catches up while the run's own thread is in C code, instead of every tenth event
+        # waiting for it
+        self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step, max_queue=QUEUE_EVENTS)
 
     def config(self, config: dict[str, Any], metric_tags: list[str]) -> None:
         """The configuration as a markdown table (``config``) and as TensorBoard hparams."""
@@ -44,12 +53,31 @@ class TensorBoardLogger:
             self.writer.add_hparams(hp, metrics, run_name=run_name)
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
-        for tag, value in values.items():
-            self.writer.add_scalar(tag, value, step)
+        """Every value as a scalar of its tag at ``step``, in one event (what ``add_scalar`` writes
+        per tag, the same float32 values, without an event, a queue hand-off and a CRC per tag)."""
+        from tensorboard.compat.proto.summary_pb2 import Summary
 
-    def histograms(self, step: int, tensors: dict[str, Tensor]) -> None:
+        self.writer.file_writer.add_summary(
+            Summary(value=[Summary.Value(tag=tag, simple_value=float(v)) for tag, v in values.items()]), step)
+
+    def histograms(self, step: int, tensors: dict[str, Tensor], bins: int = HISTOGRAM_BINS) -> None:
+        """A histogram per tag of the tensor's finite values, in ``bins`` equal buckets from their
+        min to their max, all in one event. NaN and infinite entries are left out (a tensor with
+        none finite gets no histogram); their number per tag goes to ``<tag>_nonfinite`` as a scalar
+        where there are any."""
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        values, nonfinite = [], {}
         for tag, t in tensors.items():
-            self.writer.add_histogram(tag, t.detach().float().cpu(), step)
+            histo, bad = _histogram(t.detach(), bins)
+            if histo is not None:
+                values.append(Summary.Value(tag=tag, histo=histo))
+            if bad:
+                nonfinite[f"{tag}_nonfinite"] = float(bad)
+        if values:
+            self.writer.file_writer.add_summary(Summary(value=values), step)
+        if nonfinite:
+            self.scalars(step, nonfinite)
 
     def figure(self, tag: str, figure: Any, step: int) -> None:
         """``figure`` (a matplotlib ``Figure``, whether pyplot knows it or not) as an image, rendered
@@ -65,6 +93,32 @@ class TensorBoardLogger:
     def close(self) -> None:
         self.writer.flush()
         self.writer.close()
+
+
+def _histogram(t: Tensor, bins: int) -> tuple[Any, int]:
+    """The ``HistogramProto`` of the finite entries of ``t`` (None if there are none) and the number
+    of entries left out. As TensorBoard reads it, each bucket is given by its right limit; a first
+    empty bucket ending at the minimum makes the left limit of the first filled one the minimum."""
+    from tensorboard.compat.proto.summary_pb2 import HistogramProto
+
+    x = t.reshape(-1).double().cpu()
+    finite = torch.isfinite(x)
+    bad = x.numel() - int(finite.sum())
+    if bad:
+        x = x[finite]
+    if not x.numel():
+        return None, bad
+    lo, hi = x.aminmax()
+    lo, hi = float(lo), float(hi)
+    if hi > lo:
+        counts = torch.histc(x, bins=bins, min=lo, max=hi)
+        limits = torch.linspace(lo, hi, bins + 1, dtype=torch.float64)
+        limits[-1] = hi
+    else:  # every value equal: one bucket
+        counts, limits = torch.tensor([float(x.numel())]), torch.tensor([lo, hi], dtype=torch.float64)
+    histo = HistogramProto(min=lo, max=hi, num=x.numel(), sum=float(x.sum()), sum_squares=float(x.dot(x)),
+                           bucket_limit=limits.tolist(), bucket=[0.0, *counts.tolist()])
+    return histo, bad
 
 
 def _after_earlier_event_files(log_dir: Path) -> None:
