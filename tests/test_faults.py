@@ -292,3 +292,62 @@ def test_sighup_and_a_second_signal_in_process_and_handlers_restored(tmp_path):
     with pytest.raises(RunInterrupted, match=r"interrupted by SIGTERM at step 200: no checkpoint saved$"):
         run(resume.replace(resume=""), log=False, on_interval=lambda r, rec: r.steps_done == 200 and os.kill(
             os.getpid(), signal.SIGTERM))
+
+
+# ---- diverging weights --------------------------------------------------------------------------------
+def test_weights_turned_nan_stop_the_run_naming_step_and_step_size_and_keep_the_last_good_checkpoint(tmp_path):
+    from torchsga.experiment import RunDiverged
+
+    def poison(runner, rec):  # as an overflowing update would leave them: one trial's weight NaN
+        if runner.steps_done == 250:
+            runner.learner.policy.weight.data[1, 0, 0] = float("nan")
+
+    cfg = _tiny(tmp_path, trials=4, steps=600, log_interval=50, checkpoint_interval=100, run_name="nan")
+    threads = torch.get_num_threads()
+    with pytest.raises(RunDiverged, match=r"^the run diverged by step 300: the learner's weights \(linear\.weight\) "
+                                          r"are NaN, .*lower the step size sga\.lr \(--lr; now 0\.4\) .*the last good "
+                                          r"checkpoint, .*checkpoint\.pt, is kept$") as info:
+        run(cfg, on_interval=poison)
+    assert (info.value.step, info.value.parameters, info.value.setting) == (300, ["linear.weight"],
+                                                                            "sga.lr (--lr; now 0.4)")
+    ckpt = torch.load(info.value.checkpoint, weights_only=True)
+    assert ckpt["steps_done"] == 200  # the checkpoint due at 300 was not written over it
+    assert all(torch.isfinite(t).all() for t in ckpt["learner"]["policy"].values())
+    assert torch.get_num_threads() == threads  # restored on the error too
+
+
+def test_cartpole_with_a_huge_lr_exits_2_naming_the_lr_and_its_checkpoint_is_finite(tmp_path, capsys):
+    pytest.importorskip("gymnasium")
+    code = main(["--env", "CartPole-v1", "--lr", "1e30", "--steps", "3000", "--checkpoint-interval", "64",
+                 "--logdir", str(tmp_path), "--run-name", "big", "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert re.fullmatch(r"train\.py: error: the run diverged by step [\d,]+: the learner's weights \(net\.0\.weight.*\) "
+                        r"are NaN, infinite or too large to square in their dtype; lower the step size sga\.lr "
+                        r"\(--lr; now 1e\+30\) and start again; the last good checkpoint, \S+checkpoint\.pt, is kept\n",
+                        err), err
+    assert "histogram" not in err and "Traceback" not in err
+    ckpt = torch.load(tmp_path / "big" / "checkpoint.pt", weights_only=True)
+    weights = ckpt["learner"]["policy"].values()
+    assert all(torch.isfinite(w).all() and w.abs().max() < 1e3 for w in weights)  # the weights before the jump
+
+
+def test_histograms_take_nan_inf_and_huge_weights(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from torchsga.logging import TensorBoardLogger
+
+    logger = TensorBoardLogger(tmp_path)
+    w = torch.tensor([[1e30, -2e30, float("nan")], [float("inf"), 3e30, 0.5]], dtype=torch.float64)
+    logger.histograms(7, {"weights/w": w, "weights/none": torch.full((2, 2), float("nan")),
+                          "weights/same": torch.ones(3)})
+    logger.close()
+    acc = EventAccumulator(str(tmp_path), size_guidance={"histograms": 0, "scalars": 0})
+    acc.Reload()
+    h = acc.Histograms("weights/w")[0].histogram_value
+    assert (h.min, h.max, h.num, h.sum) == (-2e30, 3e30, 4, pytest.approx(2e30 + 0.5))
+    assert sum(h.bucket) == 4 and h.bucket_limit[0] == -2e30 and h.bucket_limit[-1] == 3e30
+    assert acc.Histograms("weights/same")[0].histogram_value.num == 3
+    assert "weights/none" not in acc.Tags()["histograms"]  # nothing finite: no histogram, its count instead
+    assert [(e.step, e.value) for e in acc.Scalars("weights/w_nonfinite")] == [(7, 2.0)]
+    assert [(e.step, e.value) for e in acc.Scalars("weights/none_nonfinite")] == [(7, 4.0)]

@@ -297,3 +297,46 @@ def test_jsj_gamma_range_is_the_learners(value, ok):
     else:
         with pytest.raises(ConfigError, match=rf"Invalid jsj_gamma value: {value!r} \(expected a number in \[0, 1\]\)"):
             make()
+
+
+def test_many_intervals_per_kernel_call_log_what_one_call_per_interval_logs(tmp_path, monkeypatch):
+    """The fused path runs many logging intervals per kernel call; a callback makes the loop stop at
+    every interval instead. Both give the same records (bit for bit, but the wall-clock rates), the
+    same curves and the same weights; the state figures every STATE_AGENT_STEPS agent-steps."""
+    from torchsga.experiment import runner as runner_module
+
+    monkeypatch.setattr(runner_module, "STATE_AGENT_STEPS", 2_000)  # 4 trials: every 500 steps
+    cfg = Config.from_flat(trials=4, steps=1_250, log_interval=50, curve_bin=50, summary_window=100, hist_interval=0,
+                           progress=False)
+    seen = []
+    batched = run(cfg, log=False)
+    stepwise = run(cfg, log=False, on_interval=lambda r, rec: seen.append(r.steps_done))
+    assert batched.runner.path == "fused" and seen == list(range(50, 1_251, 50))
+    assert runner_module.state_interval(batched.runner, 50) == 500
+
+    def learned(result):
+        return [{k: v for k, v in rec.items() if not k.endswith("per_second")} for rec in result.history]
+
+    assert learned(batched) == learned(stepwise)
+    assert [r["step"] for r in batched.history if "policy/entropy" in r] == [500, 1_000, 1_250]
+    assert all("charts/mean_reward" in r and "charts/steps_per_second" in r for r in batched.history)
+    assert torch.equal(batched.curve, stepwise.curve)
+    assert torch.equal(batched.runner.learner.policy.weight, stepwise.runner.learner.policy.weight)
+    # each record's reward is the mean over trials of its interval's own mean: the curve's bin here
+    assert [r["charts/mean_reward"] for r in batched.history] == [float(b.mean()) for b in batched.curve]
+
+
+def test_run_sets_its_threads_and_restores_the_callers(monkeypatch):
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        inside = []
+        spy = lambda r, rec: inside.append(torch.get_num_threads())  # noqa: E731
+        run(Config.from_flat(trials=3, steps=100, log_interval=50, progress=False, threads=1), log=False, on_interval=spy)
+        assert torch.get_num_threads() == 2
+        gym = pytest.importorskip("gymnasium")  # noqa: F841
+        run(Config.for_env("CartPole-v1", steps=64, num_envs=4, log_interval=32, progress=False), log=False,
+            on_interval=spy)  # shared mode's default: one thread
+        assert inside == [1, 1, 1, 1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

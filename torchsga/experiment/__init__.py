@@ -3,9 +3,9 @@ with curves, TensorBoard, checkpoints and reports."""
 
 from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchsga.experiment.config import Config, ConfigError, load_toml
-from torchsga.experiment.runner import RunInterrupted, RunResult, Runner, run
+from torchsga.experiment.runner import RunDiverged, RunInterrupted, RunResult, Runner, run
 
 __all__ = [
-    "CheckpointError", "Config", "ConfigError", "RunInterrupted", "RunResult", "Runner",
+    "CheckpointError", "Config", "ConfigError", "RunDiverged", "RunInterrupted", "RunResult", "Runner",
     "load_checkpoint", "load_toml", "run", "save_checkpoint",
 ]

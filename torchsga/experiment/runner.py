@@ -85,17 +85,19 @@ class RunInterrupted(KeyboardInterrupt):
 
 
 class RunDiverged(RuntimeError):
-    """The learner's weights became NaN or infinite during :func:`run`: found at ``step`` (run-step
-    units; checked after every chunk of steps, so within at most a logging interval or a fraction of
-    a second of it), in the parameters named in ``parameters``. ``setting`` is the learner's step
-    size (e.g. ``sga.lr``), the usual cause; ``checkpoint`` the run's last checkpoint, written while
-    the weights were finite (no checkpoint is written after), or None if it has none."""
+    """The learner's weights diverged during :func:`run`: some are NaN, infinite, or so large that
+    their squares overflow their dtype (:func:`diverged`). Found at ``step`` (run-step units; checked
+    after every chunk of steps, so within at most a logging interval or a fraction of a second of
+    it), in the parameters named in ``parameters``. ``setting`` is the learner's step size (e.g.
+    ``sga.lr``), the usual cause; ``checkpoint`` the run's last checkpoint, written while the weights
+    were still good (none is written after), or None if it has none."""
 
     def __init__(self, step: int, parameters: list[str], setting: str, checkpoint: Path | None) -> None:
         last = (f"the last good checkpoint, {checkpoint}, is kept" if checkpoint is not None
                 else "no checkpoint had been written")
-        super().__init__(f"the run diverged by step {step:,}: the learner's weights ({', '.join(parameters)}) "
-                         f"hold NaN or infinite values; lower the step size {setting} and start again; {last}")
+        super().__init__(f"the run diverged by step {step:,}: the learner's weights ({', '.join(parameters)}) are NaN, "
+                         f"infinite or too large to square in their dtype; lower the step size {setting} and start "
+                         f"again; {last}")
         self.step, self.parameters, self.setting, self.checkpoint = step, parameters, setting, checkpoint
 
 
@@ -307,10 +309,10 @@ class Runner:
         self._log_count = count
         return out
 
-    def nonfinite_parameters(self) -> list[str]:
-        """The names of the learner's parameters (:meth:`parameters_per_trial`) that hold NaN or
-        infinity in a reported row."""
-        return [name for name, p in self.parameters_per_trial().items() if not bool(torch.isfinite(p).all())]
+    def diverged_parameters(self) -> list[str]:
+        """The names of the learner's parameters (:meth:`parameters_per_trial`, the reported rows)
+        that have diverged (:func:`diverged`)."""
+        return [name for name, p in self.parameters_per_trial().items() if diverged(p)]
 
     def sync(self, chunk: int, stop: bool, due: bool) -> tuple[int, bool, bool]:
         """The loop's decisions after each chunk of steps: the next chunk's size, whether to stop (a
@@ -618,8 +620,8 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                 now = time.perf_counter()
                 chunks.took(n, now - t0)
                 step, done = runner.step, runner.steps_done
-                if hasattr(runner, "nonfinite_parameters"):  # before anything is logged or saved
-                    _check_finite(runner.nonfinite_parameters(), config, done, ckpt_path)
+                if hasattr(runner, "diverged_parameters"):  # before anything is logged or saved
+                    _check_finite(runner.diverged_parameters(), config, done, ckpt_path)
                 ends = _interval_ends(start, step, log_every, runner.target)
                 state = bool(ends) and ends[-1] == step and (step % state_every == 0 or step == runner.target)
                 if batched:
@@ -628,7 +630,7 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                     recs = [runner.interval_record(state)] if ends else []
                 rate = (done - step_last) / max(now - t_last, 1e-9)  # every record of a chunk: the chunk's rate
                 for end, rec in zip(ends, recs):
-                    if not hasattr(runner, "nonfinite_parameters"):  # a run over several processes: its records
+                    if not hasattr(runner, "diverged_parameters"):  # a run over several processes: its records
                         _check_finite([k for k, v in rec.items() if k.startswith("policy/") and not math.isfinite(v)],
                                       config, done, ckpt_path)
                     rec["charts/steps_per_second"] = rate
@@ -783,8 +785,17 @@ def state_interval(runner: Any, log_every: int) -> int:
     return log_every * max(1, -(-STATE_AGENT_STEPS // (log_every * runner.n)))
 
 
+def diverged(t: Tensor) -> bool:
+    """Whether floating tensor ``t`` holds NaN, infinity, or a value beyond the square root of its
+    dtype's largest (1.8e19 in float32), whose square (in a norm, a variance, a product with
+    another such weight) overflows: far past what a learning policy's weights reach."""
+    if not t.is_floating_point() or not t.numel():
+        return False
+    return not bool(t.abs().amax() <= math.sqrt(torch.finfo(t.dtype).max))
+
+
 def _check_finite(bad: list[str], config: Config, step: int, ckpt_path: Path | None) -> None:
-    """Raise :class:`RunDiverged` if ``bad`` names any parameter (or figure) that is not finite."""
+    """Raise :class:`RunDiverged` if ``bad`` names any parameter (or figure) that has diverged."""
     if bad:
         last = ckpt_path if ckpt_path is not None and ckpt_path.is_file() else None
         raise RunDiverged(step, bad, step_size(config), last)
