@@ -585,9 +585,20 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
         if not resumed:
             logger.config(config.flat(), final_tags)
     ckpt_path = run_dir / "checkpoint.pt" if run_dir is not None else None
+    # the records' scalars wait here until the loop goes back into the steps: the logger's thread then
+    # writes them while the steps run (where those release the GIL, as the fused kernel does), rather
+    # than taking the GIL from the loop while it computes the records
+    pending: list[tuple[int, dict[str, float]]] = []
+
+    def emit() -> None:
+        if logger is not None:
+            for at, rec in pending:
+                logger.scalars(at, rec)
+        pending.clear()
 
     def checkpoint() -> None:
         if ckpt_path is not None:
+            emit()
             logger.flush()  # the events up to the checkpoint are on disk before it is
             state = runner.state_dict()  # a sharded run: every rank's, gathered on rank 0
             if runner.primary:
@@ -615,6 +626,7 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                 stops += [_next_multiple(runner.step, k) for k in (ckpt_every, hist_every) if k]
                 start = runner.step
                 n = min(min(stops) - start, chunks.size)
+                emit()
                 t0 = time.perf_counter()
                 runner.advance(n)
                 now = time.perf_counter()
@@ -637,8 +649,7 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                     if runner.mode == "trials":
                         rec["charts/agent_steps_per_second"] = rate * runner.n
                     history.append({"step": end * runner.unit, **rec})
-                    if logger is not None:
-                        logger.scalars(end * runner.unit, rec)
+                    pending.append((end * runner.unit, rec))
                     if on_interval is not None:
                         on_interval(runner, rec)
                 if recs:
@@ -659,13 +670,15 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
                 if stop:
                     raise KeyboardInterrupt
         except KeyboardInterrupt:  # a signal at a step boundary, a second one at once, or on_interval's
-            _interrupted(runner.steps_done, ckpt_path, signals, checkpoint, bar, logger)
+            _interrupted(runner.steps_done, ckpt_path, signals, checkpoint, bar, logger, emit)
         except BaseException:  # any other error (a diverged run, an env's): what was logged is flushed and kept
             if bar is not None:
                 bar.close()
             if logger is not None:
+                emit()
                 logger.close()
             raise
+    emit()
     runner.finish()
     wall = time.perf_counter() - t_start
     if bar is not None:
@@ -743,7 +756,7 @@ class _Chunks:
 
 
 def _interrupted(step: int, ckpt_path: Path | None, signals: _DeferredSignals, checkpoint: Callable[[], None],
-                 bar: Any, logger: Any) -> NoReturn:
+                 bar: Any, logger: Any, emit: Callable[[], None]) -> NoReturn:
     """Called while a KeyboardInterrupt is handled, the signal handlers still installed: close the
     progress bar; save a checkpoint (unless there is no run folder, or a second signal came before
     or during the save) and close the logger; raise RunInterrupted."""
@@ -755,6 +768,7 @@ def _interrupted(step: int, ckpt_path: Path | None, signals: _DeferredSignals, c
             checkpoint()
             saved = True
         if logger is not None:
+            emit()
             logger.close()
     except KeyboardInterrupt:  # a second signal during the save: at once
         signals.hard = True

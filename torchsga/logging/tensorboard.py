@@ -13,7 +13,7 @@ from torch import Tensor
 __all__ = ["TensorBoardLogger", "HISTOGRAM_BINS"]
 
 #: buckets of a weight histogram (TensorBoard's dashboard re-bins what it reads to 30)
-HISTOGRAM_BINS = 64
+HISTOGRAM_BINS = 30
 #: events that may wait for the writer's thread
 QUEUE_EVENTS = 4096
 
