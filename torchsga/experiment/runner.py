@@ -585,15 +585,16 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
         if not resumed:
             logger.config(config.flat(), final_tags)
     ckpt_path = run_dir / "checkpoint.pt" if run_dir is not None else None
-    # the records' scalars wait here until the loop goes back into the steps: the logger's thread then
-    # writes them while the steps run (where those release the GIL, as the fused kernel does), rather
-    # than taking the GIL from the loop while it computes the records
+    # the records' scalars wait here until the loop goes back into the steps; then they are written at
+    # once, waiting for the logger's thread (which computes each event's CRC in Python, holding the
+    # GIL): a thread left to write them meanwhile would take the GIL from the steps' own Python code
     pending: list[tuple[int, dict[str, float]]] = []
 
     def emit() -> None:
-        if logger is not None:
+        if logger is not None and pending:
             for at, rec in pending:
                 logger.scalars(at, rec)
+            logger.flush()
         pending.clear()
 
     def checkpoint() -> None:
