@@ -10,7 +10,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["TensorBoardLogger", "HISTOGRAM_BINS"]
+__all__ = ["TensorBoardLogger"]
 
 #: buckets of a weight histogram (TensorBoard's dashboard re-bins what it reads to 30)
 HISTOGRAM_BINS = 30
