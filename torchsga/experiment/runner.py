@@ -760,7 +760,8 @@ def _interrupted(step: int, ckpt_path: Path | None, signals: _DeferredSignals, c
                  bar: Any, logger: Any, emit: Callable[[], None]) -> NoReturn:
     """Called while a KeyboardInterrupt is handled, the signal handlers still installed: close the
     progress bar; save a checkpoint (unless there is no run folder, or a second signal came before
-    or during the save) and close the logger; raise RunInterrupted."""
+    or during the save); write the records not yet written (``emit``) and close the logger; raise
+    RunInterrupted."""
     if bar is not None:
         bar.close()
     saved = False
