@@ -72,24 +72,31 @@ def test_help_lists_every_option():
         assert flag in proc.stdout
 
 
-def test_event_file_scalars_match_the_runners_numbers(tmp_path):
+def test_event_file_scalars_match_the_runners_numbers(tmp_path, monkeypatch):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+    from torchsga.experiment import runner as runner_module
+
+    # the fused path's state figures every 1,000 agent-steps: every 200 steps of these 5 trials
+    monkeypatch.setattr(runner_module, "STATE_AGENT_STEPS", 1_000)
     cfg = Config.from_flat(trials=5, steps=400, log_interval=100, curve_bin=100, summary_window=100, hist_interval=200,
                  logdir=str(tmp_path), run_name="tb", progress=False)
     result = run(cfg)
+    assert result.runner.path == "fused"
     acc = EventAccumulator(str(tmp_path / "tb"), size_guidance={"scalars": 0, "histograms": 0, "images": 0, "tensors": 0})
     acc.Reload()
     tags = acc.Tags()
-    expected = {"charts/mean_reward", "charts/mean_reward_ci95", "charts/body_x_mean", "charts/steps_per_second",
-                "policy/entropy", "policy/weight_norm", "policy/trace_norm", "final/mean_reward"}
-    assert expected <= set(tags["scalars"])
+    every = {"charts/mean_reward", "charts/mean_reward_ci95", "charts/steps_per_second"}
+    state = {"charts/body_x_mean", "policy/entropy", "policy/weight_norm", "policy/trace_norm"}
+    assert every | state | {"final/mean_reward"} <= set(tags["scalars"])
     assert len(result.history) == 4
-    for tag in expected - {"final/mean_reward"}:
+    records = {rec["step"]: rec for rec in result.history}
+    assert [set(records[s]) & state for s in (100, 300)] == [set(), set()]  # no state figures between
+    for tag in every | state:
         events = acc.Scalars(tag)
-        assert [e.step for e in events] == [100, 200, 300, 400]
-        for e, rec in zip(events, result.history):
-            assert e.value == pytest.approx(rec[tag], rel=1e-6, abs=1e-7)
+        assert [e.step for e in events] == ([100, 200, 300, 400] if tag in every else [200, 400])
+        for e in events:
+            assert e.value == pytest.approx(records[e.step][tag], rel=1e-6, abs=1e-7)
     # the logged reward is the mean over trials of the last interval: the curve's bins here
     assert [e.value for e in acc.Scalars("charts/mean_reward")] == pytest.approx(result.curve.mean(1).tolist(), rel=1e-6)
     assert acc.Scalars("final/mean_reward")[0].value == pytest.approx(result.final_mean, rel=1e-6)
@@ -290,3 +297,46 @@ def test_jsj_gamma_range_is_the_learners(value, ok):
     else:
         with pytest.raises(ConfigError, match=rf"Invalid jsj_gamma value: {value!r} \(expected a number in \[0, 1\]\)"):
             make()
+
+
+def test_many_intervals_per_kernel_call_log_what_one_call_per_interval_logs(tmp_path, monkeypatch):
+    """The fused path runs many logging intervals per kernel call; a callback makes the loop stop at
+    every interval instead. Both give the same records (bit for bit, but the wall-clock rates), the
+    same curves and the same weights; the state figures every STATE_AGENT_STEPS agent-steps."""
+    from torchsga.experiment import runner as runner_module
+
+    monkeypatch.setattr(runner_module, "STATE_AGENT_STEPS", 2_000)  # 4 trials: every 500 steps
+    cfg = Config.from_flat(trials=4, steps=1_250, log_interval=50, curve_bin=50, summary_window=100, hist_interval=0,
+                           progress=False)
+    seen = []
+    batched = run(cfg, log=False)
+    stepwise = run(cfg, log=False, on_interval=lambda r, rec: seen.append(r.steps_done))
+    assert batched.runner.path == "fused" and seen == list(range(50, 1_251, 50))
+    assert runner_module.state_interval(batched.runner, 50) == 500
+
+    def learned(result):
+        return [{k: v for k, v in rec.items() if not k.endswith("per_second")} for rec in result.history]
+
+    assert learned(batched) == learned(stepwise)
+    assert [r["step"] for r in batched.history if "policy/entropy" in r] == [500, 1_000, 1_250]
+    assert all("charts/mean_reward" in r and "charts/steps_per_second" in r for r in batched.history)
+    assert torch.equal(batched.curve, stepwise.curve)
+    assert torch.equal(batched.runner.learner.policy.weight, stepwise.runner.learner.policy.weight)
+    # each record's reward is the mean over trials of its interval's own mean: the curve's bin here
+    assert [r["charts/mean_reward"] for r in batched.history] == [float(b.mean()) for b in batched.curve]
+
+
+def test_run_sets_its_threads_and_restores_the_callers(monkeypatch):
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        inside = []
+        spy = lambda r, rec: inside.append(torch.get_num_threads())  # noqa: E731
+        run(Config.from_flat(trials=3, steps=100, log_interval=50, progress=False, threads=1), log=False, on_interval=spy)
+        assert torch.get_num_threads() == 2
+        gym = pytest.importorskip("gymnasium")  # noqa: F841
+        run(Config.for_env("CartPole-v1", steps=64, num_envs=4, log_interval=32, progress=False), log=False,
+            on_interval=spy)  # shared mode's default: one thread
+        assert inside == [1, 1, 1, 1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

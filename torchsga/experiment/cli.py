@@ -200,7 +200,7 @@ def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespac
             return 130
         print(f"report: {result['path']}")
         return 0
-    from torchsga.experiment.runner import RunInterrupted, run
+    from torchsga.experiment.runner import RunDiverged, RunInterrupted, run
     from torchsga.optim import NonFiniteRewardError
 
     try:
@@ -218,6 +218,9 @@ def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespac
         resume = f"; once the folder can be written again, resume with: {how} --resume {e.path}" if e.path.is_file() \
             else ""
         print(f"{parser.prog}: error: {e}{resume}", file=sys.stderr)
+        return 2
+    except RunDiverged as e:
+        print(f"{parser.prog}: error: {e}", file=sys.stderr)
         return 2
     except NonFiniteRewardError:
         print(f"{parser.prog}: error: the run diverged: a reward is NaN or infinite (the policy's weights or actions "
