@@ -372,7 +372,6 @@ def test_invalid_rewards_raise_and_change_nothing():
         (lambda: opt.step(torch.tensor(0.5)), TypeError, r"write opt\.step\(reward=tensor\(0\.5000\)\)"),
         (lambda: opt.step(), TypeError, r"needs the reward as a keyword argument"),
         (lambda: opt.step(reward=float("nan")), ValueError, r"Invalid reward value: nan is not finite; pass allow_nonfinite=True"),
-        (lambda: opt.step(reward=torch.tensor([1.0, float("inf"), 0.0])), ValueError, r"Invalid reward value: .*inf.* is not finite"),
         (lambda: opt.step(reward="1"), TypeError, r"Invalid reward type str \('1'\): expected a Python number"),
         (lambda: opt.step(reward=True), TypeError, r"Invalid reward type bool"),
         (lambda: opt.step(reward=[1.0, 2.0, 3.0]), TypeError, r"Invalid reward type list"),

@@ -1,6 +1,6 @@
 """Optimizers of torchsga: imports torch only, usable in any training loop."""
 
-from torchsga.optim.sga import NonFiniteRewardError, SGAOptimizer, sga
+from torchsga.optim.sga import NonFiniteRewardError, NonFiniteWeightsError, SGAOptimizer, sga
 from torchsga.optim.traces import EligibilityTraces
 
-__all__ = ["EligibilityTraces", "NonFiniteRewardError", "SGAOptimizer", "sga"]
+__all__ = ["EligibilityTraces", "NonFiniteRewardError", "NonFiniteWeightsError", "SGAOptimizer", "sga"]

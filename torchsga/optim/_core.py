@@ -87,6 +87,60 @@ def running_advantage(state: dict[str, Any], reward: Reward, like: Tensor, valid
     return adv
 
 
+def flush_subnormals_(trace: Tensor) -> Tensor:
+    """Set the entries of ``trace`` with magnitude <= the dtype's smallest normal to 0, in place (NaN
+    and inf pass through); float32, float16 and bfloat16 only, others are returned untouched.
+
+    Eagerly one in-place pass (``hardshrink(out=)``); under ``torch.compile``, ``torch.func.vmap``
+    or ``torch.func.grad``, whose batching rules and tracing do not cover that ``out=`` form, the
+    same values through ``copy_(hardshrink(trace))``."""
+    if trace.dtype not in FLUSHED:
+        return trace
+    tiny = torch.finfo(trace.dtype).tiny
+    if torch.compiler.is_compiling() or torch._C._functorch.is_functorch_wrapped_tensor(trace):
+        return trace.copy_(torch.hardshrink(trace, tiny))
+    return torch.hardshrink(trace, tiny, out=trace)
+
+
+def direction_factor(adv: float | Tensor, gamma: PerAgent, dtype: torch.dtype) -> float | Tensor:
+    r""":math:`(1-\gamma)\,\mathrm{adv}`, formed in ``adv``'s dtype (float64 for numbers), a tensor
+    rounded to ``dtype``; 0-d or ``[K]`` (view it with :func:`agent_view` for each trace)."""
+    if not isinstance(adv, Tensor):
+        factor = (1.0 - gamma) * adv
+        return factor.to(dtype) if isinstance(factor, Tensor) else factor
+    return (adv * per_agent(1.0 - gamma, adv)).to(dtype)
+
+
+def decay_and_fold_(traces: list[Tensor], eligibilities: list[Tensor | None], *, gamma: PerAgent,
+                    flush_subnormals: bool = True, foreach: bool = False) -> None:
+    r""":math:`D \leftarrow \gamma D` (flushed where subnormal), then :math:`D \leftarrow D + e` for
+    every trace, in place; an eligibility ``None`` adds nothing. ``foreach`` does the same ops with
+    torch's multi-tensor kernels (the same bits: each op is exact per element and per tensor)."""
+    if foreach and not isinstance(gamma, Tensor):
+        torch._foreach_mul_(traces, gamma)
+    else:
+        for trace in traces:
+            trace.mul_(per_agent(gamma, trace))
+    if flush_subnormals:
+        for trace in traces:
+            flush_subnormals_(trace)
+    pairs = [(t, e) for t, e in zip(traces, eligibilities) if e is not None]
+    if foreach and pairs:
+        torch._foreach_add_([t for t, _ in pairs], [e for _, e in pairs])
+    else:
+        for trace, e in pairs:
+            trace.add_(e)
+
+
+def scale_directions(traces: list[Tensor], factor: float | Tensor, *, foreach: bool = False) -> list[Tensor]:
+    """``D * factor`` for every trace (new tensors): ``factor`` a number, a 0-d tensor or a ``[K]``
+    tensor along the traces' first dimension, in the traces' dtype (:func:`direction_factor`)."""
+    if isinstance(factor, Tensor) and factor.ndim == 1:
+        factors = [agent_view(factor, t) for t in traces]
+        return torch._foreach_mul(traces, factors) if foreach else [t * f for t, f in zip(traces, factors)]
+    return torch._foreach_mul(traces, factor) if foreach else [t * factor for t in traces]
+
+
 def sga_direction(trace: Tensor, eligibility: Tensor | None, adv: float | Tensor, *, gamma: PerAgent,
                   flush_subnormals: bool = True, valid: Tensor | None = None) -> Tensor:
     r"""Fold one eligibility into ``trace`` in place and return the ascent direction
@@ -96,20 +150,24 @@ def sga_direction(trace: Tensor, eligibility: Tensor | None, adv: float | Tensor
 
     :math:`D \leftarrow \gamma D`, flushed where subnormal (float32/16, bfloat16; NaN and inf pass
     through); then :math:`D \leftarrow D + e`, with ``e`` 0 where it is ``None`` and, with ``valid``
-    (a bool tensor along the trace's first dimension), 0 in the entries that are not valid.
+    (a bool tensor along the trace's first dimension), 0 in the entries that are not valid. The
+    one-tensor form of :func:`decay_and_fold_` and :func:`scale_directions`.
     """
-    trace.mul_(per_agent(gamma, trace))
-    if flush_subnormals and trace.dtype in FLUSHED:
-        # |D| <= smallest normal -> 0, in place and in one pass
-        torch.hardshrink(trace, torch.finfo(trace.dtype).tiny, out=trace)
-    if eligibility is not None:
-        trace.add_(eligibility if valid is None else eligibility * agent_view(valid.to(eligibility.dtype), eligibility))
-    factor = (1.0 - gamma) * adv if not isinstance(adv, Tensor) else adv * per_agent(1.0 - gamma, adv)
-    if isinstance(factor, Tensor):
-        factor = agent_view(factor.to(trace.dtype), trace)
-    return trace * factor
+    if eligibility is not None and valid is not None:
+        eligibility = eligibility * agent_view(valid.to(eligibility.dtype), eligibility)
+    decay_and_fold_([trace], [eligibility], gamma=gamma, flush_subnormals=flush_subnormals)
+    return scale_directions([trace], direction_factor(adv, gamma, trace.dtype))[0]
 
 
 def ascend_(p: Tensor, direction: Tensor, lr: PerAgent) -> None:
     """``p += lr * direction`` in place, ``lr`` a number or ``[K]`` (:func:`torchsga._per_agent.add_scaled_`)."""
     add_scaled_(p, direction, lr)
+
+
+def ascend_all_(params: list[Tensor], directions: list[Tensor], lr: PerAgent, *, foreach: bool = False) -> None:
+    """:func:`ascend_` for every parameter; ``foreach``: torch's multi-tensor ``add_`` (a number ``lr``)."""
+    if foreach and not isinstance(lr, Tensor):
+        torch._foreach_add_(params, directions, alpha=lr)
+    else:
+        for p, d in zip(params, directions):
+            add_scaled_(p, d, lr)

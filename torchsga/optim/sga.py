@@ -3,18 +3,20 @@ r"""Stochastic gradient ascent with a discounted eligibility trace (Kimura et al
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 import torch
 from torch import Tensor
 from torch.optim import Optimizer
+from torch.optim.optimizer import _default_to_fused_or_foreach
 
 from torchsga._per_agent import PerAgent, check_agent_dim, check_per_agent, finite
 from torchsga._primitives import is_real
-from torchsga.optim._core import advantage, agent_view, ascend_, running_advantage, sga_direction
+from torchsga.optim._core import (advantage, agent_view, ascend_all_, decay_and_fold_, direction_factor,
+                                  running_advantage, scale_directions)
 
-__all__ = ["SGAOptimizer", "sga", "NonFiniteRewardError"]
+__all__ = ["SGAOptimizer", "sga", "NonFiniteRewardError", "NonFiniteWeightsError"]
 
 Reward = float | int | Tensor
 
@@ -25,6 +27,11 @@ _SKIP_HINT = "pass allow_nonfinite=True to the optimizer to skip this check"
 class NonFiniteRewardError(ValueError):
     """A reward holding NaN or infinity, refused before it reaches the weights (in a training run:
     usually a sign that the policy diverged, its weights or actions overflowed)."""
+
+
+class NonFiniteWeightsError(ValueError):
+    """A step of :class:`SGAOptimizer` with ``check_weights=True`` refused because its update would
+    have made a weight NaN or infinite; the weights are those before it."""
 
 
 class SGAOptimizer(Optimizer):
@@ -127,16 +134,15 @@ class SGAOptimizer(Optimizer):
         baseline: PerAgent | str = 0.01,
         *,
         allow_nonfinite: bool = False,
+        check_weights: bool = False,
         flush_subnormals: bool = True,
+        foreach: bool | None = None,
     ) -> None:
         checked = _check_hyperparameters(lr=lr, gamma=gamma, baseline=baseline, allow_nonfinite=allow_nonfinite,
-                                         flush_subnormals=flush_subnormals)
+                                         check_weights=check_weights, flush_subnormals=flush_subnormals,
+                                         foreach=foreach)
         lr, gamma, baseline = checked["lr"], checked["gamma"], checked["baseline"]
-        if isinstance(params, Tensor):
-            raise TypeError(
-                "params argument given to SGAOptimizer should be an iterable of Tensors or dicts, "
-                f"but got a {torch.typename(params)}: pass [tensor] or module.parameters()"
-            )
+        _check_params_iterable(params, "params")
         params = list(params)
         if len(params) == 0:
             raise ValueError("SGAOptimizer got an empty parameter list (params=[]): pass module.parameters()")
@@ -144,28 +150,46 @@ class SGAOptimizer(Optimizer):
             if isinstance(group, dict):
                 group.update(_check_hyperparameters(**{k: v for k, v in group.items() if k in _HYPERPARAMETERS}))
         defaults = dict(lr=lr, gamma=gamma, baseline=baseline, allow_nonfinite=allow_nonfinite,
-                        flush_subnormals=flush_subnormals)
+                        check_weights=check_weights, flush_subnormals=flush_subnormals, foreach=foreach)
+        self._init_runtime()
         super().__init__(params, defaults)
+
+    def _init_runtime(self) -> None:
+        """What the optimizer keeps between steps that is not state: the groups' checked settings
+        (cache keys) and the flags of refused steps (a pending error, see :meth:`check_nonfinite`)."""
+        self._checked: dict[int, tuple[Any, Any, bool]] = {}  # group index -> (settings key, reward key, foreach)
+        self._ok: dict[tuple[str, torch.device], Tensor] = {}  # ("reward" | "weights", device) -> 0-d bool
+        self._unread = 0  # steps whose flags were updated on the device and not read since
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
+        self._init_runtime()
         for group in self.param_groups:
             group.setdefault("baseline", 0.01)
             group.setdefault("allow_nonfinite", False)
+            group.setdefault("check_weights", False)
             group.setdefault("flush_subnormals", True)
+            group.setdefault("foreach", None)
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
         if isinstance(param_group, dict):
             param_group.update(_check_hyperparameters(**{k: v for k, v in param_group.items() if k in _HYPERPARAMETERS}))
         params = param_group.get("params") if isinstance(param_group, dict) else None
-        if params is not None and not isinstance(params, set):  # a set: torch's TypeError
+        if params is not None:
+            if not isinstance(params, Tensor):
+                _check_params_iterable(params, f"the params of group {len(self.param_groups)}")
             param_group["params"] = params = [params] if isinstance(params, Tensor) else list(params)  # read once
             _check_unique(self.param_groups, params)
             gi = len(self.param_groups)
+            for pi, p in enumerate(params):
+                tensor = p[1] if isinstance(p, tuple) and len(p) == 2 else p  # (name, tensor) pairs
+                if isinstance(tensor, Tensor) and not tensor.is_floating_point():
+                    raise TypeError(f"Invalid params: parameter {pi} of group {gi} has dtype {tensor.dtype} (expected "
+                                    "a floating-point tensor: SGA moves the weights by fractional steps)")
             for arg in ("lr", "gamma", "baseline"):
                 value = param_group.get(arg, self.defaults.get(arg))
                 for pi, p in enumerate(params):
-                    tensor = p[1] if isinstance(p, tuple) and len(p) == 2 else p  # (name, tensor) pairs
+                    tensor = p[1] if isinstance(p, tuple) and len(p) == 2 else p
                     if isinstance(tensor, Tensor):
                         check_agent_dim(arg, value, tensor, f"parameter {pi} of group {gi}")
         super().add_param_group(param_group)
@@ -181,6 +205,38 @@ class SGAOptimizer(Optimizer):
             for arg in ("lr", "gamma", "baseline"):
                 if isinstance(group.get(arg), Tensor):
                     group[arg] = group[arg].to(device=device, dtype=torch.float64, copy=True)
+        self._checked.clear()
+
+    def state_dict(self) -> dict[str, Any]:
+        """The optimizer's state (:meth:`torch.optim.Optimizer.state_dict`), after
+        :meth:`check_nonfinite`: a state that followed a refused step is not saved silently."""
+        self.check_nonfinite()
+        return super().state_dict()
+
+    def check_nonfinite(self) -> None:
+        """Raise the error of a step refused since the last check, if there was one.
+
+        The checks that need no host synchronization (a tensor reward, ``check_weights``) leave
+        their verdict on the device; this reads it (one synchronization) and raises
+        :class:`NonFiniteRewardError` or :class:`NonFiniteWeightsError`, then clears it, so the
+        optimizer steps again. :meth:`step` calls it by itself (class docstring: "Refused steps");
+        call it at your own sync points (after a ``torch.compile``-d loop, before logging).
+        """
+        self._unread = 0
+        if not self._ok or torch.compiler.is_compiling():
+            return
+        failed = sorted({kind for (kind, _), ok in self._ok.items() if not bool(ok)})
+        for ok in self._ok.values():
+            ok.fill_(True)
+        if "reward" in failed:
+            raise NonFiniteRewardError(
+                "Invalid reward value: a tensor reward held NaN or infinity; the step that received it and any "
+                f"later steps until this check changed no weight (the weights are those before it); {_SKIP_HINT}")
+        if "weights" in failed:
+            raise NonFiniteWeightsError(
+                "Invalid step: its update would have made a weight NaN or infinite (a NaN or infinite gradient, "
+                "or a reward or lr too large); it and any later steps until this check changed no weight or "
+                "trace (the weights are those before it): lower the learning rate or check the gradients")
 
     @torch.no_grad()
     def step(self, closure: Callable[[], Any] | None = None, *, reward: Reward | None = None) -> Any:
@@ -190,7 +246,8 @@ class SGAOptimizer(Optimizer):
             closure: optional callable that re-evaluates the model (and typically calls
                 ``backward``); its return value is returned.
             reward: the reward :math:`r_t` of the action whose eligibility is in ``p.grad``; a
-                number, a 0-d tensor, or a ``[K]`` tensor for ``K`` stacked agents (keyword-only).
+                number, a 0-d tensor, or a ``[K]`` tensor for ``K`` stacked agents (keyword-only;
+                NumPy scalars and arrays are taken as numbers and tensors).
         """
         if closure is not None and not callable(closure):
             raise TypeError(
@@ -200,52 +257,122 @@ class SGAOptimizer(Optimizer):
             )
         if reward is None:
             raise TypeError("SGAOptimizer.step() needs the reward as a keyword argument: write opt.step(reward=r)")
-        reward = _check_reward(reward, check_finite=not all(g["allow_nonfinite"] for g in self.param_groups))
+        groups = self.param_groups
+        check_reward = not all(g["allow_nonfinite"] for g in groups)
+        reward = _check_reward(reward, check_finite=check_reward, on_host=False)
+        compiling = torch.compiler.is_compiling()
+        if not compiling and (self._unread >= _READ_EVERY or (self._unread and not isinstance(reward, Tensor))):
+            self.check_nonfinite()  # earlier steps' verdicts: before this step changes anything
         loss = None
         if closure is not None:
             with torch.enable_grad():
                 loss = closure()
-        self._update(reward)
+        deferred = self._update(reward, check_reward and isinstance(reward, Tensor))
+        if deferred and not compiling:
+            self._unread += 1
+            if not isinstance(reward, Tensor):  # a number reward: the host synchronizes here anyway
+                self.check_nonfinite()
         return loss
 
-    def _update(self, reward: Reward) -> None:
-        # Gather and check everything first, so that a bad call changes no state.
+    def _flag(self, kind: str, device: torch.device) -> Tensor:
+        ok = self._ok.get((kind, device))
+        if ok is None:
+            ok = self._ok[(kind, device)] = torch.ones((), dtype=torch.bool, device=device)
+        return ok
+
+    def _update(self, reward: Reward, check_reward: bool) -> bool:
+        """One step of every group; returns whether a device-side verdict was updated."""
+        # Check and gather everything first, so that a bad call changes no state.
         plans = []
         for gi, group in enumerate(self.param_groups):
-            _check_hyperparameters(**{k: group[k] for k in ("lr", "gamma", "baseline") if not isinstance(group[k], Tensor)})
-            params, grads, traces, stats = [], [], [], []
-            for pi, p in enumerate(group["params"]):
-                if p.grad is not None and p.grad.is_sparse:
-                    raise RuntimeError("SGAOptimizer does not support sparse gradients")
-                _check_agent_dim(reward, p, f"parameter {pi} of group {gi}")
-                _check_per_agent_fits(group, p, f"parameter {pi} of group {gi}")
-                state = self.state[p]
-                if isinstance(group["baseline"], str):  # "running"
-                    mean = state.get("reward_mean")
-                    shape = reward.shape if isinstance(reward, Tensor) else torch.Size()
-                    if mean is not None and mean.shape != shape:
-                        raise ValueError(
-                            f"reward shape changed from {tuple(mean.shape)} to {tuple(shape)} for "
-                            f"parameter {pi} of group {gi}: a running baseline needs the same "
-                            "number of agents at every step"
-                        )
-                    stats.append(state)
-                params.append(p)
-                grads.append(p.grad)
-                traces.append(state.get("trace"))
-            plans.append((group, params, grads, traces, stats))
-
-        for group, params, grads, traces, stats in plans:
-            for i, p in enumerate(params):
-                if traces[i] is None:
-                    traces[i] = self.state[p]["trace"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+            foreach = self._check_group(gi, group, reward)
+            params = group["params"]
+            grads = [p.grad for p in params]
+            for pi, g in enumerate(grads):
+                if g is not None and g.is_sparse:
+                    raise RuntimeError(f"SGAOptimizer does not support sparse gradients (parameter {pi} of group {gi})")
+            plans.append((group, params, grads, [self.state[p] for p in params], foreach))
+        ok = None
+        if check_reward:  # a tensor reward: its verdict stays on the device (no host sync)
+            ok = self._flag("reward", reward.device)
+            ok.logical_and_(torch.isfinite(reward).all())
+        guard = any(group["check_weights"] for group in self.param_groups)
+        commits = []
+        for group, params, grads, states, foreach in plans:
+            traces = []
+            for p, state in zip(params, states):
+                if "trace" not in state:
+                    state["trace"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                traces.append(state["trace"])
             running = isinstance(group["baseline"], str)  # "running"
-            # the reward was checked for every group above, before any state changed; the group's
-            # numbers are checked again (cheap), its tensors were checked entry by entry on entry
-            _sga(params, grads, traces, reward=reward, lr=group["lr"], gamma=group["gamma"],
-                 baseline=group["baseline"], running_states=stats if running else None,
-                 flush_subnormals=group["flush_subnormals"], allow_nonfinite=True,
-                 check_entries=False)
+            if guard:  # the new weights, traces and means in copies; committed below if all are finite
+                saved = [t.clone() for t in traces]
+                means = [s["reward_mean"].clone() if running and "reward_mean" in s else None for s in states]
+                targets = [p.clone() for p in params]
+            else:
+                targets = params
+            _step_tensors(targets, grads, traces, reward=reward, lr=group["lr"], gamma=group["gamma"],
+                          baseline=group["baseline"], running_states=states if running else None,
+                          flush_subnormals=group["flush_subnormals"], foreach=foreach,
+                          ok=None if ok is None or group["allow_nonfinite"] else ok)
+            if guard:
+                commits.append((params, targets, traces, saved, states, means))
+        if guard:
+            self._commit(commits, ok)
+        return ok is not None or guard
+
+    def _commit(self, commits: list[Any], ok_reward: Tensor | None) -> None:
+        """The divergence guard: write the new weights (and traces, means) only where every new
+        weight of every group is finite; else leave all as they were, and note it on the device."""
+        finite = [t.isfinite().all() for _, targets, *_ in commits for t in targets]
+        device = commits[0][0][0].device
+        ok = self._flag("weights", device)
+        ok.logical_and_(torch.stack([f.to(device) for f in finite]).all())
+        keep = ok if ok_reward is None else ok & ok_reward.to(device)
+        for params, targets, traces, saved, states, means in commits:
+            for p, new, trace, old in zip(params, targets, traces, saved):
+                k = keep.to(p.device)
+                p.copy_(torch.where(k, new, p))
+                trace.copy_(torch.where(k, trace, old))
+            for state, old_mean in zip(states, means):
+                if old_mean is not None:
+                    state["reward_mean"].copy_(torch.where(keep.to(old_mean.device), state["reward_mean"], old_mean))
+
+    def _check_group(self, gi: int, group: dict[str, Any], reward: Reward) -> bool:
+        """Check group ``gi``'s settings when they changed since its last step (a scheduler, a
+        write into ``param_groups``, a load), and the reward's fit to its parameters when the
+        reward's shape changed; returns whether the group runs the multi-tensor path."""
+        params = group["params"]
+        compiling = torch.compiler.is_compiling()
+        key = tuple(_setting_key(group[k], compiling) for k in _HYPERPARAMETERS) + (
+            len(params), params[0].device if params else None)
+        reward_key = (reward.shape, reward.device) if isinstance(reward, Tensor) else None
+        cached = self._checked.get(gi)
+        if cached is not None and cached[0] == key and cached[1] == reward_key:
+            return cached[2]
+        if cached is None or cached[0] != key:
+            if compiling:  # numbers only: tensors were checked entry by entry when they were set
+                _check_hyperparameters(**{k: group[k] for k in _HYPERPARAMETERS if not isinstance(group[k], Tensor)})
+            else:
+                group.update(_check_hyperparameters(**{k: group[k] for k in _HYPERPARAMETERS}))
+                key = tuple(_setting_key(group[k], compiling) for k in _HYPERPARAMETERS) + key[len(_HYPERPARAMETERS):]
+            for pi, p in enumerate(params):
+                _check_per_agent_fits(group, p, f"parameter {pi} of group {gi}")
+        for pi, p in enumerate(params):
+            _check_agent_dim(reward, p, f"parameter {pi} of group {gi}")
+            mean = self.state[p].get("reward_mean") if isinstance(group["baseline"], str) else None
+            shape = reward.shape if isinstance(reward, Tensor) else torch.Size()
+            if mean is not None and mean.shape != shape:
+                raise ValueError(
+                    f"reward shape changed from {tuple(mean.shape)} to {tuple(shape)} for "
+                    f"parameter {pi} of group {gi}: a running baseline needs the same "
+                    "number of agents at every step"
+                )
+        foreach = group["foreach"]
+        if foreach is None:
+            foreach = _default_to_fused_or_foreach(params, differentiable=False, use_fused=False)[1]
+        self._checked[gi] = (key, reward_key, foreach)
+        return foreach
 
     @torch.no_grad()
     def reset_traces(self, mask: Tensor | None = None) -> None:
@@ -287,6 +414,8 @@ def sga(
     running_states: Sequence[dict[str, Any]] | None = None,
     flush_subnormals: bool = True,
     allow_nonfinite: bool = False,
+    foreach: bool | None = None,
+    reward_ok: Tensor | None = None,
 ) -> None:
     r"""Functional form of :class:`SGAOptimizer`: one in-place step on ``params`` and ``traces``.
 
@@ -300,24 +429,23 @@ def sga(
     ``baseline="running"``: :math:`b` is the mean of the earlier rewards, kept in
     ``running_states``, one dict per parameter (``SGAOptimizer`` passes ``self.state[p]``; start
     from ``{}``), updated in place: ``"reward_mean"``, a tensor shaped like the reward in the
-    parameter's dtype, and ``"reward_count"``, an ``int``. ``allow_nonfinite`` skips the check that
-    the reward is finite (and its device synchronization).
+    parameter's dtype, and ``"reward_count"``, an ``int``.
+
+    A reward that is not finite: a number raises :class:`NonFiniteRewardError` before anything
+    changes. A tensor is checked on the host (one synchronization) and raises likewise, unless
+    ``reward_ok`` is given: a 0-d bool tensor that the step ANDs with "the reward is finite",
+    on the device; where it ends ``False``, the step leaves the weights and the running mean
+    unchanged (the traces still fold in the gradients) and the caller reads the flag when it
+    syncs. ``allow_nonfinite=True`` skips both (a non-finite reward then reaches the weights).
+    Under :func:`torch.func.vmap` over a batched reward, pass ``allow_nonfinite=True`` (a host
+    check cannot read a batched value).
+
+    ``foreach``: torch's multi-tensor kernels (``None``: where torch's optimizers would use them,
+    i.e. all tensors on CUDA and similar devices); the same bits as the per-tensor loop.
     """
-    _sga(params, grads, traces, reward=reward, lr=lr, gamma=gamma, baseline=baseline, running_states=running_states,
-         flush_subnormals=flush_subnormals, allow_nonfinite=allow_nonfinite, check_entries=True)
-
-
-def _sga(params: Sequence[Tensor], grads: Sequence[Tensor | None], traces: Sequence[Tensor], *, reward: Reward,
-         lr: PerAgent, gamma: PerAgent, baseline: PerAgent | str, running_states: Sequence[dict[str, Any]] | None,
-         flush_subnormals: bool, allow_nonfinite: bool, check_entries: bool) -> None:
-    """:func:`sga`; ``check_entries=False`` (the optimizer's groups, checked when they were set) checks
-    the numbers and the tensors' shapes and devices, not each tensor's entries."""
-    if check_entries:
-        checked = _check_hyperparameters(lr=lr, gamma=gamma, baseline=baseline)
-        lr, gamma, baseline = checked["lr"], checked["gamma"], checked["baseline"]
-    else:
-        _check_hyperparameters(**{k: v for k, v in (("lr", lr), ("gamma", gamma), ("baseline", baseline))
-                                  if not isinstance(v, Tensor)})
+    checked = _check_hyperparameters(lr=lr, gamma=gamma, baseline=baseline, allow_nonfinite=allow_nonfinite,
+                                     flush_subnormals=flush_subnormals, foreach=foreach)
+    lr, gamma, baseline = checked["lr"], checked["gamma"], checked["baseline"]
     if not (len(params) == len(grads) == len(traces)):
         raise ValueError(
             f"params, grads and traces must have equal lengths, got {len(params)}, {len(grads)}, {len(traces)}"
@@ -327,34 +455,60 @@ def _sga(params: Sequence[Tensor], grads: Sequence[Tensor | None], traces: Seque
         got = "None" if running_states is None else f"{len(running_states)} dicts"
         raise ValueError(f"Invalid running_states: baseline='running' needs one dict per parameter "
                          f"({len(params)}), got {got}")
-    reward = _check_reward(reward, check_finite=not allow_nonfinite)
+    if reward_ok is not None and (not isinstance(reward_ok, Tensor) or reward_ok.dtype != torch.bool
+                                  or reward_ok.ndim != 0):
+        got = f"a {reward_ok.dtype} tensor of shape {tuple(reward_ok.shape)}" if isinstance(reward_ok, Tensor) \
+            else repr(reward_ok)
+        raise TypeError(f"Invalid reward_ok: {got} (expected None or a 0-d bool tensor)")
+    reward = _check_reward(reward, check_finite=not allow_nonfinite, on_host=reward_ok is None)
     hyper = {"lr": lr, "gamma": gamma, "baseline": baseline}
     for i, (p, trace) in enumerate(zip(params, traces)):
         _check_agent_dim(reward, p, f"params[{i}]")
         _check_per_agent_fits(hyper, p, f"params[{i}]")
         if trace.shape != p.shape:
             raise ValueError(f"traces[{i}] has shape {tuple(trace.shape)}, expected {tuple(p.shape)} like params[{i}]")
+    if foreach is None:
+        foreach = _default_to_fused_or_foreach(list(params), differentiable=False, use_fused=False)[1]
+    ok = None
+    if reward_ok is not None and not allow_nonfinite and isinstance(reward, Tensor):
+        ok = reward_ok.logical_and_(torch.isfinite(reward).all().to(reward_ok.device))
     with torch.no_grad():
-        if running:
-            advantages = [running_advantage(state, reward, p) for state, p in zip(running_states, params)]
+        _step_tensors(list(params), list(grads), list(traces), reward=reward, lr=lr, gamma=gamma, baseline=baseline,
+                      running_states=running_states, flush_subnormals=flush_subnormals, foreach=foreach, ok=ok)
+
+
+def _step_tensors(params: list[Tensor], grads: list[Tensor | None], traces: list[Tensor], *, reward: Reward,
+                  lr: PerAgent, gamma: PerAgent, baseline: PerAgent | str,
+                  running_states: Sequence[dict[str, Any]] | None, flush_subnormals: bool, foreach: bool,
+                  ok: Tensor | None) -> None:
+    """The checked step of :func:`sga` and :class:`SGAOptimizer`: the tensors of one group, in
+    buckets of one device and dtype (one advantage each), per tensor or multi-tensor. ``ok`` (a
+    0-d bool tensor, or ``None``): where ``False``, the advantage is 0 and the running means keep
+    their value."""
+    buckets: dict[Any, tuple[list[Tensor], list[Tensor | None], list[Tensor], Any]] = {}
+    for i, (p, grad, trace) in enumerate(zip(params, grads, traces)):
+        if running_states is not None:  # one mean per parameter: its own bucket
+            state = running_states[i]
+            r = torch.as_tensor(reward, dtype=p.dtype, device=p.device)
+            if ok is not None:
+                if "reward_mean" not in state:
+                    state["reward_mean"] = torch.zeros_like(r)
+                r = torch.where(ok.to(p.device), r, state["reward_mean"])  # a refused reward: advantage 0
+            adv: float | Tensor = running_advantage(state, r, p)
+            key: Any = i
         else:
-            advantages = [advantage(reward, baseline, p) for p in params]
-        _single_tensor_sga(list(params), list(grads), list(traces), advantages, lr=lr, gamma=gamma,
-                           flush_subnormals=flush_subnormals)
-
-
-def _single_tensor_sga(
-    params: list[Tensor],
-    grads: list[Tensor | None],
-    traces: list[Tensor],
-    advantages: list[float | Tensor],
-    *,
-    lr: PerAgent,
-    gamma: PerAgent,
-    flush_subnormals: bool = True,
-) -> None:
-    for p, grad, trace, adv in zip(params, grads, traces, advantages):
-        ascend_(p, sga_direction(trace, grad, adv, gamma=gamma, flush_subnormals=flush_subnormals), lr)
+            key = (p.device, p.dtype)
+            if key in buckets:
+                buckets[key][0].append(p), buckets[key][1].append(grad), buckets[key][2].append(trace)
+                continue
+            adv = advantage(reward, baseline, p)
+        factor = direction_factor(adv, gamma, p.dtype)
+        if ok is not None and isinstance(factor, Tensor):
+            factor = torch.where(ok.to(p.device), factor, 0)
+        buckets[key] = ([p], [grad], [trace], factor)
+    for ps, gs, ts, factor in buckets.values():
+        decay_and_fold_(ts, gs, gamma=gamma, flush_subnormals=flush_subnormals, foreach=foreach)
+        ascend_all_(ps, scale_directions(ts, factor, foreach=foreach), lr, foreach=foreach)
 
 
 def _check_per_agent_fits(hyper: dict[str, Any], p: Tensor, name: str) -> None:
@@ -369,7 +523,10 @@ def _check_per_agent_fits(hyper: dict[str, Any], p: Tensor, name: str) -> None:
             check_agent_dim(arg, value, p, name)
 
 
-_HYPERPARAMETERS = ("lr", "gamma", "baseline", "allow_nonfinite", "flush_subnormals")
+_HYPERPARAMETERS = ("lr", "gamma", "baseline", "allow_nonfinite", "check_weights", "flush_subnormals", "foreach")
+
+#: steps after which the device-side verdicts of refused steps are read (amortized: one sync in so many steps)
+_READ_EVERY = 64
 _STATE_KEYS = frozenset({"trace", "reward_mean", "reward_count"})
 
 
@@ -444,14 +601,53 @@ def _check_hyperparameters(**kwargs: Any) -> dict[str, Any]:
         else:
             out["baseline"] = check_per_agent("baseline", b, lambda v: finite(v),
                                               "a finite number or 'running'")
-    for flag in ("allow_nonfinite", "flush_subnormals"):
+    for flag in ("allow_nonfinite", "check_weights", "flush_subnormals"):
         if flag in kwargs and not isinstance(kwargs[flag], bool):
             raise TypeError(f"Invalid {flag} value: {kwargs[flag]!r} (expected True or False)")
+    if "foreach" in kwargs and kwargs["foreach"] is not None and not isinstance(kwargs["foreach"], bool):
+        raise TypeError(f"Invalid foreach value: {kwargs['foreach']!r} (expected None, True or False)")
     return out
 
 
-def _check_reward(reward: Any, *, check_finite: bool, hint: str = _SKIP_HINT) -> Reward:
+def _setting_key(value: Any, compiling: bool) -> Any:
+    """What identifies a setting for the cache of checked groups: a number by type and value, a
+    tensor by identity and (eagerly) its version counter, so an in-place write is checked again."""
+    if isinstance(value, Tensor):
+        return (id(value),) if compiling else (id(value), value._version)
+    return (type(value), value)
+
+
+def _check_params_iterable(params: Any, name: str) -> None:
+    """Refuse what torch would refuse with a less helpful message, or take in no fixed order."""
+    if isinstance(params, Tensor):
+        raise TypeError(
+            f"{name} argument given to SGAOptimizer should be an iterable of Tensors or dicts, "
+            f"but got a {torch.typename(params)}: pass [tensor] or module.parameters()"
+        )
+    if isinstance(params, (set, frozenset)):
+        raise TypeError(f"Invalid {name}: a {type(params).__name__} has no order, so the parameters would meet their "
+                        "state in a different order from run to run; pass a list or module.parameters()")
+    if isinstance(params, (str, bytes, Mapping)) or not isinstance(params, Iterable):
+        raise TypeError(f"Invalid {name}: a {type(params).__name__} (expected an iterable of tensors or of dicts, "
+                        "e.g. module.parameters())")
+
+
+def _check_reward(reward: Any, *, check_finite: bool, on_host: bool = True, hint: str = _SKIP_HINT) -> Reward:
+    """The reward as a float or a floating 0-d / ``[K]`` tensor (NumPy scalars as numbers, NumPy
+    arrays as tensors). A number is checked for finiteness here, on the host; a tensor too if
+    ``on_host`` (a synchronization), else its check is the caller's, on the device."""
+    if type(reward).__module__ == "numpy" and not is_real(reward) and hasattr(reward, "__array__"):
+        try:
+            reward = torch.tensor(reward)
+        except (TypeError, ValueError, RuntimeError) as e:
+            raise TypeError(f"Invalid reward: a NumPy array of dtype {getattr(reward, 'dtype', '?')} that torch "
+                            f"cannot read ({e}); expected numbers") from None
     if isinstance(reward, Tensor):
+        if reward.layout != torch.strided:
+            raise TypeError(f"Invalid reward layout {reward.layout}: expected a dense tensor (call .to_dense())")
+        if reward.device.type == "meta":
+            raise ValueError("Invalid reward: a tensor on the meta device holds no values; pass the reward itself "
+                             "(a number or a tensor on the parameters' device)")
         if reward.ndim > 1:
             raise ValueError(
                 f"Invalid reward shape {tuple(reward.shape)}: expected a number, a 0-d tensor, "
@@ -461,7 +657,7 @@ def _check_reward(reward: Any, *, check_finite: bool, hint: str = _SKIP_HINT) ->
             raise TypeError(f"Invalid reward dtype {reward.dtype}: expected a real floating or integer tensor")
         if not reward.is_floating_point():
             reward = reward.to(torch.get_default_dtype())
-        if check_finite and not bool(torch.isfinite(reward).all()):
+        if check_finite and on_host and not bool(torch.isfinite(reward).all()):
             raise NonFiniteRewardError(f"Invalid reward value: {reward} is not finite; {hint}")
         return reward
     if not is_real(reward):
@@ -469,10 +665,16 @@ def _check_reward(reward: Any, *, check_finite: bool, hint: str = _SKIP_HINT) ->
             f"Invalid reward type {type(reward).__name__} ({reward!r}): expected a Python number, "
             "a 0-d tensor, or a [K] tensor (convert arrays with torch.as_tensor)"
         )
-    reward = float(reward)
-    if check_finite and not math.isfinite(reward):
-        raise NonFiniteRewardError(f"Invalid reward value: {reward} is not finite; {hint}")
-    return reward
+    try:
+        value = float(reward)
+    except OverflowError:
+        if check_finite:
+            raise NonFiniteRewardError(f"Invalid reward value: an integer of {len(str(abs(int(reward))))} digits "
+                                       f"is too large for a float (it would be infinite); {hint}") from None
+        value = math.copysign(math.inf, reward)
+    if check_finite and not math.isfinite(value):
+        raise NonFiniteRewardError(f"Invalid reward value: {value} is not finite; {hint}")
+    return value
 
 
 def _check_agent_dim(reward: Reward, p: Tensor, name: str) -> None:
