@@ -5,7 +5,7 @@
 An 8-h-h-4 MLP (tanh) with h = 16, 256 and 1024: 484, 69,124 and 1,062,916 parameters. One
 backward pass fills ``p.grad``; then each optimizer steps on those gradients. The optimizers are
 timed in alternation within one process (rounds of ``--steps`` steps each, the median round per
-step reported), so a change in the machine's load reaches both alike. Each optimizer runs its
+step reported, in the thread's CPU time), so a change in the machine's load reaches both alike. Each optimizer runs its
 default path (``foreach=None``: what torch picks for the parameters' device); the reward is a
 Python float, then a 0-d tensor. The ratio is SGA's time over SGD's.
 """
@@ -31,10 +31,12 @@ def mlp(hidden: int, seed: int = 0) -> nn.Module:
 
 
 def per_step_seconds(step, steps: int) -> float:
-    t0 = time.perf_counter()
+    """CPU seconds of this thread per step: on a shared machine, the time the process waits for a
+    core is not counted (wall time would be), so the optimizers compare on their own work."""
+    t0 = time.thread_time()
     for _ in range(steps):
         step()
-    return (time.perf_counter() - t0) / steps
+    return (time.thread_time() - t0) / steps
 
 
 def measure(hidden: int, rounds: int, steps: int, device: str) -> dict[str, float]:
@@ -63,15 +65,16 @@ def measure(hidden: int, rounds: int, steps: int, device: str) -> dict[str, floa
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (1: comparable on a shared machine)")
-    ap.add_argument("--rounds", type=int, default=15, help="alternated rounds per optimizer")
-    ap.add_argument("--steps", type=int, default=0, help="steps per round (0: 2000 / 400 / 40 by size)")
+    ap.add_argument("--rounds", type=int, default=31, help="alternated rounds per optimizer")
+    ap.add_argument("--steps", type=int, default=0, help="steps per round (0: 500 / 100 / 10 by size)")
     ap.add_argument("--device", default="cpu")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {a.device}, "
           f"load average {os.getloadavg()[0]:.2f}")
+    print("per step, thread CPU time (median of the alternated rounds); ratio = SGA / SGD")
     print(f"{'params':>10} {'SGD us':>9} {'SGA float us':>13} {'ratio':>6} {'SGA 0-d us':>11} {'ratio':>6}")
-    for hidden, default_steps in zip(SIZES, (2000, 400, 40)):
+    for hidden, default_steps in zip(SIZES, (500, 100, 10)):
         m = measure(hidden, a.rounds, a.steps or default_steps, a.device)
         print(f"{m['n_params']:>10,} {m['sgd'] * 1e6:>9.1f} {m['sga_float'] * 1e6:>13.1f} "
               f"{m['sga_float'] / m['sgd']:>5.2f}x {m['sga_tensor'] * 1e6:>11.1f} {m['sga_tensor'] / m['sgd']:>5.2f}x")

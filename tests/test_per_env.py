@@ -281,17 +281,33 @@ def test_masked_running_baseline_generalizes_the_unmasked_rule():
     assert masked["reward_count"].tolist() == [301, 300, 301, 300, 301]
 
 
-def test_old_traces_state_dict_with_a_float64_baseline_loads():
-    """Before the rule was shared, EligibilityTraces kept the running mean and counts in float64;
-    such a state dict loads, converted to the parameters' dtype and integer counts."""
+def test_a_state_dict_of_another_form_is_refused_before_anything_changes():
+    """Only EligibilityTraces.state_dict() output loads: a foreign dict, another shape or dtype, and
+    the float64 mean and counts of an early development version are refused with the reason."""
     w = nn.Parameter(torch.zeros(2, 3))
+    per_env = EligibilityTraces([("w", w)], n_envs=2, baseline="running")
+    per_env.step(torch.tensor([1.0, 2.0]), {"w": torch.ones(2, 2, 3)})
+    before = per_env.state_dict()
     old = {"traces": [torch.ones(2, 2, 3)], "names": ["w"],
            "reward_mean": torch.tensor([0.5, 1.5], dtype=F64), "reward_count": torch.tensor([4.0, 3.0], dtype=F64)}
-    per_env = EligibilityTraces([("w", w)], n_envs=2, baseline="running")
-    per_env.load_state_dict(old)
-    assert per_env.reward_mean.dtype == torch.float32 and per_env.reward_count.tolist() == [4, 3]
-    per_env.step(torch.tensor([1.5, 1.5]), {"w": torch.zeros(2, 2, 3)})
-    assert torch.allclose(per_env.reward_mean, torch.tensor([0.7, 1.5])) and per_env.reward_count.tolist() == [5, 4]
+    cases = [
+        ({"state": {}, "param_groups": []}, r"expected the state of an EligibilityTraces .* got keys \['param_groups', 'state'\]"),
+        ([torch.ones(2, 2, 3)], r"expected the state of an EligibilityTraces .* got a list"),
+        ({"traces": [torch.ones(2, 3)]}, r"the traces \(shape, dtype\) \[\(\(2, 3\), 'torch.float32'\)\] do not fit"),
+        ({"traces": [torch.ones(2, 2, 3, dtype=torch.int64)]}, r"'torch.int64'\)\] do not fit these parameters'"),
+        (old, r"reward_count is a torch.float64 tensor of shape \(2,\) \(expected an int64 \[2\] tensor"),
+        ({**before, "reward_count": torch.tensor([-1, 3])}, r"reward_count is a torch.int64 tensor"),
+        ({k: v for k, v in before.items() if k != "reward_count"}, r"needs both 'reward_mean' and 'reward_count'"),
+    ]
+    for state, pattern in cases:
+        with pytest.raises(ValueError, match=r"^Invalid state_dict: .*" + pattern):
+            per_env.load_state_dict(state)
+    after = per_env.state_dict()
+    assert all(torch.equal(a, b) for a, b in zip(after["traces"], before["traces"]))
+    assert torch.equal(after["reward_mean"], before["reward_mean"]) and torch.equal(after["reward_count"], before["reward_count"])
+    constant = EligibilityTraces([("w", w)], n_envs=2, baseline=0.0)
+    with pytest.raises(ValueError, match=r"holds a running baseline, these traces have baseline=0\.0"):
+        constant.load_state_dict(before)
     shared = EligibilityTraces([torch.zeros(2, 3)], baseline="running")
-    shared.load_state_dict({**old, "traces": [torch.ones(2, 3)], "reward_count": torch.tensor([4.0, 4.0], dtype=F64)})
-    assert shared.reward_count == 4 and isinstance(shared.reward_count, int)
+    with pytest.raises(ValueError, match=r"reward_count is a torch.int64 tensor .*expected an int >= 0"):
+        shared.load_state_dict({"traces": [torch.ones(2, 3)], "reward_mean": torch.zeros(()), "reward_count": torch.tensor([4, 4])})

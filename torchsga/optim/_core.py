@@ -33,6 +33,7 @@ Reward = float | int | Tensor
 
 #: dtypes whose traces are flushed to zero below the smallest normal number
 FLUSHED = (torch.float32, torch.float16, torch.bfloat16)
+_TINY = {dtype: torch.finfo(dtype).tiny for dtype in FLUSHED}
 
 
 def agent_view(x: Tensor, like: Tensor) -> Tensor:
@@ -48,6 +49,9 @@ def advantage(reward: Reward, baseline: PerAgent, like: Tensor, valid: Tensor | 
     the baseline) in ``like``'s dtype; 0 where ``valid`` is False."""
     if not isinstance(reward, Tensor) and valid is None:
         return reward - baseline
+    if (valid is None and not isinstance(baseline, Tensor) and reward.dtype == like.dtype
+            and like.dtype in (torch.float32, torch.float64) and reward.device == like.device):
+        return reward - baseline  # torch reads the number in the reward's dtype: the same bits, one op
     adv = torch.as_tensor(reward, dtype=like.dtype, device=like.device) - torch.as_tensor(
         baseline, dtype=like.dtype, device=like.device
     )
@@ -87,19 +91,21 @@ def running_advantage(state: dict[str, Any], reward: Reward, like: Tensor, valid
     return adv
 
 
-def flush_subnormals_(trace: Tensor) -> Tensor:
-    """Set the entries of ``trace`` with magnitude <= the dtype's smallest normal to 0, in place (NaN
-    and inf pass through); float32, float16 and bfloat16 only, others are returned untouched.
+def flush_subnormals_(traces: list[Tensor]) -> None:
+    """Set the entries with magnitude <= the dtype's smallest normal to 0, in place, in every trace
+    of float32, float16 or bfloat16 (others are left alone; NaN and inf pass through).
 
-    Eagerly one in-place pass (``hardshrink(out=)``); under ``torch.compile``, ``torch.func.vmap``
-    or ``torch.func.grad``, whose batching rules and tracing do not cover that ``out=`` form, the
-    same values through ``copy_(hardshrink(trace))``."""
-    if trace.dtype not in FLUSHED:
-        return trace
-    tiny = torch.finfo(trace.dtype).tiny
-    if torch.compiler.is_compiling() or torch._C._functorch.is_functorch_wrapped_tensor(trace):
-        return trace.copy_(torch.hardshrink(trace, tiny))
-    return torch.hardshrink(trace, tiny, out=trace)
+    Eagerly one in-place pass per tensor (``hardshrink(out=)``); under ``torch.compile``,
+    ``torch.func.vmap`` or ``torch.func.grad``, whose tracing and batching rules do not cover that
+    ``out=`` form, the same values through ``copy_(hardshrink(trace))``."""
+    functional = torch.compiler.is_compiling() or any(map(torch._C._functorch.is_functorch_wrapped_tensor, traces))
+    for trace in traces:
+        tiny = _TINY.get(trace.dtype)
+        if tiny is not None:
+            if functional:
+                trace.copy_(torch.hardshrink(trace, tiny))
+            else:
+                torch.hardshrink(trace, tiny, out=trace)
 
 
 def direction_factor(adv: float | Tensor, gamma: PerAgent, dtype: torch.dtype) -> float | Tensor:
@@ -111,6 +117,23 @@ def direction_factor(adv: float | Tensor, gamma: PerAgent, dtype: torch.dtype) -
     return (adv * per_agent(1.0 - gamma, adv)).to(dtype)
 
 
+def operand(x: float | Tensor, like: Tensor) -> float | Tensor:
+    """``x`` as the second operand of an elementwise op on ``like``: a ``[K]`` tensor viewed along
+    its first dimension; a number, eagerly, as a 0-d CPU tensor in the op's compute dtype (float32
+    for float32/16/bfloat16, float64 for float64). torch reads a CPU scalar operand in that
+    dtype either way, so the bits are those of the number; the tensor skips the conversion that
+    torch makes of a Python number at every call."""
+    if isinstance(x, Tensor):
+        return agent_view(x, like)
+    if torch.compiler.is_compiling() or like.dtype not in _OPMATH:
+        return x
+    return torch.scalar_tensor(x, dtype=_OPMATH[like.dtype])
+
+
+_OPMATH = {torch.float32: torch.float32, torch.float16: torch.float32, torch.bfloat16: torch.float32,
+           torch.float64: torch.float64}
+
+
 def decay_and_fold_(traces: list[Tensor], eligibilities: list[Tensor | None], *, gamma: PerAgent,
                     flush_subnormals: bool = True, foreach: bool = False) -> None:
     r""":math:`D \leftarrow \gamma D` (flushed where subnormal), then :math:`D \leftarrow D + e` for
@@ -118,12 +141,21 @@ def decay_and_fold_(traces: list[Tensor], eligibilities: list[Tensor | None], *,
     torch's multi-tensor kernels (the same bits: each op is exact per element and per tensor)."""
     if foreach and not isinstance(gamma, Tensor):
         torch._foreach_mul_(traces, gamma)
-    else:
+    elif isinstance(gamma, Tensor) and gamma.ndim == 0:  # an operand made by operand()
+        for trace in traces:
+            trace.mul_(gamma)
+    elif isinstance(gamma, Tensor):  # [K]
         for trace in traces:
             trace.mul_(per_agent(gamma, trace))
-    if flush_subnormals:
+    else:
+        ops: dict[torch.dtype, Any] = {}
         for trace in traces:
-            flush_subnormals_(trace)
+            g = ops.get(trace.dtype)
+            if g is None:
+                g = ops[trace.dtype] = operand(gamma, trace)
+            trace.mul_(g)
+    if flush_subnormals:
+        flush_subnormals_(traces)
     pairs = [(t, e) for t, e in zip(traces, eligibilities) if e is not None]
     if foreach and pairs:
         torch._foreach_add_([t for t, _ in pairs], [e for _, e in pairs])
@@ -138,7 +170,36 @@ def scale_directions(traces: list[Tensor], factor: float | Tensor, *, foreach: b
     if isinstance(factor, Tensor) and factor.ndim == 1:
         factors = [agent_view(factor, t) for t in traces]
         return torch._foreach_mul(traces, factors) if foreach else [t * f for t, f in zip(traces, factors)]
-    return torch._foreach_mul(traces, factor) if foreach else [t * factor for t in traces]
+    if foreach:
+        return torch._foreach_mul(traces, factor)
+    f = operand(factor, traces[0]) if traces else factor
+    return [t * f for t in traces]
+
+
+def ascend_along_(params: list[Tensor], traces: list[Tensor], factor: float | Tensor, lr: PerAgent, *,
+                  foreach: bool = False, scratch: Tensor | None = None) -> None:
+    """``p += lr * (D * factor)`` for every parameter and its trace: :func:`scale_directions`, then
+    :func:`ascend_`, the same bits. Per tensor, each direction is formed and used in turn, in
+    ``scratch`` (a flat buffer of the traces' dtype and device, at least as long as the largest
+    contiguous trace) where given, so that no step allocates."""
+    if foreach:
+        ascend_all_(params, scale_directions(traces, factor, foreach=True), lr, foreach=True)
+        return
+    per_agent_factor = isinstance(factor, Tensor) and factor.ndim == 1
+    f = factor if per_agent_factor or not traces else operand(factor, traces[0])
+    for p, trace in zip(params, traces):
+        fp = agent_view(f, trace) if per_agent_factor else f
+        n = trace.numel()
+        if scratch is not None and n >= _SCRATCH_FROM and n <= scratch.numel() and trace.is_contiguous():
+            d = torch.mul(trace, fp, out=scratch[:n].view(trace.shape))
+        else:
+            d = trace * fp
+        add_scaled_(p, d, lr)
+
+
+#: tensors from this many entries form their direction in the scratch buffer (a fresh allocation of
+#: that size costs more than the view; below it, the view costs more)
+_SCRATCH_FROM = 1 << 16
 
 
 def sga_direction(trace: Tensor, eligibility: Tensor | None, adv: float | Tensor, *, gamma: PerAgent,

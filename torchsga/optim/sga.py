@@ -13,8 +13,8 @@ from torch.optim.optimizer import _default_to_fused_or_foreach
 
 from torchsga._per_agent import PerAgent, check_agent_dim, check_per_agent, finite
 from torchsga._primitives import is_real
-from torchsga.optim._core import (advantage, agent_view, ascend_all_, decay_and_fold_, direction_factor,
-                                  running_advantage, scale_directions)
+from torchsga.optim._core import (_SCRATCH_FROM, advantage, agent_view, ascend_along_, decay_and_fold_,
+                                  direction_factor, operand, running_advantage)
 
 __all__ = ["SGAOptimizer", "sga", "NonFiniteRewardError", "NonFiniteWeightsError"]
 
@@ -160,6 +160,7 @@ class SGAOptimizer(Optimizer):
         self._checked: dict[int, tuple[Any, Any, bool]] = {}  # group index -> (settings key, reward key, foreach)
         self._ok: dict[tuple[str, torch.device], Tensor] = {}  # ("reward" | "weights", device) -> 0-d bool
         self._unread = 0  # steps whose flags were updated on the device and not read since
+        self._scratch: dict[Any, Tensor] = {}  # (device, dtype) -> a flat buffer the directions are formed in
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
@@ -257,9 +258,12 @@ class SGAOptimizer(Optimizer):
             )
         if reward is None:
             raise TypeError("SGAOptimizer.step() needs the reward as a keyword argument: write opt.step(reward=r)")
-        groups = self.param_groups
-        check_reward = not all(g["allow_nonfinite"] for g in groups)
-        reward = _check_reward(reward, check_finite=check_reward, on_host=False)
+        check_reward = not all(g["allow_nonfinite"] for g in self.param_groups)
+        if type(reward) is float:  # the common case, checked inline
+            if check_reward and not math.isfinite(reward):
+                raise NonFiniteRewardError(f"Invalid reward value: {reward} is not finite; {_SKIP_HINT}")
+        else:
+            reward = _check_reward(reward, check_finite=check_reward, on_host=False)
         compiling = torch.compiler.is_compiling()
         if not compiling and (self._unread >= _READ_EVERY or (self._unread and not isinstance(reward, Tensor))):
             self.check_nonfinite()  # earlier steps' verdicts: before this step changes anything
@@ -267,7 +271,7 @@ class SGAOptimizer(Optimizer):
         if closure is not None:
             with torch.enable_grad():
                 loss = closure()
-        deferred = self._update(reward, check_reward and isinstance(reward, Tensor))
+        deferred = self._update(reward, check_reward and isinstance(reward, Tensor), compiling)
         if deferred and not compiling:
             self._unread += 1
             if not isinstance(reward, Tensor):  # a number reward: the host synchronizes here anyway
@@ -280,30 +284,31 @@ class SGAOptimizer(Optimizer):
             ok = self._ok[(kind, device)] = torch.ones((), dtype=torch.bool, device=device)
         return ok
 
-    def _update(self, reward: Reward, check_reward: bool) -> bool:
+    def _update(self, reward: Reward, check_reward: bool, compiling: bool) -> bool:
         """One step of every group; returns whether a device-side verdict was updated."""
         # Check and gather everything first, so that a bad call changes no state.
         plans = []
+        state = self.state
         for gi, group in enumerate(self.param_groups):
-            foreach = self._check_group(gi, group, reward)
+            foreach, constants = self._check_group(gi, group, reward, compiling)
             params = group["params"]
             grads = [p.grad for p in params]
             for pi, g in enumerate(grads):
                 if g is not None and g.is_sparse:
                     raise RuntimeError(f"SGAOptimizer does not support sparse gradients (parameter {pi} of group {gi})")
-            plans.append((group, params, grads, [self.state[p] for p in params], foreach))
+            plans.append((group, params, grads, [state[p] for p in params], foreach, constants))
         ok = None
         if check_reward:  # a tensor reward: its verdict stays on the device (no host sync)
             ok = self._flag("reward", reward.device)
-            ok.logical_and_(torch.isfinite(reward).all())
+            ok.logical_and_(_all_finite(reward))
         guard = any(group["check_weights"] for group in self.param_groups)
         commits = []
-        for group, params, grads, states, foreach in plans:
-            traces = []
-            for p, state in zip(params, states):
-                if "trace" not in state:
-                    state["trace"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-                traces.append(state["trace"])
+        for group, params, grads, states, foreach, constants in plans:
+            traces = [s.get("trace") for s in states]
+            if any(t is None for t in traces):
+                for i, (p, s) in enumerate(zip(params, states)):
+                    if traces[i] is None:
+                        traces[i] = s["trace"] = torch.zeros_like(p, memory_format=torch.preserve_format)
             running = isinstance(group["baseline"], str)  # "running"
             if guard:  # the new weights, traces and means in copies; committed below if all are finite
                 saved = [t.clone() for t in traces]
@@ -314,7 +319,8 @@ class SGAOptimizer(Optimizer):
             _step_tensors(targets, grads, traces, reward=reward, lr=group["lr"], gamma=group["gamma"],
                           baseline=group["baseline"], running_states=states if running else None,
                           flush_subnormals=group["flush_subnormals"], foreach=foreach,
-                          ok=None if ok is None or group["allow_nonfinite"] else ok)
+                          ok=None if ok is None or group["allow_nonfinite"] else ok,
+                          scratch=None if compiling else self._scratch, constants=constants)
             if guard:
                 commits.append((params, targets, traces, saved, states, means))
         if guard:
@@ -338,24 +344,25 @@ class SGAOptimizer(Optimizer):
                 if old_mean is not None:
                     state["reward_mean"].copy_(torch.where(keep.to(old_mean.device), state["reward_mean"], old_mean))
 
-    def _check_group(self, gi: int, group: dict[str, Any], reward: Reward) -> bool:
+    def _check_group(self, gi: int, group: dict[str, Any], reward: Reward, compiling: bool) -> tuple[bool, Any]:
         """Check group ``gi``'s settings when they changed since its last step (a scheduler, a
         write into ``param_groups``, a load), and the reward's fit to its parameters when the
-        reward's shape changed; returns whether the group runs the multi-tensor path."""
+        reward's shape changed; returns whether the group runs the multi-tensor path, and its
+        constant operands (:func:`_group_constants`)."""
         params = group["params"]
-        compiling = torch.compiler.is_compiling()
-        key = tuple(_setting_key(group[k], compiling) for k in _HYPERPARAMETERS) + (
-            len(params), params[0].device if params else None)
+        key = [_setting_key(group[k], compiling) for k in _HYPERPARAMETERS]
+        key.append(len(params))
+        key.append(params[0].device if params else None)
         reward_key = (reward.shape, reward.device) if isinstance(reward, Tensor) else None
         cached = self._checked.get(gi)
         if cached is not None and cached[0] == key and cached[1] == reward_key:
-            return cached[2]
+            return cached[2], cached[3]
         if cached is None or cached[0] != key:
             if compiling:  # numbers only: tensors were checked entry by entry when they were set
                 _check_hyperparameters(**{k: group[k] for k in _HYPERPARAMETERS if not isinstance(group[k], Tensor)})
             else:
                 group.update(_check_hyperparameters(**{k: group[k] for k in _HYPERPARAMETERS}))
-                key = tuple(_setting_key(group[k], compiling) for k in _HYPERPARAMETERS) + key[len(_HYPERPARAMETERS):]
+                key = [_setting_key(group[k], compiling) for k in _HYPERPARAMETERS] + key[len(_HYPERPARAMETERS):]
             for pi, p in enumerate(params):
                 _check_per_agent_fits(group, p, f"parameter {pi} of group {gi}")
         for pi, p in enumerate(params):
@@ -371,8 +378,9 @@ class SGAOptimizer(Optimizer):
         foreach = group["foreach"]
         if foreach is None:
             foreach = _default_to_fused_or_foreach(params, differentiable=False, use_fused=False)[1]
-        self._checked[gi] = (key, reward_key, foreach)
-        return foreach
+        constants = None if compiling else _group_constants(group["gamma"], params)
+        self._checked[gi] = (key, reward_key, foreach, constants)
+        return foreach, constants
 
     @torch.no_grad()
     def reset_traces(self, mask: Tensor | None = None) -> None:
@@ -471,7 +479,7 @@ def sga(
         foreach = _default_to_fused_or_foreach(list(params), differentiable=False, use_fused=False)[1]
     ok = None
     if reward_ok is not None and not allow_nonfinite and isinstance(reward, Tensor):
-        ok = reward_ok.logical_and_(torch.isfinite(reward).all().to(reward_ok.device))
+        ok = reward_ok.logical_and_(_all_finite(reward).to(reward_ok.device))
     with torch.no_grad():
         _step_tensors(list(params), list(grads), list(traces), reward=reward, lr=lr, gamma=gamma, baseline=baseline,
                       running_states=running_states, flush_subnormals=flush_subnormals, foreach=foreach, ok=ok)
@@ -480,14 +488,26 @@ def sga(
 def _step_tensors(params: list[Tensor], grads: list[Tensor | None], traces: list[Tensor], *, reward: Reward,
                   lr: PerAgent, gamma: PerAgent, baseline: PerAgent | str,
                   running_states: Sequence[dict[str, Any]] | None, flush_subnormals: bool, foreach: bool,
-                  ok: Tensor | None) -> None:
+                  ok: Tensor | None, scratch: dict[Any, Tensor] | None = None,
+                  constants: dict[torch.dtype, Any] | None = None) -> None:
     """The checked step of :func:`sga` and :class:`SGAOptimizer`: the tensors of one group, in
     buckets of one device and dtype (one advantage each), per tensor or multi-tensor. ``ok`` (a
     0-d bool tensor, or ``None``): where ``False``, the advantage is 0 and the running means keep
-    their value."""
-    buckets: dict[Any, tuple[list[Tensor], list[Tensor | None], list[Tensor], Any]] = {}
-    for i, (p, grad, trace) in enumerate(zip(params, grads, traces)):
-        if running_states is not None:  # one mean per parameter: its own bucket
+    their value. ``scratch``: flat buffers by (device, dtype), grown here, that the per-tensor
+    path forms each direction in (:func:`torchsga.optim._core.ascend_along_`); ``constants``:
+    ``gamma`` as an operand per dtype (:func:`_group_constants`)."""
+    if running_states is None and len({p.dtype for p in params}) == 1 and len({p.device for p in params}) == 1:
+        buckets = [(params, grads, traces, 0)]  # the common case: one device, one dtype
+    else:
+        groups: dict[Any, tuple[list[Tensor], list[Tensor | None], list[Tensor], Any]] = {}
+        for i, (p, grad, trace) in enumerate(zip(params, grads, traces)):
+            key = i if running_states is not None else (p.device, p.dtype)  # a running mean per parameter
+            bucket = groups.setdefault(key, ([], [], [], i))
+            bucket[0].append(p), bucket[1].append(grad), bucket[2].append(trace)
+        buckets = list(groups.values())
+    for ps, gs, ts, i in buckets:  # i: the index of the bucket's first tensor
+        p = ps[0]
+        if running_states is not None:
             state = running_states[i]
             r = torch.as_tensor(reward, dtype=p.dtype, device=p.device)
             if ok is not None:
@@ -495,20 +515,21 @@ def _step_tensors(params: list[Tensor], grads: list[Tensor | None], traces: list
                     state["reward_mean"] = torch.zeros_like(r)
                 r = torch.where(ok.to(p.device), r, state["reward_mean"])  # a refused reward: advantage 0
             adv: float | Tensor = running_advantage(state, r, p)
-            key: Any = i
         else:
-            key = (p.device, p.dtype)
-            if key in buckets:
-                buckets[key][0].append(p), buckets[key][1].append(grad), buckets[key][2].append(trace)
-                continue
             adv = advantage(reward, baseline, p)
         factor = direction_factor(adv, gamma, p.dtype)
         if ok is not None and isinstance(factor, Tensor):
             factor = torch.where(ok.to(p.device), factor, 0)
-        buckets[key] = ([p], [grad], [trace], factor)
-    for ps, gs, ts, factor in buckets.values():
-        decay_and_fold_(ts, gs, gamma=gamma, flush_subnormals=flush_subnormals, foreach=foreach)
-        ascend_all_(ps, scale_directions(ts, factor, foreach=foreach), lr, foreach=foreach)
+        g = constants.get(p.dtype, gamma) if constants is not None and not foreach else gamma
+        decay_and_fold_(ts, gs, gamma=g, flush_subnormals=flush_subnormals, foreach=foreach)
+        buffer = None
+        if scratch is not None and not foreach:
+            n = max(t.numel() for t in ts)
+            if n >= _SCRATCH_FROM:
+                buffer = scratch.get((p.device, p.dtype))
+                if buffer is None or buffer.numel() < n:
+                    buffer = scratch[(p.device, p.dtype)] = torch.empty(n, dtype=p.dtype, device=p.device)
+        ascend_along_(ps, ts, factor, lr, foreach=foreach, scratch=buffer)
 
 
 def _check_per_agent_fits(hyper: dict[str, Any], p: Tensor, name: str) -> None:
@@ -607,6 +628,20 @@ def _check_hyperparameters(**kwargs: Any) -> dict[str, Any]:
     if "foreach" in kwargs and kwargs["foreach"] is not None and not isinstance(kwargs["foreach"], bool):
         raise TypeError(f"Invalid foreach value: {kwargs['foreach']!r} (expected None, True or False)")
     return out
+
+
+def _all_finite(x: Tensor) -> Tensor:
+    """Whether every entry of ``x`` is finite, as a 0-d bool tensor on its device (no host sync):
+    ``x - x`` is 0 exactly where ``x`` is finite (inf - inf and NaN - NaN are NaN); two ops where
+    ``torch.isfinite`` takes several."""
+    ok = (x - x) == 0
+    return ok if ok.ndim == 0 else ok.all()
+
+
+def _group_constants(gamma: PerAgent, params: list[Tensor]) -> dict[torch.dtype, Any]:
+    """A number ``gamma`` as the operand of each parameter dtype (:func:`torchsga.optim._core.operand`),
+    made once per change of the group's settings rather than at every step."""
+    return {p.dtype: operand(gamma, p) for p in params}
 
 
 def _setting_key(value: Any, compiling: bool) -> Any:

@@ -10,8 +10,11 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchsga.optim._core import advantage, agent_view, running_advantage, sga_direction
-from torchsga.optim.sga import _check_agent_dim, _check_hyperparameters, _check_reward
+from torch.optim.optimizer import _default_to_fused_or_foreach
+
+from torchsga.optim._core import (advantage, agent_view, decay_and_fold_, direction_factor, running_advantage,
+                                  scale_directions)
+from torchsga.optim.sga import _check_agent_dim, _check_hyperparameters, _check_params_iterable, _check_reward
 
 __all__ = ["EligibilityTraces"]
 
@@ -64,6 +67,14 @@ class EligibilityTraces:
             the parameters' dtype (their promoted dtype if they differ), ``reward_count`` an ``int``
             (``n_envs=None``) or an int64 ``[N]`` tensor of per-environment counts.
         flush_subnormals: as in :class:`~torchsga.SGAOptimizer` (no effect on results).
+        foreach: torch's multi-tensor kernels for the traces (``None``: where torch's optimizers
+            would use them, i.e. every parameter on CUDA or a similar device); the same bits as the
+            per-tensor loop.
+
+    Rewards are checked on the host before anything changes (a non-finite one raises
+    :class:`~torchsga.optim.NonFiniteRewardError`): the direction goes to another optimizer, which
+    would step on it whatever it holds, so the check cannot be deferred as
+    :class:`~torchsga.SGAOptimizer` defers it.
     """
 
     def __init__(
@@ -74,14 +85,16 @@ class EligibilityTraces:
         gamma: float = 0.9,
         baseline: float | str = 0.0,
         flush_subnormals: bool = True,
+        foreach: bool | None = None,
     ) -> None:
         for arg, value in (("gamma", gamma), ("baseline", baseline)):
             if isinstance(value, Tensor):  # per-agent [K] values are SGAOptimizer's (and sga()'s)
                 raise TypeError(f"Invalid {arg} value: a tensor; EligibilityTraces takes a number (for one value per "
                                 "agent, use torchsga.SGAOptimizer)")
-        _check_hyperparameters(gamma=gamma, baseline=baseline, flush_subnormals=flush_subnormals)
+        _check_hyperparameters(gamma=gamma, baseline=baseline, flush_subnormals=flush_subnormals, foreach=foreach)
         if n_envs is not None and (not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1):
             raise ValueError(f"Invalid n_envs value: {n_envs!r} (expected None or an integer >= 1)")
+        _check_params_iterable(params, "params")
         items = list(params)
         if not items:
             raise ValueError("EligibilityTraces got an empty parameter list (params=[])")
@@ -91,6 +104,11 @@ class EligibilityTraces:
         else:
             self.params = list(items)
             self.names = [str(i) for i in range(len(self.params))]
+        for name, p in zip(self.names, self.params):
+            if not isinstance(p, Tensor) or not p.is_floating_point():
+                got = f"dtype {p.dtype}" if isinstance(p, Tensor) else f"a {type(p).__name__}"
+                raise TypeError(f"Invalid params: parameter {name} is {got} (expected a floating-point tensor)")
+        self.foreach = _default_to_fused_or_foreach(self.params, False, False)[1] if foreach is None else foreach
         self.n_envs, self.gamma, self.baseline, self.flush_subnormals = n_envs, gamma, baseline, flush_subnormals
         lead = () if n_envs is None else (n_envs,)
         self.traces = [torch.zeros(*lead, *p.shape, dtype=p.dtype, device=p.device) for p in self.params]
@@ -147,15 +165,21 @@ class EligibilityTraces:
         mask = _check_mask("valid", valid, lead)
         agents = reward.shape[0] if isinstance(reward, Tensor) and reward.ndim == 1 else None
         done = _check_mask("done", done, lead if lead is not None else agents)
-        adv = self._advantages(reward, mask)  # per trace: [N] / [K] / a scalar
-        directions = []
-        for p, trace, e, a in zip(self.params, self.traces, elig, adv):
-            d = sga_direction(trace, e, a, gamma=self.gamma, flush_subnormals=self.flush_subnormals, valid=mask)
-            if lead is not None:  # one shared parameter: the mean over environments
-                d = d.mean(0)
-            directions.append(d)
-            if write_grad:
-                p.grad = -d
+        advantages = self._advantages(reward, mask)  # one per dtype and device; the last check that can refuse
+        if mask is not None:  # an invalid step adds no eligibility
+            elig = [e if e is None else e * agent_view(mask.to(e.dtype), e) for e in elig]
+        decay_and_fold_(self.traces, elig, gamma=self.gamma, flush_subnormals=self.flush_subnormals,
+                        foreach=self.foreach)
+        directions: list[Tensor] = [None] * len(self.traces)  # type: ignore[list-item]
+        for indices, adv in advantages:
+            ts = [self.traces[i] for i in indices]
+            for i, d in zip(indices, scale_directions(ts, direction_factor(adv, self.gamma, ts[0].dtype),
+                                                      foreach=self.foreach)):
+                directions[i] = d.mean(0) if lead is not None else d  # one shared parameter: the mean
+        if write_grad:
+            grads = torch._foreach_neg(directions) if self.foreach else [-d for d in directions]
+            for p, g in zip(self.params, grads):
+                p.grad = g
         if done is not None:
             self.reset(done)
         return directions
@@ -193,9 +217,13 @@ class EligibilityTraces:
                 raise ValueError(f"Invalid eligibility for parameter {name}: shape {tuple(e.shape)}, expected {tuple(t.shape)}")
         return elig
 
-    def _advantages(self, reward: Any, mask: Tensor | None) -> list[Any]:
+    def _advantages(self, reward: Any, mask: Tensor | None) -> list[tuple[list[int], Any]]:
+        """The advantage for the traces of each dtype and device: ``[(indices, adv), ...]``."""
+        buckets: dict[Any, list[int]] = {}
+        for i, t in enumerate(self.traces):
+            buckets.setdefault((t.device, t.dtype), []).append(i)
         if self.baseline != "running":
-            return [advantage(reward, self.baseline, t, mask) for t in self.traces]
+            return [(idx, advantage(reward, self.baseline, self.traces[idx[0]], mask)) for idx in buckets.values()]
         state = self._baseline
         mean = state.get("reward_mean")
         shape = reward.shape if isinstance(reward, Tensor) else torch.Size()
@@ -203,7 +231,8 @@ class EligibilityTraces:
             raise ValueError(f"reward shape changed from {tuple(mean.shape)} to {tuple(shape)}")
         if self.n_envs is not None and "reward_count" not in state:  # per-environment counts
             state["reward_count"] = torch.zeros(self.n_envs, dtype=torch.int64, device=self._like.device)
-        return [running_advantage(state, reward, self._like, mask)] * len(self.traces)
+        adv = running_advantage(state, reward, self._like, mask)  # one mean, in the promoted dtype
+        return [(idx, adv) for idx in buckets.values()]
 
     def state_dict(self) -> dict[str, Any]:
         state: dict[str, Any] = {"traces": [t.clone() for t in self.traces], "names": list(self.names)}
@@ -214,20 +243,52 @@ class EligibilityTraces:
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a :meth:`state_dict`, also one saved before the baseline's rule was shared with
-        ``SGAOptimizer`` (a float64 mean and float64 counts: converted)."""
-        if [tuple(t.shape) for t in state["traces"]] != [tuple(t.shape) for t in self.traces]:
-            raise ValueError("Invalid state_dict: the traces' shapes differ from these parameters'")
+        """Restore a :meth:`state_dict`: checked first (its keys, the traces' shapes, dtypes and
+        devices, the running baseline's mean and counts), so that a foreign or edited state raises
+        ``ValueError`` before anything changes."""
+        _check_traces_state(state, self)
         for t, s in zip(self.traces, state["traces"]):
             t.copy_(s)
         self._baseline = {}
         if "reward_mean" in state:
             count = state["reward_count"]
-            if self.n_envs is not None:
-                count = torch.as_tensor(count).round().to(torch.int64, copy=True)
-            elif isinstance(count, Tensor):  # one count per agent, all equal without masks
-                count = int(count.reshape(-1)[0]) if count.numel() else 0
-            self._baseline = {"reward_mean": state["reward_mean"].to(self._like.dtype, copy=True), "reward_count": count}
+            self._baseline = {"reward_mean": state["reward_mean"].to(self._like.dtype, copy=True),
+                              "reward_count": count.clone() if isinstance(count, Tensor) else count}
+
+
+def _check_traces_state(state: Any, traces: EligibilityTraces) -> None:
+    """Refuse anything but a :meth:`EligibilityTraces.state_dict` of these parameters."""
+    if not isinstance(state, Mapping) or not isinstance(state.get("traces"), (list, tuple)):
+        got = f"keys {sorted(map(str, state))}" if isinstance(state, Mapping) else f"a {type(state).__name__}"
+        raise ValueError(f"Invalid state_dict: expected the state of an EligibilityTraces (a dict with a list of "
+                         f"'traces' and their 'names'), got {got}")
+    saved = state["traces"]
+    if len(saved) != len(traces.traces) or not all(
+            isinstance(s, Tensor) and s.shape == t.shape and s.is_floating_point() for s, t in zip(saved, traces.traces)):
+        got = [(tuple(s.shape), str(s.dtype)) if isinstance(s, Tensor) else type(s).__name__ for s in saved]
+        want = [(tuple(t.shape), str(t.dtype)) for t in traces.traces]
+        raise ValueError(f"Invalid state_dict: the traces (shape, dtype) {got} do not fit these parameters' {want} "
+                         "(the same shapes, floating dtypes)")
+    if ("reward_mean" in state) != ("reward_count" in state):
+        raise ValueError("Invalid state_dict: a running baseline needs both 'reward_mean' and 'reward_count'")
+    if "reward_mean" not in state:
+        return
+    mean, count = state["reward_mean"], state["reward_count"]
+    if traces.baseline != "running":
+        raise ValueError(f"Invalid state_dict: it holds a running baseline, these traces have baseline="
+                         f"{traces.baseline!r}")
+    if not isinstance(mean, Tensor) or not mean.is_floating_point():
+        raise ValueError(f"Invalid state_dict: reward_mean is {type(mean).__name__}, expected a floating tensor")
+    if traces.n_envs is None:
+        ok = isinstance(count, int) and not isinstance(count, bool) and count >= 0
+        expected = "an int >= 0"
+    else:
+        ok = (isinstance(count, Tensor) and count.dtype == torch.int64 and count.shape == (traces.n_envs,)
+              and mean.shape == (traces.n_envs,) and bool((count >= 0).all()))
+        expected = f"an int64 [{traces.n_envs}] tensor of counts >= 0, with a [{traces.n_envs}] reward_mean"
+    if not ok:
+        got = f"a {count.dtype} tensor of shape {tuple(count.shape)}" if isinstance(count, Tensor) else repr(count)
+        raise ValueError(f"Invalid state_dict: reward_count is {got} (expected {expected})")
 
 
 def _check_mask(arg: str, mask: Tensor | None, n: int | None) -> Tensor | None:
