@@ -125,13 +125,15 @@ def operand(x: float | Tensor, like: Tensor) -> float | Tensor:
     torch makes of a Python number at every call."""
     if isinstance(x, Tensor):
         return agent_view(x, like)
-    if torch.compiler.is_compiling() or like.dtype not in _OPMATH:
-        return x
-    return torch.scalar_tensor(x, dtype=_OPMATH[like.dtype])
+    dtype = _OPMATH.get(like.dtype)
+    if dtype is None or torch.compiler.is_compiling() or (dtype == torch.float32 and abs(x) > _F32_MAX):
+        return x  # beyond float32's range: torch's own conversion (to inf), which a 0-d tensor refuses
+    return torch.scalar_tensor(x, dtype=dtype)
 
 
 _OPMATH = {torch.float32: torch.float32, torch.float16: torch.float32, torch.bfloat16: torch.float32,
            torch.float64: torch.float64}
+_F32_MAX = torch.finfo(torch.float32).max
 
 
 def decay_and_fold_(traces: list[Tensor], eligibilities: list[Tensor | None], *, gamma: PerAgent,

@@ -259,12 +259,14 @@ class SGAOptimizer(Optimizer):
         if reward is None:
             raise TypeError("SGAOptimizer.step() needs the reward as a keyword argument: write opt.step(reward=r)")
         check_reward = not all(g["allow_nonfinite"] for g in self.param_groups)
+        compiling = torch.compiler.is_compiling()
+        if compiling and not isinstance(reward, Tensor):  # traced as a graph input: checked on the device
+            reward = torch.as_tensor(reward, dtype=torch.float64)
         if type(reward) is float:  # the common case, checked inline
             if check_reward and not math.isfinite(reward):
                 raise NonFiniteRewardError(f"Invalid reward value: {reward} is not finite; {_SKIP_HINT}")
         else:
             reward = _check_reward(reward, check_finite=check_reward, on_host=False)
-        compiling = torch.compiler.is_compiling()
         if not compiling and (self._unread >= _READ_EVERY or (self._unread and not isinstance(reward, Tensor))):
             self.check_nonfinite()  # earlier steps' verdicts: before this step changes anything
         loss = None
