@@ -13,6 +13,9 @@ r"""The SGA update written once: trace decay, subnormal flush, baseline and dire
   flushed to 0), :math:`D \leftarrow D + e`, and the direction :math:`D\,((1-\gamma)(r-b))`, formed
   once; the optimizer ascends ``p.add_(d, alpha=lr)`` (:func:`ascend_`), ``EligibilityTraces``
   writes ``p.grad = -d`` and ``SGD(lr)`` does ``p.add_(-d, alpha=-lr)``: the same bits.
+  :func:`decay_and_fold_`, :func:`scale_directions` and :func:`ascend_along_` are its steps over
+  a list of tensors, per tensor or with torch's multi-tensor kernels (``foreach``), the same ops
+  and so the same bits; :func:`sga_direction` is their one-tensor form.
 
 ``lr``, ``gamma`` and a constant ``baseline`` are each a number or a float64 ``[K]`` tensor, one
 value per agent along the first dimension of every parameter (:mod:`torchsga._per_agent`); the
@@ -49,9 +52,11 @@ def advantage(reward: Reward, baseline: PerAgent, like: Tensor, valid: Tensor | 
     the baseline) in ``like``'s dtype; 0 where ``valid`` is False."""
     if not isinstance(reward, Tensor) and valid is None:
         return reward - baseline
-    if (valid is None and not isinstance(baseline, Tensor) and reward.dtype == like.dtype
-            and like.dtype in (torch.float32, torch.float64) and reward.device == like.device):
-        return reward - baseline  # torch reads the number in the reward's dtype: the same bits, one op
+    if (valid is None and reward.dtype == like.dtype and like.dtype in (torch.float32, torch.float64)
+            and reward.device == like.device
+            and (not isinstance(baseline, Tensor) or (baseline.ndim == 0 and baseline.dtype == like.dtype))):
+        # torch reads a number (or a 0-d operand() of it) in the reward's dtype: the same bits, one op
+        return reward - baseline
     adv = torch.as_tensor(reward, dtype=like.dtype, device=like.device) - torch.as_tensor(
         baseline, dtype=like.dtype, device=like.device
     )
@@ -108,13 +113,17 @@ def flush_subnormals_(traces: list[Tensor]) -> None:
                 torch.hardshrink(trace, tiny, out=trace)
 
 
-def direction_factor(adv: float | Tensor, gamma: PerAgent, dtype: torch.dtype) -> float | Tensor:
+def direction_factor(adv: float | Tensor, gamma: PerAgent, dtype: torch.dtype,
+                     one_minus_gamma: Tensor | None = None) -> float | Tensor:
     r""":math:`(1-\gamma)\,\mathrm{adv}`, formed in ``adv``'s dtype (float64 for numbers), a tensor
-    rounded to ``dtype``; 0-d or ``[K]`` (view it with :func:`agent_view` for each trace)."""
+    rounded to ``dtype``; 0-d or ``[K]`` (view it with :func:`agent_view` for each trace).
+    ``one_minus_gamma``: :math:`1-\gamma` for a number ``gamma``, made by :func:`operand` for
+    ``adv`` once (the same bits as the number)."""
     if not isinstance(adv, Tensor):
         factor = (1.0 - gamma) * adv
         return factor.to(dtype) if isinstance(factor, Tensor) else factor
-    return (adv * per_agent(1.0 - gamma, adv)).to(dtype)
+    factor = adv * (per_agent(1.0 - gamma, adv) if one_minus_gamma is None else one_minus_gamma)
+    return factor if factor.dtype == dtype else factor.to(dtype)
 
 
 def operand(x: float | Tensor, like: Tensor) -> float | Tensor:

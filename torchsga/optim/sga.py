@@ -66,8 +66,9 @@ class SGAOptimizer(Optimizer):
         opt.step(reward=reward)                   # D <- e + gamma D; W <- W + ...
 
     Args:
-        params: iterable of parameters or of dicts defining parameter groups; ``lr``, ``gamma``,
-            ``baseline`` and ``allow_nonfinite`` may differ per group.
+        params: an iterable of parameters (in a fixed order: a ``set`` is refused) or of dicts
+            defining parameter groups; every setting below may differ per group. Parameters must
+            be floating-point tensors.
         lr: learning rate :math:`\alpha \ge 0` (the paper's 0.4); a number, or a ``[K]`` tensor
             for ``K`` agents stacked on the first dimension of every parameter of the group (agent
             ``k`` uses ``lr[k]``: a whole sweep of settings as one batch).
@@ -81,10 +82,14 @@ class SGAOptimizer(Optimizer):
             ``["reward_count"]`` (an ``int``); the rule, shared with
             :class:`~torchsga.optim.EligibilityTraces` and the fused C kernel, is
             :func:`torchsga.optim._core.running_advantage`.
-        allow_nonfinite: if ``False`` (default), a reward containing NaN or infinity raises
-            ``ValueError`` before anything changes. ``True`` skips the check (and the device
-            synchronization it costs on a GPU); a non-finite reward then propagates into the
-            weights.
+        allow_nonfinite: if ``False`` (default), a reward holding NaN or infinity is refused
+            (section "Refused steps"). ``True`` skips the check; a non-finite reward then
+            propagates into the weights.
+        check_weights: if ``True``, a step whose update would make any weight NaN or infinite (a
+            huge finite reward or lr, a NaN or infinite gradient) is refused: no weight, trace or
+            running mean of any group changes, and :class:`NonFiniteWeightsError` follows
+            (section "Refused steps"). Off by default: it forms the new weights in copies and
+            reads them once more (about twice the memory traffic of a step).
         flush_subnormals: if ``True`` (default), trace entries of a float32, float16 or bfloat16
             parameter whose magnitude falls below the dtype's smallest normal number are set to
             zero after each decay. Traces of inputs an agent stops seeing decay geometrically and
@@ -92,12 +97,36 @@ class SGAOptimizer(Optimizer):
             on subnormals is several times slower. The flush changes no weight: the dropped
             contributions lie far below the weights' float32 resolution (tests/test_optim_sga.py
             checks bit-identical weights with and without it). float64 traces are not touched.
+        foreach: ``None`` (default) runs torch's multi-tensor (``torch._foreach_*``) kernels where
+            torch's own optimizers would (every parameter of the group on CUDA or a similar
+            device, :func:`torch.optim.optimizer._default_to_fused_or_foreach`), else the
+            per-tensor loop; ``True`` / ``False`` choose. Both give the same bits (each op is
+            exact per element; tests/test_optim_foreach.py compares them).
 
     Rewards (the keyword-only ``reward`` of :meth:`step`):
         * a Python number or 0-d tensor: one agent, or one reward shared by all parameters;
         * a tensor of shape ``[K]``: ``K`` independent agents stacked on the first dimension of
           every parameter (e.g. :class:`torchsga.policies.BernoulliPolicy` with ``n_agents=K``);
-          agent ``k``'s slice of every parameter is scaled by ``reward[k]``.
+          agent ``k``'s slice of every parameter is scaled by ``reward[k]``;
+        * NumPy scalars count as numbers and NumPy arrays as tensors. Under ``torch.compile`` pass
+          tensors: a Python number is a constant of the graph, and a new value recompiles it.
+
+    Refused steps (non-finite rewards, and the weights with ``check_weights``):
+        * A number reward is checked on the host: NaN, infinity or an integer too large for a
+          float raises :class:`NonFiniteRewardError` at once, before anything changes.
+        * A tensor reward is checked on its device, without a host synchronization (no
+          ``.item()``, no ``bool()``): a verdict flag (a 0-d bool tensor) is ANDed with "every
+          entry is finite", and while it is ``False`` each step's advantage is 0 and the running
+          mean keeps its value, so the weights stay those before the first refused reward (the
+          traces still fold in the gradients; with ``check_weights`` they are kept too; a running
+          baseline's ``reward_count``, a Python ``int``, still counts the step). One non-finite
+          entry of a ``[K]`` reward refuses the step for every agent.
+        * The verdicts are read, and the error raised once and cleared, at :meth:`check_nonfinite`
+          (call it at your sync points), at :meth:`state_dict` (no checkpoint follows a refused
+          step silently), at the next step with a number reward, and eagerly every 64th step with
+          a tensor reward (one sync amortized over 64 steps; none inside ``torch.compile``).
+        * With ``check_weights=True`` and a number reward, the step reads its verdict at its end
+          (one synchronization per step) and raises :class:`NonFiniteWeightsError` at once.
 
     Per-agent hyperparameters (``[K]`` tensors):
         * each entry is checked like a number (the message names the index: ``Invalid lr value:
@@ -109,8 +138,11 @@ class SGAOptimizer(Optimizer):
         * agent ``k`` of a ``[K]`` setting computes the same bits as agent ``k`` of a run whose
           setting is the number ``lr[k]`` (``gamma[k]``, ``baseline[k]``): the entries are rounded
           to the parameter's dtype as torch rounds a number (:mod:`torchsga._per_agent`).
-        * a tensor written into ``param_groups`` later is checked at :meth:`step` for its shape and
-          device, not entry by entry (numbers are checked at every step, as before).
+        * settings are checked when they are set: at construction, :meth:`add_param_group` and
+          :meth:`load_state_dict`, and at the first :meth:`step` after a change in
+          ``param_groups`` (a scheduler's, or a write; a tensor replaced or written in place is
+          checked entry by entry again, found by its identity and version counter), not at every
+          step. Under ``torch.compile``, numbers are checked when the graph is traced.
 
     Notes:
         * A parameter whose ``grad`` is ``None`` contributes zero eligibility at that step: its
@@ -380,7 +412,7 @@ class SGAOptimizer(Optimizer):
         foreach = group["foreach"]
         if foreach is None:
             foreach = _default_to_fused_or_foreach(params, differentiable=False, use_fused=False)[1]
-        constants = None if compiling else _group_constants(group["gamma"], params)
+        constants = None if compiling else _group_constants(group, params)
         self._checked[gi] = (key, reward_key, foreach, constants)
         return foreach, constants
 
@@ -517,12 +549,16 @@ def _step_tensors(params: list[Tensor], grads: list[Tensor | None], traces: list
                     state["reward_mean"] = torch.zeros_like(r)
                 r = torch.where(ok.to(p.device), r, state["reward_mean"])  # a refused reward: advantage 0
             adv: float | Tensor = running_advantage(state, r, p)
-        else:
-            adv = advantage(reward, baseline, p)
-        factor = direction_factor(adv, gamma, p.dtype)
+        ops = constants.get(p.dtype) if constants is not None else None
+        if running_states is None:
+            # a tensor reward meets a number baseline made an operand once: the same bits, fewer conversions
+            b = ops[1] if ops is not None and ops[1] is not None and isinstance(reward, Tensor) else baseline
+            adv = advantage(reward, b, p)
+        factor = direction_factor(adv, gamma, p.dtype, ops[2] if ops is not None else None)
         if ok is not None and isinstance(factor, Tensor):
-            factor = torch.where(ok.to(p.device), factor, 0)
-        g = constants.get(p.dtype, gamma) if constants is not None and not foreach else gamma
+            zero = _ZERO if factor.dtype == torch.float32 and factor.device.type == "cpu" else 0
+            factor = torch.where(ok.to(p.device), factor, zero)
+        g = ops[0] if ops is not None and not foreach else gamma
         decay_and_fold_(ts, gs, gamma=g, flush_subnormals=flush_subnormals, foreach=foreach)
         buffer = None
         if scratch is not None and not foreach:
@@ -547,6 +583,8 @@ def _check_per_agent_fits(hyper: dict[str, Any], p: Tensor, name: str) -> None:
 
 
 _HYPERPARAMETERS = ("lr", "gamma", "baseline", "allow_nonfinite", "check_weights", "flush_subnormals", "foreach")
+
+_ZERO = torch.zeros((), dtype=torch.float32)  # the factor of a refused step (a CPU scalar operand)
 
 #: steps after which the device-side verdicts of refused steps are read (amortized: one sync in so many steps)
 _READ_EVERY = 64
@@ -636,14 +674,24 @@ def _all_finite(x: Tensor) -> Tensor:
     """Whether every entry of ``x`` is finite, as a 0-d bool tensor on its device (no host sync):
     ``x - x`` is 0 exactly where ``x`` is finite (inf - inf and NaN - NaN are NaN); two ops where
     ``torch.isfinite`` takes several."""
-    ok = (x - x) == 0
+    ok = torch.eq(torch.sub(x, x), _ZERO if x.device.type == "cpu" else 0)  # a CPU scalar operand: no conversion
     return ok if ok.ndim == 0 else ok.all()
 
 
-def _group_constants(gamma: PerAgent, params: list[Tensor]) -> dict[torch.dtype, Any]:
-    """A number ``gamma`` as the operand of each parameter dtype (:func:`torchsga.optim._core.operand`),
-    made once per change of the group's settings rather than at every step."""
-    return {p.dtype: operand(gamma, p) for p in params}
+def _group_constants(group: dict[str, Any], params: list[Tensor]) -> dict[torch.dtype, tuple[Any, Any, Any]]:
+    """The group's number settings as operands for each parameter dtype (:func:`torchsga.optim._core.operand`):
+    ``gamma``, the ``baseline`` and ``1 - gamma``, made once per change of the settings rather than
+    at every step. ``None`` where a setting is a tensor or ``"running"``, and the baseline and
+    ``1 - gamma`` only for float32 and float64 (whose compute dtype is their own)."""
+    gamma, baseline = group["gamma"], group["baseline"]
+    out = {}
+    for p in params:
+        if p.dtype not in out:
+            own = p.dtype in (torch.float32, torch.float64) and not isinstance(gamma, Tensor)
+            out[p.dtype] = (operand(gamma, p),
+                            operand(baseline, p) if own and not isinstance(baseline, (Tensor, str)) else None,
+                            operand(1.0 - gamma, p) if own else None)
+    return out
 
 
 def _setting_key(value: Any, compiling: bool) -> Any:
