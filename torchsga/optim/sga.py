@@ -230,7 +230,9 @@ class SGAOptimizer(Optimizer):
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         """Load :meth:`state_dict`'s output; a state of another optimizer (Adam's ``exp_avg``, ...),
         groups without SGA's hyperparameters or traces of the wrong shape raise ``ValueError`` here,
-        before anything changes, not at the next step."""
+        before anything changes, not at the next step. The loaded settings are checked again at the
+        next step's cache check; verdicts of refused steps not yet read are dropped with the old
+        state (read them first with :meth:`check_nonfinite`)."""
         _check_sga_state(state_dict, self.param_groups)
         super().load_state_dict(state_dict)
         for group in self.param_groups:  # tensor hyperparameters: float64 copies on the parameters' device
