@@ -135,8 +135,9 @@ def test_a_diverging_run_names_the_option_to_lower(tmp_path, capsys):
                  "--hist-interval", "0", "--logdir", str(tmp_path), "--run-name", "d", "--no-progress"])
     assert code == 2
     err = capsys.readouterr().err
-    assert re.search(r"train\.py: error: the run diverged: a reward is NaN or infinite .*; lower --lr \(now 1e\+30\)",
-                     err), err
+    # the weights overflow before any reward does: caught on the weights, naming the setting to lower
+    assert re.search(r"train\.py: error: the run diverged by step \d+: the learner's weights .* are NaN, infinite or too "
+                     r"large to square in their dtype; lower the step size sga\.lr \(--lr; now 1e\+30\)", err), err
     assert "allow_nonfinite" not in err and "Traceback" not in err
     assert not (tmp_path / "d" / "checkpoint.pt").exists()  # the diverged state is not saved
 
