@@ -64,7 +64,27 @@ def _load(target: str) -> Any:
     module, _, attr = target.partition(":")
     if not attr:
         raise ValueError(f"Invalid entry_point value: {target!r} (expected 'module:attr')")
-    return getattr(importlib.import_module(module), attr)
+    found = getattr(_import(module, "entry_point", target), attr, None)
+    if found is None:
+        raise ValueError(f"Invalid entry_point value: {target!r} (module {module!r} has no attribute {attr!r})")
+    return found
+
+
+def _import(module: str, name: str, value: str) -> Any:
+    """Import a user's ``module`` named by argument ``name`` (given as ``value``): a relative or empty
+    name, a module that cannot be found, or one whose code fails (a SyntaxError, an exception at
+    import) is a ValueError naming the argument, with the module's own error as its cause."""
+    if not module or module.startswith(".") or not all(part.isidentifier() for part in module.split(".")):
+        raise ValueError(f"Invalid {name} value: {value!r} (expected an absolute module name such as "
+                         f"'mypackage.envs' before ':', got {module!r})")
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise ValueError(f"Invalid {name} value: {value!r} (module {module!r} could not be imported: {e})") from None
+    except Exception as e:  # the user's module itself fails: say where, keep its traceback as the cause
+        where = f" ({e.filename}, line {e.lineno})" if isinstance(e, SyntaxError) else ""
+        raise ValueError(f"Invalid {name} value: {value!r} (importing module {module!r} raised "
+                         f"{type(e).__name__}: {e.msg if isinstance(e, SyntaxError) else e}{where})") from e
 
 
 def _split(env_id: str) -> str:
@@ -72,10 +92,7 @@ def _split(env_id: str) -> str:
     if ":" not in env_id:
         return env_id
     module, _, name = env_id.partition(":")
-    try:
-        importlib.import_module(module)
-    except ImportError as e:
-        raise ValueError(f"Invalid env value: {env_id!r} (module {module!r} could not be imported: {e})") from None
+    _import(module, "env", env_id)
     return name
 
 
@@ -123,7 +140,36 @@ def make(env_id: str, num_envs: int = 1, *, seed: int | None = None, device: tor
                                  dtype=dtype or torch.float32, **kwargs)
     s = spec(env_id)
     extra = {k: v for k, v in (("device", device), ("dtype", dtype)) if v is not None}
-    return s.entry_point(num_envs=num_envs, seed=seed, **extra, **{**s.kwargs, **kwargs})
+    return _checked(s, s.entry_point(num_envs=num_envs, seed=seed, **extra, **{**s.kwargs, **kwargs}), num_envs)
+
+
+#: what the run loop reads of an env (envs.protocol); envs.checker.check_env tests the behaviour too
+_MEMBERS = ("num_envs", "obs_dim", "num_actions", "action_dim", "device", "dtype", "reset", "step", "state_dict",
+            "load_state_dict", "close")
+
+
+def _checked(s: EnvSpec, env: Any, num_envs: int) -> TensorEnv:
+    """``env`` as the entry point of ``s`` returned it, if it has the protocol's members and sizes;
+    else a TypeError naming the entry point and what is missing."""
+    where = f"the entry point of env {s.id!r} ({getattr(s.entry_point, '__qualname__', s.entry_point)!r})"
+    missing = [m for m in _MEMBERS if not hasattr(env, m)]
+    if missing:
+        raise TypeError(f"Invalid env: {where} returned {type(env).__name__}, which lacks {', '.join(missing)} "
+                        "(expected a tensor env following envs.protocol.TensorEnv)")
+    calls = [m for m in ("reset", "step", "state_dict", "load_state_dict", "close") if not callable(getattr(env, m))]
+    problems = [f"{m} is not callable" for m in calls]
+    if env.num_envs != num_envs or isinstance(env.num_envs, bool):
+        problems.append(f"num_envs is {env.num_envs!r}, not the {num_envs} asked for")
+    if not isinstance(env.obs_dim, int) or isinstance(env.obs_dim, bool) or env.obs_dim < 1:
+        problems.append(f"obs_dim is {env.obs_dim!r}, not an int >= 1")
+    if (env.num_actions is None) == (env.action_dim is None):
+        problems.append("exactly one of num_actions and action_dim must be set")
+    if not isinstance(env.dtype, torch.dtype) or not env.dtype.is_floating_point:
+        problems.append(f"dtype is {env.dtype!r}, not a floating torch dtype")
+    if problems:
+        raise TypeError(f"Invalid env: {where} returned a {type(env).__name__} whose {'; '.join(problems)} "
+                        "(expected a tensor env following envs.protocol.TensorEnv)")
+    return env
 
 
 def _crawler(num_envs: int, **kwargs: Any) -> TensorEnv:

@@ -12,7 +12,9 @@ from pathlib import Path
 from typing import Any
 
 from torchsga.experiment.checkpoint import CheckpointError, load_checkpoint, saved_config
-from torchsga.experiment.config import PRESETS, SECTIONS, Config, ConfigError, check_flat, read_toml, resolve_mode
+from torchsga.experiment.config import (
+    SECTIONS, Config, ConfigError, blame_preset, check_flat, preset_settings, read_toml, resolve_mode,
+)
 
 __all__ = ["build_parser", "parse_config", "main"]
 
@@ -42,14 +44,21 @@ def _value_parser(name: str, hint: Any) -> Any:
     return parse
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="train.py",
-        description="Train SGA, Q-learning or JSJ on any environment: the paper's crawler (default: the paper's "
-        "SGA at 16 cells, 100 trials x 10,000 steps), a shipped POMDP, a user's registered tensor env or a "
-        "Gymnasium id; as K independent trials or one shared policy. Settings come from the defaults, then the "
-        "env's preset, then --config FILE, then the flags.",
-    )
+def build_parser(shown: tuple[Config, dict[str, Any]] | None = None, *, exit_on_error: bool = True
+                 ) -> argparse.ArgumentParser:
+    """The parser of ``train.py``; ``shown`` (the config a run would use and the preset values in it)
+    makes ``--help`` show those values beside the defaults."""
+    description = ("Train SGA, Q-learning or JSJ on any environment: the paper's crawler (default: the paper's "
+                   "SGA at 16 cells, 100 trials x 10,000 steps), a shipped POMDP, a user's registered tensor env or a "
+                   "Gymnasium id; as K independent trials or one shared policy. Settings come from the defaults, then "
+                   "the env's preset, then --config FILE, then the flags.")
+    config, preset = shown if shown is not None else (None, {})
+    if config is not None:
+        values = ", ".join(f"--{k.replace('_', '-')} {v!r}" for k, v in preset.items()) or "none that applies"
+        description += (f" This run: env {config.env.id} in {config.mode} mode, learner {config.run.learner}; "
+                        f"the env's preset sets {values} (each flag overrides its value); 'this run:' below marks "
+                        "every value that differs from the default.")
+    parser = argparse.ArgumentParser(prog="train.py", description=description, exit_on_error=exit_on_error)
     parser.add_argument("--config", metavar="FILE", help="TOML file with the tables below ([run], [sga], ...)")
     parser.add_argument("--experiment", choices=["paper", "peers"], default=None,
                         help="run a preset experiment instead: 'paper' reproduces section 4.3 into reports/paper/; "
@@ -69,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
         for f in dataclasses.fields(cls):
             name = f.metadata.get("flag", prefix + f.name).replace("_", "-")
             dest = name.replace("-", "_")
-            help_text = f"{f.metadata['help']} (default: {f.default!r})"
+            help_text = f"{f.metadata['help']} (default: {f.default!r}{_shown(config, preset, dest, f.default)})"
             if hints[f.name] is bool:
                 group.add_argument(f"--{name}", dest=dest, action=argparse.BooleanOptionalAction,
                                    default=argparse.SUPPRESS, help=help_text)
@@ -77,6 +86,28 @@ def build_parser() -> argparse.ArgumentParser:
             group.add_argument(f"--{name}", dest=dest, type=_value_parser(name, hints[f.name]), default=argparse.SUPPRESS,
                                choices=f.metadata.get("choices"), help=help_text, metavar=f.name.upper())
     return parser
+
+
+def _shown(config: Config | None, preset: dict[str, Any], key: str, default: Any) -> str:
+    if config is None or (value := config.flat()[key]) == default:
+        return ""
+    return f"; this run: {value!r}" + (" from the env's preset" if key in preset else "")
+
+
+def _help_values(argv: list[str]) -> tuple[Config, dict[str, Any]] | None:
+    """For ``--help``: the config the rest of ``argv`` would run and the preset values in it; None for a
+    resumed run or arguments that do not parse (the plain help is shown then)."""
+    rest = [a for a in argv if a not in ("-h", "--help")]
+    try:
+        ns, _ = build_parser(exit_on_error=False).parse_known_args(rest)
+        given = check_flat({k: v for k, v in vars(ns).items() if k not in _RESERVED})
+        merged = {**(read_toml(ns.config) if ns.config else {}), **given}
+        if merged.get("resume"):
+            return None
+        preset = preset_settings(merged)
+        return Config().replace(**{**preset, **merged}), preset
+    except (argparse.ArgumentError, ValueError, OSError):
+        return None
 
 
 #: the options that are not Config fields
@@ -87,7 +118,8 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namesp
     """Defaults (or, with ``--resume``, the checkpoint's settings), then the preset of the env and
     mode for the settings not given, then the TOML file, then the flags; raises ConfigError on a
     bad setting."""
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_help_values(argv) if {"-h", "--help"} & set(argv) else None)
     ns = parser.parse_args(argv)
     reserved = _RESERVED
     given = check_flat({k: v for k, v in vars(ns).items() if k not in reserved}, source="the command line")
@@ -107,11 +139,12 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namesp
                                   "(leave out --env and --mode)")
         _check_resume_folder(resume, merged)
     else:
-        defaults = Config()
-        env = merged.get("env", defaults.env.id)
-        mode = resolve_mode(env, merged.get("mode", defaults.run.mode))
-        base = {k: v for k, v in PRESETS.get((env, mode), {}).items() if k not in merged}
-    return Config().replace(**{**base, **merged}), ns
+        base = preset_settings(merged)
+    ns.preset = base if not resume else {}
+    try:
+        return Config().replace(**{**base, **merged}), ns
+    except ConfigError as e:
+        raise blame_preset(e, ns.preset, merged) from None
 
 
 def _check_resume_folder(resume: str, merged: dict[str, Any]) -> None:
@@ -133,6 +166,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(e))  # exits with status 2
     if config.run.threads:
         import torch
+
+        from torchsga.experiment.preflight import check_threads
+
+        try:
+            check_threads(config)
+        except ConfigError as e:
+            parser.error(str(e))
 
         torch.set_num_threads(config.run.threads)  # the script's choice for this process, not the library's
     from torchsga.experiment.distributed import PeerError, init_from_env
@@ -200,6 +240,8 @@ def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespac
         print(f"\n{e}{resume}", file=sys.stderr)
         return e.exit_status  # 128 + the signal's number, as if the signal had ended the process
     except (ConfigError, CheckpointError) as e:
+        if isinstance(e, ConfigError):
+            e = blame_preset(e, ns.preset, config.flat())
         print(f"{parser.prog}: error: {e}", file=sys.stderr)
         return 2
     except NonFiniteRewardError:

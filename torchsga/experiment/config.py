@@ -26,7 +26,10 @@ no-op: each section (and a few fields) states where it applies (:func:`applies`)
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import os
+import re
 import time
 import types
 import typing
@@ -41,9 +44,15 @@ except ModuleNotFoundError:  # Python 3.10
 
 __all__ = [
     "Config", "ConfigError", "EnvConfig", "CrawlerConfig", "RunConfig", "SGAConfig", "PolicyConfig",
-    "SharedConfig", "QConfig", "JSJConfig", "LogConfig", "PRESETS", "RESUMABLE", "load_toml", "read_toml",
-    "flat_fields",
+    "SharedConfig", "QConfig", "JSJConfig", "LogConfig", "PRESETS", "COMPANIONS", "RESUMABLE", "load_toml",
+    "read_toml", "flat_fields", "check_setting", "preset_settings",
 ]
+
+
+#: the longest file name (in bytes) of common file systems (ext4, XFS, APFS, NTFS): the run folder's name
+NAME_MAX = 255
+#: trial indices (``first_trial + k``, and the rows that pad a batch) are stored as int64
+MAX_TRIAL_INDEX = 2**62
 
 
 class ConfigError(ValueError):
@@ -194,6 +203,11 @@ SECTIONS: tuple[tuple[str, type, str], ...] = (
 
 def flat_fields() -> dict[str, tuple[str, dataclasses.Field]]:
     """``{flat name: (section, field)}`` for every setting (the flag without ``--``, with ``_``)."""
+    return dict(_flat_fields())
+
+
+@functools.cache
+def _flat_fields() -> dict[str, tuple[str, dataclasses.Field]]:
     out = {}
     for section, cls, prefix in SECTIONS:
         for f in dataclasses.fields(cls):
@@ -227,9 +241,14 @@ class Config:
     @classmethod
     def for_env(cls, env: str, mode: str = "auto", **settings: Any) -> Config:
         """The config ``train.py --env ENV [--mode MODE]`` uses: the defaults, then the preset of the env
-        and mode (:data:`PRESETS`), then ``settings`` (flat names)."""
-        resolved = cls.from_flat(env=env, mode=mode).mode
-        return cls.from_flat(env=env, mode=mode, **{**PRESETS.get((env, resolved), {}), **settings})
+        and mode (:data:`PRESETS`, the values of it that apply: :func:`preset_settings`), then
+        ``settings`` (flat names)."""
+        given = {"env": env, "mode": mode, **settings}
+        preset = preset_settings(given)
+        try:
+            return cls.from_flat(**{**preset, **given})
+        except ConfigError as e:
+            raise blame_preset(e, preset, given) from None
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], *, source: str = "config") -> Config:
@@ -335,10 +354,16 @@ class Config:
         if name and (not name.strip() or name.strip() in (".", "..") or any(c in name for c in "/\\\0")):
             raise ConfigError(f"Invalid run_name value: {name!r} (expected a folder name: no '/' or '\\', not blank, "
                               "'.' or '..'; the run folder goes under --logdir)")
+        if len(os.fsencode(name)) > NAME_MAX:
+            raise ConfigError(f"Invalid run_name value: {name[:40]!r}... ({len(os.fsencode(name))} bytes; expected a "
+                              f"folder name of at most {NAME_MAX} bytes, the longest a file system allows)")
+        if self.run.first_trial + self.run.trials >= MAX_TRIAL_INDEX:
+            raise ConfigError(f"Invalid first_trial value: {self.run.first_trial!r} (expected first_trial + trials "
+                              f"below 2**62 = {MAX_TRIAL_INDEX:,}: trial indices are 64-bit integers)")
         if self.run.sweep:
-            from torchsga.experiment.sweep import sweep_settings
+            from torchsga.experiment.sweep import check_sweep
 
-            sweep_settings(self)  # the spec parses and every setting is a valid config
+            check_sweep(self)  # the spec parses and each swept value is valid for its field
         d = self.run.device
         if not (d in ("cpu", "auto") or d.startswith("cuda")):
             raise ConfigError(f"Invalid device value: {d!r} (expected cpu, cuda, cuda:N or auto)")
@@ -427,6 +452,48 @@ PRESETS: dict[tuple[str, str], dict[str, Any]] = {
                                     baseline="running", init_log_std=0.0, steps=500_000, log_interval=4_000),
 }
 
+#: a preset's value of a key here is dropped when the user sets one of the settings it goes with
+#: (the preset's Adam options do not apply to the optimizer the user chose)
+COMPANIONS: dict[str, tuple[str, ...]] = {"optim_kwargs": ("optimizer",)}
+
+
+def preset_of(settings: dict[str, Any]) -> tuple[str, str, dict[str, Any]]:
+    """``(env, mode, preset)``: the env and resolved mode of flat ``settings`` and its :data:`PRESETS`
+    entry (empty where it has none)."""
+    env = settings.get("env", EnvConfig.id)
+    mode = resolve_mode(env, settings.get("mode", RunConfig.mode))
+    return env, mode, PRESETS.get((env, mode), {})
+
+
+def preset_settings(settings: dict[str, Any]) -> dict[str, Any]:
+    """The values of the preset of the env and mode of ``settings`` (flat names the user gave) that
+    the run takes: those the user did not set, did not replace through a setting they go with
+    (:data:`COMPANIONS`), and that apply to the result. A preset tunes its env for one learner: its
+    SGA values do not apply with ``learner="q"`` and are left out rather than refused."""
+    _, _, preset = preset_of(settings)
+    preset = {k: v for k, v in preset.items()
+              if k not in settings and not any(c in settings for c in COMPANIONS.get(k, ()))}
+    if not preset:
+        return {}
+    trial = Config.__new__(Config)  # not validated: only where each setting applies is read
+    trial.__dict__.update(Config()._sections({**preset, **settings}))
+    dropped = {key for key, _, _ in _inapplicable(trial)}
+    return {k: v for k, v in preset.items() if k not in dropped}
+
+
+def blame_preset(error: ConfigError, preset: dict[str, Any], settings: dict[str, Any]) -> ConfigError:
+    """``error``, with a note when the value it refuses came from the preset (``preset``, of the env
+    and mode of ``settings``): which preset set it and how to override it."""
+    match = re.match(r"Invalid (\w+) value", str(error))
+    key = match.group(1) if match else None
+    if key not in preset:
+        return error
+    env, mode, _ = preset_of(settings)
+    return ConfigError(f"{error} [{key}={preset[key]!r} is the {env} preset's value in {mode} mode: set --"
+                       f"{key.replace('_', '-')} yourself to override it; train.py --help --env {env} lists the "
+                       "preset's values]")
+
+
 #: flat settings that may differ between a checkpoint and the run resuming it (they do not change the numbers)
 RESUMABLE = frozenset({"steps", "logdir", "run_name", "log_interval", "hist_interval", "checkpoint_interval",
                        "checkpoint_seconds", "progress", "resume", "threads"})
@@ -438,6 +505,7 @@ def _flag_of(section: str, f: dataclasses.Field) -> str:
     return f.metadata.get("flag", prefix + f.name).replace("-", "_")
 
 
+@functools.cache
 def _allowed_types(f: dataclasses.Field) -> tuple[type, ...]:
     owner = next(cls for _, cls, _ in SECTIONS if f in dataclasses.fields(cls))
     hint = typing.get_type_hints(owner)[f.name]
@@ -473,6 +541,12 @@ def _check_field(f: dataclasses.Field, value: Any, key: str) -> None:
         ok, expected = _CHECKS[check]
         if not ok(value):
             raise ConfigError(f"Invalid {key} value: {value!r} (expected {expected})")
+
+
+def check_setting(key: str, value: Any) -> None:
+    """The checks of one flat-named setting alone (its type, choices and range; a ConfigError naming it)."""
+    checked = check_flat({key: value})
+    _check_field(flat_fields()[key][1], checked[key], key)
 
 
 def check_flat(values: dict[str, Any], *, source: str = "config") -> dict[str, Any]:

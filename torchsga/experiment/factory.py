@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from torchsga.experiment.config import Config, ConfigError, CrawlerConfig
+from torchsga.experiment.preflight import check_policy_memory
 from torchsga.learners import Learner
 
 __all__ = ["resolve_device", "make_env", "make_learner", "parse_kwargs", "seeds", "first_index", "rows", "Rows"]
@@ -154,6 +155,8 @@ def make_env(config: Config, device: torch.device, first: int | None = None, lay
                 raise ConfigError(f"Invalid env value: {config.env.id!r} ({type(e).__name__}: {e})") from None
         env = envs.make(config.env.id, n, seed=seeds(config)["env"], device=device, dtype=dtype, **kwargs)
     except TypeError as e:
+        if str(e).startswith("Invalid env:"):  # the env's entry point returned something else than a tensor env
+            raise ConfigError(str(e)) from None
         raise ConfigError(f"Invalid env_kwargs value: {config.env.kwargs!r} for {config.env.id} ({e})") from None
     except ValueError as e:
         raise ConfigError(str(e) if str(e).startswith("Invalid") else f"Invalid env value: {config.env.id!r} ({e})") from None
@@ -204,6 +207,8 @@ def make_learner(config: Config, env: Any, device: torch.device, first: int | No
     A, obs_dim = env.num_actions, env.obs_dim
     learner = config.run.learner
     first = first_index(config) if first is None else first
+    if learner == "sga" and device.type == "cpu":
+        check_policy_memory(config, obs_dim, A, env.action_dim)
     if config.mode == "shared":
         return _shared(config, env, device, dtype, first)
     K = env.num_envs

@@ -4,22 +4,48 @@ setting, so ``train.py`` exits with status 2 and leaves no files behind."""
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from pathlib import Path
 
 from torchsga.experiment.config import Config, ConfigError
 
-__all__ = ["check_run", "check_folder", "estimate_bytes", "available_bytes"]
+__all__ = ["check_run", "check_folder", "check_threads", "estimate_bytes", "policy_bytes", "check_policy_memory",
+           "available_bytes"]
+
+#: a lower bound on the memory of one Gymnasium env in a vector env (its Python objects and wrappers;
+#: CartPole-v1 takes about 2.8 kB)
+GYM_ENV_BYTES = 2_000
+#: lower bounds on the Python objects of a sweep: a row's entries in the row tables, a setting's dict
+SWEEP_ROW_BYTES, SWEEP_SETTING_BYTES = 16, 200
 
 
 def check_run(config: Config, *, log: bool = True) -> None:
-    """Everything :func:`~torchsga.experiment.run` can check before it builds the env: the log
-    folder (when it writes one) and the memory the run needs."""
+    """Everything :func:`~torchsga.experiment.run` can check before it builds the env: the thread
+    count, the log folder (when it writes one) and the memory the run needs."""
+    check_threads(config)
     if log:
         folder = Path(config.run.resume).resolve().parent if config.run.resume else Path(config.log.logdir)
         check_folder(folder, "resume" if config.run.resume else "logdir")
     check_memory(config)
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def check_threads(config: Config) -> None:
+    """``run.threads`` is at most the CPUs this process may use: more threads than CPUs only contend,
+    and a huge count makes torch or OpenMP fail to start its threads (a crash, not an error)."""
+    threads, cpus = config.run.threads, usable_cpus()
+    if threads > cpus:
+        raise ConfigError(f"Invalid threads value: {threads!r} (expected 0 for torch's default, or at most {cpus}, "
+                          "the CPUs this process may use)")
 
 
 def check_folder(path: str | Path, name: str) -> None:
@@ -48,8 +74,15 @@ def check_folder(path: str | Path, name: str) -> None:
 
 
 def available_bytes() -> int | None:
-    """The memory this machine can give a new allocation: ``MemAvailable`` of ``/proc/meminfo``,
-    else free pages from ``os.sysconf``; None where neither exists."""
+    """The memory a new allocation of this process can get: the least of the machine's
+    (``MemAvailable`` of ``/proc/meminfo``, else free pages from ``os.sysconf``), what the
+    process's address-space limit (``RLIMIT_AS``, ``ulimit -v``) leaves above its current size, and
+    what its cgroup's memory limit leaves above the cgroup's use; None where none is known."""
+    known = [x for x in (_machine_bytes(), _address_space_bytes(), _cgroup_bytes()) if x is not None]
+    return min(known) if known else None
+
+
+def _machine_bytes() -> int | None:
     try:
         with open("/proc/meminfo") as fh:
             for line in fh:
@@ -63,14 +96,78 @@ def available_bytes() -> int | None:
         return None
 
 
+def _address_space_bytes() -> int | None:
+    """``RLIMIT_AS`` less the process's virtual size now (``VmSize``); None without a limit."""
+    try:
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+    except (ImportError, AttributeError, OSError, ValueError):
+        return None
+    if soft == resource.RLIM_INFINITY or soft < 0:
+        return None
+    return max(0, soft - (_status_bytes("VmSize") or 0))
+
+
+def _status_bytes(key: str) -> int | None:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+#: a cgroup limit at or above this is "no limit" (cgroup v1 writes 2**63 rounded down to a page)
+_NO_LIMIT = 2**60
+
+
+def _cgroup_bytes() -> int | None:
+    """The limit of this process's memory cgroup less its use: cgroup v2's ``memory.max`` and
+    ``memory.current``, or v1's ``memory.limit_in_bytes`` and ``memory.usage_in_bytes``."""
+    for limit_file, use_file in _cgroup_files():
+        limit = _read_int(limit_file)
+        if limit is None or limit >= _NO_LIMIT:
+            continue
+        return max(0, limit - (_read_int(use_file) or 0))
+    return None
+
+
+def _cgroup_files() -> list[tuple[Path, Path]]:
+    root = Path("/sys/fs/cgroup")
+    folders = [root]
+    try:  # cgroup v2: "0::/path" names this process's cgroup under the root
+        for line in Path("/proc/self/cgroup").read_text().splitlines():
+            if line.startswith("0::/") and line != "0::/":
+                folders.insert(0, root / line[4:])
+    except OSError:
+        pass
+    v2 = [(d / "memory.max", d / "memory.current") for d in folders]
+    return [*v2, (root / "memory" / "memory.limit_in_bytes", root / "memory" / "memory.usage_in_bytes")]
+
+
+def _read_int(path: Path) -> int | None:
+    try:
+        return int(path.read_text().split()[0])  # "max" (no limit) is not a number
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def estimate_bytes(config: Config) -> dict[str, int]:
     """A lower bound on the bytes the run's largest buffers take, by part: the per-trial (per-env)
     learner state (weights, traces and gradients, on the crawler, whose observation size the
     config sets), the environment state and observations, and the binned curve (as
     :class:`~torchsga.experiment.runner.Runner` sizes it)."""
-    n = config.run.trials if config.mode == "trials" else config.shared.num_envs
+    settings = sweep_size(config) if config.mode == "trials" else 1
+    n = config.run.trials * settings if config.mode == "trials" else config.shared.num_envs
     item = 8 if config.run.dtype == "float64" else 4
     parts: dict[str, int] = {}
+    if settings > 1:
+        parts["sweep tables"] = n * SWEEP_ROW_BYTES + settings * SWEEP_SETTING_BYTES
+    if config.gymnasium:
+        parts["Gymnasium envs"] = n * GYM_ENV_BYTES
     if config.env.id == "crawler":
         obs = config.crawler.observation
         cells = 3 if obs == "continuous" else int(obs) ** 2
@@ -96,15 +193,59 @@ def estimate_bytes(config: Config) -> dict[str, int]:
 def check_memory(config: Config) -> None:
     """Refuse a run whose buffers (:func:`estimate_bytes`) exceed the memory available, naming the sizes."""
     parts = estimate_bytes(config)
+    trials = config.mode == "trials"
+    settings = sweep_size(config) if trials else 1
+    n = config.run.trials if trials else config.shared.num_envs
+    count = f"{n:,} {'trials' if trials else 'envs'}"
+    if settings > 1:
+        count = f"{settings:,} sweep settings x {count} = {settings * n:,} agents"
+    flags = ["--trials" if trials else "--num-envs"] + (["--observation"] if "learner state" in parts else [])
+    if settings > 1:
+        flags.insert(1, "the --sweep grid")
+    _refuse_beyond(parts, count, [*flags, "--steps"])
+
+
+def _refuse_beyond(parts: dict[str, int], count: str, flags: list[str], what: str = "This run") -> None:
+    """A ConfigError when the ``parts`` (bytes by name) exceed :func:`available_bytes`, naming them,
+    ``count`` (the sizes that made them) and the ``flags`` that lower them."""
     need, have = sum(parts.values()), available_bytes()
     if have is None or need <= have:
         return
-    trials = config.mode == "trials"
-    n = config.run.trials if trials else config.shared.num_envs
     detail = ", ".join(f"{k} {_size(v)}" for k, v in parts.items() if v)
-    flags = ["--trials" if trials else "--num-envs"] + (["--observation"] if "learner state" in parts else [])
-    raise ConfigError(f"This run needs at least {_size(need)} of memory ({detail}; {n:,} {'trials' if trials else 'envs'}) "
-                      f"but the machine has {_size(have)} available: lower {', '.join(flags)} or --steps")
+    raise ConfigError(f"{what} needs at least {_size(need)} of memory ({detail}; {count}) but the machine has "
+                      f"{_size(have)} available: lower {', '.join(flags[:-1])} or {flags[-1]}")
+
+
+def sweep_size(config: Config) -> int:
+    """The number of settings of ``config.run.sweep`` (1 without a sweep), counted without listing them."""
+    if not config.run.sweep:
+        return 1
+    from torchsga.experiment.sweep import parse_sweep
+
+    return math.prod(len(v) for v in parse_sweep(config.run.sweep, config.run.learner).values())
+
+
+def policy_bytes(config: Config, obs_dim: int, num_actions: int | None, action_dim: int | None) -> tuple[int, int]:
+    """``(parameters, bytes)``: a lower bound on the memory of the SGA policy ``config`` builds for an
+    env of these sizes: every parameter's value, gradient and trace, per trial in trials mode, and
+    in shared mode one trace per environment (the exact per-environment traces)."""
+    item = 8 if config.run.dtype == "float64" else 4
+    # the weights only; A actions take at least log2(A) outputs (the paper's Bernoulli units)
+    out = max(1, num_actions.bit_length() - 1) if num_actions is not None else action_dim
+    dims = [obs_dim, *config.hidden, out]
+    params = sum(a * b for a, b in zip(dims, dims[1:]))
+    if config.mode == "trials":
+        return params, config.run.trials * sweep_size(config) * 3 * params * item
+    return params, (2 + config.shared.num_envs) * params * item
+
+
+def check_policy_memory(config: Config, obs_dim: int, num_actions: int | None, action_dim: int | None) -> None:
+    """Refuse an SGA policy (:func:`policy_bytes`) that exceeds the memory available, naming its sizes."""
+    params, need = policy_bytes(config, obs_dim, num_actions, action_dim)
+    layers = " -> ".join(str(d) for d in (obs_dim, *config.hidden)) + f" -> {num_actions or action_dim}"
+    batch = f"{config.run.trials:,} trials" if config.mode == "trials" else f"traces of {config.shared.num_envs:,} envs"
+    flags = ["--hidden-sizes", "--trials" if config.mode == "trials" else "--num-envs"]
+    _refuse_beyond({"policy": need}, f"{params:,} parameters ({layers}) x {batch}", flags, what="This run's policy")
 
 
 def _size(n: int) -> str:

@@ -31,11 +31,11 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchsga.experiment.config import Config, ConfigError
-from torchsga.stats import mean_ci
+from torchsga.experiment.config import Config, ConfigError, check_setting
+from torchsga.stats import t_quantile
 
-__all__ = ["SWEEPABLE", "parse_sweep", "sweep_settings", "SweepTable", "sweep_table", "write_sweep_csv",
-           "plot_sensitivity"]
+__all__ = ["SWEEPABLE", "parse_sweep", "check_sweep", "sweep_settings", "SweepTable", "sweep_table",
+           "write_sweep_csv", "plot_sensitivity"]
 
 #: the flat names a sweep may vary, per learner: the hyperparameters the learner takes per agent
 SWEEPABLE: dict[str, tuple[str, ...]] = {
@@ -103,18 +103,32 @@ def parse_sweep(spec: str, learner: str = "sga") -> dict[str, list[float]]:
     return out
 
 
+def check_sweep(config: Config) -> int:
+    """Check ``config.run.sweep`` and return its number of settings, without listing them: the spec
+    parses, every swept value passes its field's checks (one check per value, not per setting: the
+    swept hyperparameters have no checks across fields), and the config with the grid's first
+    setting is valid (a ConfigError naming the value otherwise)."""
+    grid = parse_sweep(config.run.sweep, config.run.learner)
+    for name, values in grid.items():
+        for value in values:
+            try:
+                check_setting(name, value)
+            except ConfigError as e:
+                raise ConfigError(f"Invalid sweep setting {_label({name: value})}: {e}") from None
+    first = {name: values[0] for name, values in grid.items()}
+    try:
+        config.replace(sweep="", **first)
+    except ConfigError as e:
+        raise ConfigError(f"Invalid sweep setting {_label(first)}: {e}") from None
+    return math.prod(len(v) for v in grid.values())
+
+
 def sweep_settings(config: Config) -> list[dict[str, float]]:
-    """The grid of ``config.run.sweep``: one dict of flat name -> value per setting, every setting
-    checked as a config of its own (so a bad value is refused with the field's own message)."""
+    """The grid of ``config.run.sweep``: one dict of flat name -> value per setting, in the order of
+    the rows (checked by :func:`check_sweep` when the config was built)."""
     grid = parse_sweep(config.run.sweep, config.run.learner)
     names = list(grid)
-    settings = [dict(zip(names, values)) for values in itertools.product(*grid.values())]
-    for setting in settings:
-        try:
-            config.replace(sweep="", **setting).validate()
-        except ConfigError as e:
-            raise ConfigError(f"Invalid sweep setting {_label(setting)}: {e}") from None
-    return settings
+    return [dict(zip(names, values)) for values in itertools.product(*grid.values())]
 
 
 def _label(setting: dict[str, float]) -> str:
@@ -168,16 +182,23 @@ def sweep_table(settings: list[dict[str, float]], final_per_row: Tensor, curve: 
     early_bins = max(1, bins // 10)
     per_row_auc = curve.double().mean(0)
     per_row_early = curve[:early_bins].double().mean(0)
-    cols: dict[str, list[float]] = {k: [] for k in ("final", "final_ci", "auc", "auc_ci", "early", "early_ci")}
-    for s in range(S):
-        rows = slice(s * K, (s + 1) * K)
-        for key, values in (("final", final_per_row[rows]), ("auc", per_row_auc[rows]), ("early", per_row_early[rows])):
-            seen = values[~values.double().isnan()]
-            m, h = mean_ci(seen) if seen.numel() else (math.nan, math.nan)
-            cols[key].append(m)
-            cols[f"{key}_ci"].append(h)
-    t = {k: torch.tensor(v, dtype=torch.float64) for k, v in cols.items()}
+    t: dict[str, Tensor] = {}
+    for key, values in (("final", final_per_row), ("auc", per_row_auc), ("early", per_row_early)):
+        t[key], t[f"{key}_ci"] = _setting_mean_ci(values.double().reshape(S, K))
     return SweepTable(settings, K, **t)
+
+
+def _setting_mean_ci(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Per row of ``x`` ``[S, K]``, over its non-NaN entries: the mean and the half-width of its 95%
+    t-interval (:func:`torchsga.stats.mean_ci`, for all settings at once; NaN where a row has fewer
+    than 2 entries, the mean NaN where it has none)."""
+    seen = ~x.isnan()
+    n = seen.sum(1)
+    zero = torch.zeros((), dtype=x.dtype)
+    mean = torch.where(seen, x, zero).sum(1) / n.to(x.dtype)
+    var = torch.where(seen, x - mean[:, None], zero).square().sum(1) / (n - 1).to(x.dtype)
+    t = torch.tensor([t_quantile(int(k) - 1) if k >= 2 else math.nan for k in n.tolist()], dtype=x.dtype)
+    return mean, t * var.sqrt() / n.to(x.dtype).sqrt()
 
 
 def write_sweep_csv(path: Path, table: SweepTable) -> Path:
