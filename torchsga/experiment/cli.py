@@ -98,6 +98,8 @@ def _help_values(argv: list[str]) -> tuple[Config, dict[str, Any]] | None:
     """For ``--help``: the config the rest of ``argv`` would run and the preset values in it; None for a
     resumed run or arguments that do not parse (the plain help is shown then)."""
     rest = [a for a in argv if a not in ("-h", "--help")]
+    if not rest:
+        return None
     try:
         ns, _ = build_parser(exit_on_error=False).parse_known_args(rest)
         given = check_flat({k: v for k, v in vars(ns).items() if k not in _RESERVED})

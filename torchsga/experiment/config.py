@@ -482,16 +482,20 @@ def preset_settings(settings: dict[str, Any]) -> dict[str, Any]:
 
 
 def blame_preset(error: ConfigError, preset: dict[str, Any], settings: dict[str, Any]) -> ConfigError:
-    """``error``, with a note when the value it refuses came from the preset (``preset``, of the env
-    and mode of ``settings``): which preset set it and how to override it."""
-    match = re.match(r"Invalid (\w+) value", str(error))
-    key = match.group(1) if match else None
-    if key not in preset:
+    """``error``, with a note when a value it names came from the preset (``preset``, of the env and
+    mode of ``settings``): the setting it refuses (``Invalid KEY value``), or one it names with its
+    value (``optimizer 'sga'``); the note says which preset set it and how to override it."""
+    text = str(error)
+    match = re.match(r"Invalid (\w+) value", text)
+    keys = [k for k, v in preset.items()
+            if (match and match.group(1) == k) or re.search(rf"\b{k}[ =]{re.escape(repr(v))}", text)]
+    if not keys:
         return error
     env, mode, _ = preset_of(settings)
-    return ConfigError(f"{error} [{key}={preset[key]!r} is the {env} preset's value in {mode} mode: set --"
-                       f"{key.replace('_', '-')} yourself to override it; train.py --help --env {env} lists the "
-                       "preset's values]")
+    values = ", ".join(f"{k}={preset[k]!r}" for k in keys)
+    flags = " or ".join(f"--{k.replace('_', '-')}" for k in keys)
+    return ConfigError(f"{text} [{values}: the {env} preset's value in {mode} mode; set {flags} yourself to override "
+                       f"it (train.py --help --env {env} lists the preset's values)]")
 
 
 #: flat settings that may differ between a checkpoint and the run resuming it (they do not change the numbers)

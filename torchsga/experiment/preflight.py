@@ -242,7 +242,8 @@ def policy_bytes(config: Config, obs_dim: int, num_actions: int | None, action_d
 def check_policy_memory(config: Config, obs_dim: int, num_actions: int | None, action_dim: int | None) -> None:
     """Refuse an SGA policy (:func:`policy_bytes`) that exceeds the memory available, naming its sizes."""
     params, need = policy_bytes(config, obs_dim, num_actions, action_dim)
-    layers = " -> ".join(str(d) for d in (obs_dim, *config.hidden)) + f" -> {num_actions or action_dim}"
+    layers = " -> ".join(str(d) for d in (obs_dim, *config.hidden)) + (f" -> {num_actions} actions" if num_actions
+                                                                       else f" -> {action_dim}")
     batch = f"{config.run.trials:,} trials" if config.mode == "trials" else f"traces of {config.shared.num_envs:,} envs"
     flags = ["--hidden-sizes", "--trials" if config.mode == "trials" else "--num-envs"]
     _refuse_beyond({"policy": need}, f"{params:,} parameters ({layers}) x {batch}", flags, what="This run's policy")
