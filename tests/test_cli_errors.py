@@ -233,3 +233,15 @@ def test_train_py_under_ulimit_v_refuses_instead_of_a_memory_error(tmp_path):
     assert re.search(r"train\.py: error: This run needs at least \d+\.\d GB of memory \(.*; 20,000,000 trials\) but "
                      r"the machine has [0-4]\.\d GB available", proc.stderr.strip().splitlines()[-1]), proc.stderr
     assert not (tmp_path / "logs").exists()
+
+
+def test_a_policy_too_large_to_allocate_is_a_value_error_naming_its_sizes():
+    from torchsga.policies import CategoricalPolicy, GaussianPolicy
+
+    # 1.6e20 bytes: beyond any address space, so no allocator or overcommit setting can grant it
+    with pytest.raises(ValueError, match=r"Invalid size: AgentLinear\(in_features=4, out_features=1000000000000, "
+                       r"n_agents=10000000\) needs a \[10000000, 4, 1000000000000\] tensor of "
+                       r"160,000,000,000,000,000,000 bytes, which cannot be allocated \(.*\): lower the sizes"):
+        CategoricalPolicy(4, 2, [10**12], n_agents=10**7)
+    with pytest.raises(ValueError, match=r"Invalid size: AgentLinear\(in_features=10000000000000, out_features=3"):
+        GaussianPolicy(10**13, 3, n_agents=10**7)

@@ -44,8 +44,8 @@ except ModuleNotFoundError:  # Python 3.10
 
 __all__ = [
     "Config", "ConfigError", "EnvConfig", "CrawlerConfig", "RunConfig", "SGAConfig", "PolicyConfig",
-    "SharedConfig", "QConfig", "JSJConfig", "LogConfig", "PRESETS", "COMPANIONS", "RESUMABLE", "load_toml",
-    "read_toml", "flat_fields", "check_setting", "preset_settings",
+    "SharedConfig", "QConfig", "JSJConfig", "LogConfig", "PRESETS", "RESUMABLE", "load_toml", "read_toml",
+    "flat_fields",
 ]
 
 

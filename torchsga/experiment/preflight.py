@@ -11,8 +11,7 @@ from pathlib import Path
 
 from torchsga.experiment.config import Config, ConfigError
 
-__all__ = ["check_run", "check_folder", "check_threads", "estimate_bytes", "policy_bytes", "check_policy_memory",
-           "available_bytes"]
+__all__ = ["check_run", "check_folder", "estimate_bytes", "available_bytes"]
 
 #: a lower bound on the memory of one Gymnasium env in a vector env (its Python objects and wrappers;
 #: CartPole-v1 takes about 2.8 kB)

@@ -34,7 +34,7 @@ from torch import Tensor
 from torchsga.experiment.config import Config, ConfigError, check_setting
 from torchsga.stats import t_quantile
 
-__all__ = ["SWEEPABLE", "parse_sweep", "check_sweep", "sweep_settings", "SweepTable", "sweep_table",
+__all__ = ["SWEEPABLE", "parse_sweep", "sweep_settings", "SweepTable", "sweep_table",
            "write_sweep_csv", "plot_sensitivity"]
 
 #: the flat names a sweep may vary, per learner: the hyperparameters the learner takes per agent

@@ -54,8 +54,8 @@ class AgentLinear(nn.Module):
         self.in_features, self.out_features, self.n_agents = in_features, out_features, n_agents
         lead = () if n_agents is None else (n_agents,)
         kw = dict(device=device, dtype=dtype)
-        self.weight = nn.Parameter(torch.empty(*lead, in_features, out_features, **kw))
-        self.bias = nn.Parameter(torch.empty(*lead, out_features, **kw)) if bias else None
+        self.weight = nn.Parameter(self._empty((*lead, in_features, out_features), kw))
+        self.bias = nn.Parameter(self._empty((*lead, out_features), kw)) if bias else None
         with torch.no_grad():
             for p in (self.weight, self.bias):
                 if p is not None:
@@ -64,6 +64,19 @@ class AgentLinear(nn.Module):
                     else:  # a draw source, e.g. per-agent TrialStreams (rows = agents)
                         u = uniform(tuple(p.shape), generator, dtype=p.dtype, device=p.device)
                         p.copy_(u * (2 * init_scale) - init_scale)
+
+    def _empty(self, shape: tuple[int, ...], kw: dict) -> Tensor:
+        """An uninitialized parameter tensor; one that cannot be allocated (a huge size) is a
+        ValueError naming the layer's sizes, not the allocator's RuntimeError."""
+        try:
+            return torch.empty(*shape, **kw)
+        except RuntimeError as e:  # CPU "can't allocate memory", torch.OutOfMemoryError, a size overflow
+            item = torch.empty((), dtype=kw["dtype"]).element_size()
+            reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ValueError(f"Invalid size: AgentLinear(in_features={self.in_features}, out_features="
+                             f"{self.out_features}, n_agents={self.n_agents}) needs a {list(shape)} tensor of "
+                             f"{math.prod(shape) * item:,} bytes, which cannot be allocated ({reason}): lower "
+                             "the sizes") from None
 
     def forward(self, x: Tensor) -> Tensor:
         if x.ndim < 1 or x.shape[-1] != self.in_features:
