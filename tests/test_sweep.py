@@ -107,3 +107,17 @@ def test_a_sweep_resumes_like_a_run(tmp_path) -> None:
     resumed = run(Config.from_flat(**kw, logdir=str(tmp_path), resume=str(info.value.checkpoint)))
     assert torch.equal(resumed.curve, whole.curve)
     assert torch.equal(resumed.sweep.final, whole.sweep.final)
+
+
+def test_a_wide_grids_figure_draws_a_few_lines_per_panel_the_best_among_them(tmp_path) -> None:
+    from torchsga.experiment.sweep import MAX_LINES, SweepTable, plot_sensitivity, sweep_settings
+
+    settings = sweep_settings(Config.from_flat(sweep="lr=lin:0.1:1:30 gamma=lin:0:0.9:30"))
+    final = torch.arange(len(settings), dtype=torch.float64).flip(0)  # the best: lr=0.1 gamma=0
+    final[len(settings) // 2 + 7] = 1e9  # now the best is in the middle of the grid
+    table = SweepTable(settings, 2, final, final * 0, final, final * 0, final, final * 0)
+    fig = plot_sensitivity(table, tmp_path / "s.png")
+    best = settings[table.best]
+    for ax, other in zip(fig.axes, ("gamma", "lr")):
+        labels = [line.get_label() for line in ax.get_lines()]
+        assert 2 <= len(labels) <= MAX_LINES and f"{other}={best[other]:g}" in labels, labels

@@ -218,10 +218,23 @@ def write_sweep_csv(path: Path, table: SweepTable) -> Path:
     return Path(path)
 
 
+#: the most lines a panel of :func:`plot_sensitivity` draws (a 300-value grid would draw 300 and a legend of 300)
+MAX_LINES = 8
+
+
+def _spread(values: list[float], keep: float) -> list[float]:
+    """At most :data:`MAX_LINES` of the sorted ``values``, evenly spread, ``keep`` among them."""
+    if len(values) <= MAX_LINES:
+        return values
+    picked = {values[round(i * (len(values) - 1) / (MAX_LINES - 2))] for i in range(MAX_LINES - 1)}
+    return sorted(picked | {keep})
+
+
 def plot_sensitivity(table: SweepTable, path: Path, *, reference: dict[str, float] | None = None,
                      title: str = "", ylabel: str = "final level") -> Any:
     """The final level against each swept hyperparameter (one panel each), one line per value of the
-    next swept one (the others held at the best setting's values), 95% bands; ``reference`` (e.g.
+    next swept one (at most :data:`MAX_LINES`, evenly spread and the best setting's among them; the
+    others held at the best setting's values), 95% bands; ``reference`` (e.g.
     the paper's setting) marked by a dashed line. Returns the figure (also saved to ``path``)."""
     from torchsga.plots.figures import agg_figure, finish_axes
 
@@ -232,7 +245,7 @@ def plot_sensitivity(table: SweepTable, path: Path, *, reference: dict[str, floa
         ax = fig.add_subplot(1, len(names), j + 1)
         others = [n for n in names if n != x_name]
         line_name = others[0] if others else None
-        line_values = sorted({s[line_name] for s in table.settings}) if line_name else [None]
+        line_values = _spread(sorted({s[line_name] for s in table.settings}), best[line_name]) if line_name else [None]
         for lv in line_values:
             idx = [s for s, st in enumerate(table.settings)
                    if (line_name is None or st[line_name] == lv)
