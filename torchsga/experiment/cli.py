@@ -102,8 +102,7 @@ def _help_values(argv: list[str]) -> tuple[Config, dict[str, Any]] | None:
         return None
     try:
         ns, _ = build_parser(exit_on_error=False).parse_known_args(rest)
-        given = check_flat({k: v for k, v in vars(ns).items() if k not in _RESERVED})
-        merged = {**(read_toml(ns.config) if ns.config else {}), **given}
+        merged = _settings(ns)
         if merged.get("resume"):
             return None
         preset = preset_settings(merged)
@@ -123,10 +122,7 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namesp
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(_help_values(argv) if {"-h", "--help"} & set(argv) else None)
     ns = parser.parse_args(argv)
-    reserved = _RESERVED
-    given = check_flat({k: v for k, v in vars(ns).items() if k not in reserved}, source="the command line")
-    file_values = read_toml(ns.config) if ns.config else {}
-    merged = {**file_values, **given}
+    merged = _settings(ns)
     resume = merged.get("resume", "")
     if resume:  # a setting that conflicts with the checkpoint's is refused when it is loaded
         saved = load_checkpoint(resume)
@@ -147,6 +143,12 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namesp
         return Config().replace(**{**base, **merged}), ns
     except ConfigError as e:
         raise blame_preset(e, ns.preset, merged) from None
+
+
+def _settings(ns: argparse.Namespace) -> dict[str, Any]:
+    """The settings that parsed arguments give: the TOML file's (``--config``), then the flags'."""
+    given = check_flat({k: v for k, v in vars(ns).items() if k not in _RESERVED}, source="the command line")
+    return {**(read_toml(ns.config) if ns.config else {}), **given}
 
 
 def _check_resume_folder(resume: str, merged: dict[str, Any]) -> None:
