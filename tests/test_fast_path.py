@@ -306,3 +306,182 @@ def test_not_applicable_cases_and_clean_fallback(monkeypatch):
     ref = Runner(Config.from_flat(trials=3, steps=100, fast=False, summary_window=100))
     ref.advance(100)
     assert torch.equal(runner.curve.values()[1], ref.curve.values()[1])
+
+
+def _engine(learner="sga", K=5, observation=4, dtype=F64, seed=3, **kwargs):
+    """A fused engine on a fresh crawler and learner (the factory's, as the runner builds them)."""
+    from torchsga.experiment.factory import make_learner
+
+    cfg = Config.from_flat(learner=learner, observation=observation, trials=K, dtype=str(dtype).split(".")[-1],
+                           seed=seed, **({"baseline": "running"} if learner == "sga" else {}))
+    env = Crawler(K, observation=observation, dtype=dtype, seed=seed)
+    obs, _ = env.reset()
+    learner_ = make_learner(cfg, env, torch.device("cpu"))
+    return env, learner_, obs, fused_engine(env, learner_, **kwargs)
+
+
+BAD_FAST_STATES = {
+    "an all-zero generator state": (lambda rng: {"rng": rng.clone().index_fill_(0, torch.tensor([2]), 0)},
+                                    r"^Invalid fast\.rng: the xoshiro256\+\+ state of trial\(s\) 2 is all zero"),
+    "float words": (lambda rng: {"rng": rng.double()}, r"^Invalid fast\.rng: a torch\.float64 tensor of shape \(5, 4\)"),
+    "too few trials": (lambda rng: {"rng": rng[:4].clone()}, r"^Invalid fast\.rng: .* shape \(4, 4\) .* int64 \[5, 4\]"),
+    "three words": (lambda rng: {"rng": rng[:, :3].clone()}, r"^Invalid fast\.rng: .* shape \(5, 3\)"),
+    "not a tensor": (lambda rng: {"rng": rng.tolist()}, r"^Invalid fast\.rng: a list, expected an int64 tensor"),
+    "a missing key": (lambda rng: {}, r"^Invalid fast-path state: keys \[\], expected exactly \['rng'\]"),
+    "an extra key": (lambda rng: {"rng": rng, "x": 1}, r"^Invalid fast-path state: keys \['rng', 'x'\]"),
+    "not a dict": (lambda rng: [rng], r"^Invalid fast-path state: a list, expected a dict"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_FAST_STATES))
+def test_load_state_dict_refuses_a_degenerate_or_malformed_generator_state_and_changes_nothing(case):
+    """An all-zero xoshiro256++ state (the generator's fixed point: every draw 0, the polar
+    method's loop never accepting) and every malformed field get a ValueError naming the field;
+    the engine's state is untouched."""
+    make, message = BAD_FAST_STATES[case]
+    *_, engine = _engine()
+    before = engine.rng.clone()
+    with pytest.raises(ValueError, match=message):
+        engine.load_state_dict(make(engine.rng))
+    assert torch.equal(engine.rng, before)
+    engine.load_state_dict({"rng": before.flip(0)})  # a valid state loads
+    assert torch.equal(engine.rng, before.flip(0))
+
+
+def test_advance_refuses_a_zero_generator_state_set_directly():
+    env, learner, obs, engine = _engine()
+    engine.rng[1] = 0
+    weight = learner.policy.weight.detach().clone()
+    with pytest.raises(ValueError, match=r"Invalid the fast path's rng: the xoshiro256\+\+ state of trial\(s\) 1"):
+        engine.advance(10, obs, BinnedCurve(5, 5), torch.zeros(5, dtype=F64))
+    assert torch.equal(learner.policy.weight.detach(), weight)
+
+
+_ZERO_STATE_RUN = """
+import sys, torch
+sys.path.insert(0, sys.argv[1])
+import test_fast_path as t
+from torchsga.experiment.curve import BinnedCurve
+from torchsga.fast import engine as fast_engine
+
+fast_engine.check_rng_state = lambda *args, **kwargs: None  # the engine's check off: the C kernels alone
+for learner, observation, dtype, simd in (("sga", 4, torch.float32, True), ("sga", "continuous", torch.float64, True),
+                                          ("sga", 4, torch.float64, False), ("q", 4, torch.float64, True),
+                                          ("jsj", 3, torch.float32, True)):
+    kw = {"simd": simd} if learner == "sga" else {}
+    env, l, obs, e = t._engine(learner, K=5, observation=observation, dtype=dtype, **kw)
+    e.rng.zero_()
+    e.advance(300, obs, BinnedCurve(50, 5), torch.zeros(5, dtype=torch.float64))
+    assert torch.count_nonzero(e.rng) == 0 and torch.isfinite(env.state.theta).all()
+    print(learner, observation, dtype, simd, "returned", flush=True)
+"""
+
+
+def _python(code, *args, **kwargs):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    env = {**os.environ, "PYTHONPATH": f"{here.parent}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+           "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, "-c", code, str(here), *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, **kwargs)
+
+
+def test_a_zero_generator_state_cannot_hang_the_c_kernels():
+    """The C kernels called with all-zero xoshiro256++ states (the engine's own check switched off,
+    in a subprocess with a timeout): each returns, its bounded rejection loop giving the documented
+    (0, 0) pair, for the SIMD SGA kernel in both precisions, the one-lane build and Q-learning / JSJ."""
+    import subprocess
+
+    from torchsga.fast import _build
+
+    _build.load()  # built (or found) here, not in the subprocess under its timeout
+    proc = _python(_ZERO_STATE_RUN)
+    try:
+        out, err = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        pytest.fail(f"the kernel did not return on an all-zero generator state; it got through: {out!r}")
+    assert proc.returncode == 0, err
+    assert out.count("returned") == 5, out
+
+
+_LONG_CALL = """
+import sys, torch
+sys.path.insert(0, sys.argv[1])
+import test_fast_path as t
+from torchsga.experiment.curve import BinnedCurve
+
+env, l, obs, e = t._engine("sga", K=8)
+print("ready", flush=True)
+e.advance(10**10, obs, BinnedCurve(1000, 8), torch.zeros(8, dtype=torch.float64))  # hours in one C call
+"""
+
+
+def test_sigint_stops_a_long_advance_within_a_second_or_so():
+    """advance(10**10) (hours of steps) in a subprocess: SIGINT, sent once it is running, ends it
+    with KeyboardInterrupt in well under the time of one call of the kernel (the engine returns to
+    the interpreter every call_seconds). The bound (5 s) is loose for a loaded machine; a call that
+    does not return to Python never ends."""
+    import signal
+    import subprocess
+    import time
+
+    from torchsga.fast import _build
+
+    _build.load()
+    proc = _python(_LONG_CALL)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(1.0)  # into the call
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=5)
+        waited = time.monotonic() - sent
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        pytest.fail("SIGINT did not stop a long advance within 5 s")
+    assert "KeyboardInterrupt" in err, err
+    assert waited < 5
+
+
+class _CountingKernel:
+    def __init__(self, fn):
+        self.fn, self.calls = fn, []
+
+    def __call__(self, *args):
+        self.calls.append(args[2])  # n, the steps of this call
+        return self.fn(*args)
+
+
+@pytest.mark.parametrize("learner, observation, simd", [("sga", 4, True), ("sga", "continuous", False), ("q", 4, True),
+                                                        ("q", "continuous", True), ("jsj", 3, True)])
+def test_advance_in_many_short_kernel_calls_equals_one_call_bit_for_bit(learner, observation, simd):
+    """The same run as one kernel call of 300 steps and as calls of one step (call_seconds tiny):
+    torch.equal on every output and every piece of state, in float32 where rounding would show."""
+    kw = {"simd": simd} if learner == "sga" else {}
+    outs = []
+    for call_seconds in (1e-12, None):
+        env, l, obs, e = _engine(learner, K=7, observation=observation, dtype=torch.float32, **kw)
+        e._fn = counting = _CountingKernel(e._fn)
+        if call_seconds is None:
+            e._chunk = 300  # one call
+        else:
+            e.call_seconds = call_seconds
+        curve, log_acc = BinnedCurve(40, 7), torch.zeros(7, dtype=F64)
+        rewards = e.advance(300, obs, curve, log_acc, return_rewards=True)
+        assert counting.calls == ([300] if call_seconds is None else [1] * 300)
+        state = {"rewards": rewards, "obs": obs, "log_acc": log_acc, "curve": curve.values()[1], "acc": curve.accumulator,
+                 "theta": env.state.theta, "body_x": env.state.body_x, "steps": env.state.steps, "rng": e.rng,
+                 **{f"learner.{k}": v for k, v in _learned(l).items()}}
+        if learner != "sga":
+            state["step"] = torch.tensor(l.step)
+        outs.append({k: v.clone() for k, v in state.items()})
+    assert (outs[0]["rewards"] != 0).float().mean() > 0.1, "the trajectories include contact"
+    for key, value in outs[1].items():
+        assert torch.equal(outs[0][key], value), key

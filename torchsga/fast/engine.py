@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -35,7 +36,7 @@ from torch import Tensor
 from torchsga.fast import _build
 
 __all__ = ["FusedSGACrawler", "FusedQCrawler", "FusedJSJCrawler", "NotApplicable", "StructLayoutError", "fused_engine",
-           "check_struct_layout"]
+           "check_struct_layout", "check_rng_state"]
 
 
 class NotApplicable(RuntimeError):
@@ -252,6 +253,7 @@ class _FusedCrawler:
         K = learner.n_trials
         seeds = learner.streams.row_seeds()  # trial k's stream: fixed by (seed, its global index) alone
         self.rng = torch.from_numpy(_splitmix64(seeds.numpy().view(np.uint64), 4).view(np.int64)).contiguous()
+        self._chunk = 1  # steps in the next call of the kernel (advance)
 
     def _check_learner(self, env: Any, learner: Any) -> None:
         raise NotImplementedError
@@ -293,13 +295,50 @@ class _FusedCrawler:
                 out[name] = torch.full((K,), float(value), dtype=torch.float64)
         return out
 
+    #: the longest one call of the C kernel should take (seconds): :meth:`advance` splits ``n`` steps
+    #: into calls of about this length at the rate measured so far, so that the interpreter gets
+    #: control back, and runs its signal handlers (SIGINT, SIGTERM), several times a second
+    call_seconds = 0.2
+
     def advance(self, n: int, obs: Tensor, curve: Any, log_acc: Tensor, *, draws: Tensor | None = None,
                 return_rewards: bool = False) -> Tensor | None:
         """Run ``n`` steps. ``obs`` (the current observation, updated in place), ``curve`` (a
         :class:`~torchsga.experiment.curve.BinnedCurve`) and ``log_acc`` receive what the general
         path would record. ``draws`` ``[n, K, 6]`` (policy u1, u2, motor u1, u2, sensor z1, z2;
         Q-learning and JSJ read u1 only) replace the internal random streams. Returns the rewards
-        ``[n, K]`` if asked."""
+        ``[n, K]`` if asked.
+
+        The steps run in several calls of the kernel, each about :attr:`call_seconds` long at the
+        rate of the calls so far (starting from one step and at most doubling a call): every
+        trial's state lives in the tensors between calls, so the result is bit-identical to one
+        call of ``n`` steps."""
+        if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+            raise ValueError(f"Invalid n value: {n!r} (expected an int >= 0)")
+        K, dtype = self.learner.n_trials, self.env.dtype
+        if draws is not None:
+            if draws.shape != (n, K, 6) or draws.dtype != dtype:
+                raise ValueError(f"Invalid draws: expected [{n}, {K}, 6] {dtype}, got {tuple(draws.shape)} {draws.dtype}")
+            draws = draws.contiguous()
+        else:
+            check_rng_state(self.rng, K, "the fast path's rng")
+        parts = []
+        done = 0
+        while done < n:
+            size = min(n - done, self._chunk)
+            start = time.perf_counter()
+            part = self._advance_once(size, obs, curve, log_acc, None if draws is None else draws[done:done + size],
+                                      return_rewards)
+            elapsed = time.perf_counter() - start
+            self._chunk = max(1, min(2 * self._chunk, int(size * self.call_seconds / max(elapsed, 1e-9))))
+            done += size
+            parts.append(part)
+        if not return_rewards:
+            return None
+        return torch.cat(parts) if parts else torch.empty(0, K, dtype=dtype)
+
+    def _advance_once(self, n: int, obs: Tensor, curve: Any, log_acc: Tensor, draws: Tensor | None,
+                      return_rewards: bool) -> Tensor | None:
+        """One call of the kernel: ``n`` steps (:meth:`advance` has checked the arguments)."""
         env = self.env
         K, dtype = self.learner.n_trials, env.dtype
         head, learner_tensors = self._learner_args(n)
@@ -310,10 +349,6 @@ class _FusedCrawler:
         tensors = [*learner_tensors, st.theta, st.body_x, st.steps, obs, self.rng, log_acc, curve.accumulator]
         if any(not t.is_contiguous() or t.device.type != "cpu" for t in tensors):
             raise NotApplicable("the fast path needs contiguous CPU tensors")
-        if draws is not None:
-            if draws.shape != (n, K, 6) or draws.dtype != dtype:
-                raise ValueError(f"Invalid draws: expected [{n}, {K}, 6] {dtype}, got {tuple(draws.shape)} {draws.dtype}")
-            draws = draws.contiguous()
         nbins = (curve.pending_count + n) // curve.bin_size
         bins = torch.empty(max(nbins, 1), K, dtype=torch.float64)
         rewards = torch.empty(n, K, dtype=dtype) if return_rewards else None
@@ -338,12 +373,38 @@ class _FusedCrawler:
         return rewards
 
     def state_dict(self) -> dict[str, Any]:
+        """The per-trial xoshiro256++ states: ``{"rng": int64 [K, 4]}``."""
         return {"rng": self.rng.clone()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state["rng"].shape != self.rng.shape:
-            raise ValueError("fast-path RNG state does not match the number of trials")
+        """Restore :meth:`state_dict`'s output, checked first (a ``ValueError`` naming the field,
+        nothing changed): a dict with exactly the key ``rng``, an int64 ``[K, 4]`` CPU tensor in
+        which no trial's four words are all zero (the one state xoshiro256++ never leaves)."""
+        if not isinstance(state, dict):
+            raise ValueError(f"Invalid fast-path state: a {type(state).__name__}, expected a dict with the key 'rng'")
+        if set(state) != {"rng"}:
+            raise ValueError(f"Invalid fast-path state: keys {sorted(map(str, state))}, expected exactly ['rng']")
+        check_rng_state(state["rng"], self.learner.n_trials, "fast.rng")
         self.rng.copy_(state["rng"])
+
+
+def check_rng_state(rng: Any, n_trials: int, name: str = "rng") -> None:
+    """Raise ``ValueError`` (naming ``name``) unless ``rng`` holds ``n_trials`` usable xoshiro256++
+    states: an int64 CPU tensor ``[n_trials, 4]`` (each row a trial's four state words, as two's
+    complement) with no row all zero. Every 256-bit value but zero is a state of the generator;
+    from zero it draws only zeros, and the polar method's rejection loop would never accept."""
+    if not isinstance(rng, Tensor):
+        raise ValueError(f"Invalid {name}: a {type(rng).__name__}, expected an int64 tensor [{n_trials}, 4]")
+    if rng.dtype != torch.int64 or rng.shape != (n_trials, 4) or rng.device.type != "cpu":
+        raise ValueError(f"Invalid {name}: a {rng.dtype} tensor of shape {tuple(rng.shape)} on {rng.device}, "
+                         f"expected int64 [{n_trials}, 4] on the CPU (the fast path's rng state for {n_trials} trials)")
+    zero = (rng == 0).all(dim=1)
+    if bool(zero.any()):
+        rows = zero.nonzero().flatten().tolist()
+        shown = ", ".join(map(str, rows[:5])) + (", ..." if len(rows) > 5 else "")
+        raise ValueError(f"Invalid {name}: the xoshiro256++ state of trial(s) {shown} is all zero, a state the "
+                         "generator never leaves (a damaged or crafted checkpoint); expected at least one nonzero "
+                         "word per trial")
 
 
 class FusedSGACrawler(_FusedCrawler):

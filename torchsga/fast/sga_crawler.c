@@ -123,13 +123,24 @@ static inline real uniform01(uint64_t *s) {
     return IS_FLOAT ? (real)((float)(next_u64(s) >> 40) * 0x1.0p-24f) : (real)((double)(next_u64(s) >> 11) * 0x1.0p-53);
 }
 
-static void normal_pair(uint64_t *s, real *z0, real *z1) {  /* Marsaglia's polar method */
-    real v0, v1, q;
-    do {
+/* Marsaglia's polar method draws pairs until one falls inside the unit circle, at most POLAR_TRIES
+ * of them. A working stream accepts a pair with probability pi / 4, so it needs more with
+ * probability (1 - pi / 4)^64 < 1e-42, never in practice; a stream in the all-zero state (which
+ * xoshiro256++ never leaves: it draws 0 for ever) is rejected every time. Past the bound the pair
+ * is (0, 0), a noise-free reading, and the call goes on: no state makes it loop for ever. The
+ * engine refuses an all-zero state before it calls a kernel (torchsga.fast.engine), so the bound
+ * is a backstop that no run reaches. */
+#define POLAR_TRIES 64
+
+static void normal_pair(uint64_t *s, real *z0, real *z1) {
+    real v0 = 0, v1 = 0, q = 1;
+    for (int tries = 0; tries < POLAR_TRIES; ++tries) {
         v0 = (real)2 * uniform01(s) - (real)1;
         v1 = (real)2 * uniform01(s) - (real)1;
         q = v0 * v0 + v1 * v1;
-    } while (q >= (real)1 || q == (real)0);
+        if (q < (real)1 && q != (real)0) break;
+        v0 = 0; v1 = 0; q = 1;  /* rejected: what the bound leaves if no later pair is taken */
+    }
     real f = SQRT((real)-2 * LOG(q) / q);
     *z0 = v0 * f;
     *z1 = v1 * f;
@@ -592,11 +603,12 @@ static inline vr vuniform(vu *s) {
     return (hi * 0x1.0p26 + lo) * 0x1.0p-53;
 #endif
 }
-/* normal_pair in lanes: each lane draws pairs from its own stream until it accepts one */
+/* normal_pair in lanes: each lane draws pairs from its own stream until it accepts one, at most
+ * POLAR_TRIES pairs; a lane still drawing after them gets (0, 0), as normal_pair does */
 static inline void vnormal_pair(vu *s, vr *z0, vr *z1) {
     vr V0 = VS(0), V1 = VS(0), Q = VS(1);
     vi pending = VS(0) == VS(0);
-    for (;;) {
+    for (int tries = 0; tries < POLAR_TRIES; ++tries) {
         vu save[4] = {s[0], s[1], s[2], s[3]};
         vr v0 = (real)2 * vuniform(s) - (real)1;
         vr v1 = (real)2 * vuniform(s) - (real)1;
