@@ -102,7 +102,7 @@ CASES = [("sga", 4, 1, 0.01), ("sga", 8, 1, "running"), ("sga", "continuous", 1,
          ("q", 4, 1, None), ("q", "continuous", 1, None), ("jsj", 3, 1, None), ("jsj", 8, 1, None)]
 
 
-# SGA runs on the SIMD kernel (the default) and on the scalar one (simd=False)
+# SGA runs on the SIMD kernel's widest build (the default) and on its one-lane build (simd=False)
 CASES_KERNELS = [(*case, True) for case in CASES] + [(*case, False) for case in CASES if case[0] == "sga"]
 
 
@@ -119,7 +119,7 @@ def test_fused_kernel_equals_the_librarys_learner_on_the_same_draws_in_float64(l
     driven, core = _core(env_g, draws)
     obs_g, rewards_g = _general_path(driven, l_g, o_g, draws)
     engine = fused_engine(env_f, l_f, **({} if learner != "sga" else {"simd": simd}))
-    assert learner != "sga" or engine.simd == simd
+    assert learner != "sga" or engine.simd == simd and (engine.lanes == 1) == (not simd)
     curve, log_acc = BinnedCurve(50, K), torch.zeros(K, dtype=F64)
     rewards_f = engine.advance(n, o_f, curve, log_acc, draws=draws, return_rewards=True)
     tol = dict(atol=1e-9, rtol=0)
@@ -418,17 +418,20 @@ from torchsga.experiment.curve import BinnedCurve
 
 env, l, obs, e = t._engine("sga", K=8)
 print("ready", flush=True)
-e.advance(10**10, obs, BinnedCurve(1000, 8), torch.zeros(8, dtype=torch.float64))  # hours in one C call
+try:
+    e.advance(10**10, obs, BinnedCurve(1000, 8), torch.zeros(8, dtype=torch.float64))  # hours in one C call
+except KeyboardInterrupt:
+    print("stopped", flush=True)
 """
 
 
 def test_sigint_stops_a_long_advance_within_a_second_or_so():
-    """advance(10**10) (hours of steps) in a subprocess: SIGINT, sent once it is running, ends it
-    with KeyboardInterrupt in well under the time of one call of the kernel (the engine returns to
-    the interpreter every call_seconds). The bound (5 s) is loose for a loaded machine; a call that
-    does not return to Python never ends."""
+    """advance(10**10) (hours of steps) in a subprocess: SIGINT, sent once it is running, raises
+    KeyboardInterrupt there within a second or so (the engine returns to the interpreter every
+    call_seconds), timed to the moment the subprocess reports it. The bound (5 s) is loose for a
+    loaded machine; a call that does not return to Python never reports."""
+    import select
     import signal
-    import subprocess
     import time
 
     from torchsga.fast import _build
@@ -440,14 +443,14 @@ def test_sigint_stops_a_long_advance_within_a_second_or_so():
         time.sleep(1.0)  # into the call
         sent = time.monotonic()
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=5)
+        readable, _, _ = select.select([proc.stdout], [], [], 30)
         waited = time.monotonic() - sent
-    except subprocess.TimeoutExpired:
+        assert readable, "SIGINT did not stop a long advance within 30 s"
+        assert proc.stdout.readline().strip() == "stopped"
+        assert waited < 5, waited
+    finally:
         proc.kill()
         proc.communicate()
-        pytest.fail("SIGINT did not stop a long advance within 5 s")
-    assert "KeyboardInterrupt" in err, err
-    assert waited < 5
 
 
 class _CountingKernel:

@@ -1,6 +1,6 @@
-"""The SIMD SGA kernel (sga_simd_crawler_run): each trial's numbers depend on its own state and
-stream only, whatever K, lane, group or instruction set; it draws the scalar kernel's random
-numbers; it writes nothing past the K trials. (tests/test_fast_path.py compares it with the
+"""The SGA kernel (sga_simd_crawler_run): each trial's numbers depend on its own state and
+stream only, whatever K, lane, group, lane count (one lane included) or instruction set; it writes
+nothing past the K trials. (tests/test_fast_path.py compares it with the
 general path on identical draws.)"""
 
 import pytest
@@ -112,35 +112,19 @@ def _can(lib, suffix, isa):
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
 @pytest.mark.parametrize("observation, m, baseline", SETTINGS)
 def test_every_instruction_set_build_gives_the_same_bits(observation, m, baseline, dtype):
-    """The generic, AVX2 and AVX-512 builds (those this CPU runs), with their different lane counts:
-    identical outputs."""
+    """The one-lane build (simd=False, one trial at a time), the generic, AVX2 and AVX-512 builds
+    (those this CPU runs), with their different lane counts: identical outputs."""
     isas = _isas(dtype)
     assert "generic" in isas
     outs = {}
-    for isa in isas:
+    for isa in [False, *isas]:
         setup = _setup(21, observation, m, baseline, dtype, simd=isa)
-        assert setup[3].isa == isa
+        assert setup[3].isa == (isa or "one") and (setup[3].lanes == 1) == (isa is False)
         outs[isa] = _run(*setup)
+    isas = [False, *isas]
     for isa in isas[1:]:
         for key, value in outs[isa].items():
             assert torch.equal(value, outs["generic"][key]), (isa, key)
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, F64])
-def test_the_simd_kernel_draws_the_scalar_kernels_random_numbers(dtype):
-    """Same seed, scalar and SIMD kernels: the xoshiro states agree bit for bit after every call
-    (the same uniforms, and the same number of them, in each trial), and the float64 runs agree
-    closely (the kernels differ only in exp, log, sin and cos, by a few ulp)."""
-    runs = [_setup(20, 4, 1, 0.01, dtype, simd=simd) for simd in (False, True)]
-    assert not runs[0][3].simd and runs[1][3].simd
-    outs = [_run(*r) for r in runs]
-    assert torch.equal(outs[0]["rng"], outs[1]["rng"])
-    assert not torch.equal(outs[0]["rng"], _setup(20, 4, 1, 0.01, dtype)[3].rng), "the streams advanced"
-    if dtype == F64:
-        same = (outs[0]["theta"] - outs[1]["theta"]).abs().amax(-1) < 1e-6  # trials whose actions never differed
-        assert same.float().mean() > 0.8
-        assert torch.allclose(outs[0]["weight"][same], outs[1]["weight"][same], atol=1e-9, rtol=0)
-        assert torch.allclose(outs[0]["body_x"][same], outs[1]["body_x"][same], atol=1e-9, rtol=0)
 
 
 def test_idle_lanes_write_nothing_past_the_trials():

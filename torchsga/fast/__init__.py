@@ -1,4 +1,4 @@
-"""The fused fast path for crawler training (a C kernel compiled on first use)."""
+"""The fused fast path for crawler training (a C kernel built at install time, or on first use)."""
 
 from torchsga.fast.engine import (FusedJSJCrawler, FusedQCrawler, FusedSGACrawler, NotApplicable, StructLayoutError,
                                   fused_engine)

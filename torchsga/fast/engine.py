@@ -15,11 +15,11 @@ Python side (``SGAOptimizer``'s lr, gamma and constant baseline; Q-learning's al
 ``BoltzmannSchedule`` numerator; JSJ's gamma_t and increment), always a ``[K]`` float64 array
 (``Common.hp_*``) on the C side, so a sweep of settings runs as one batch.
 
-The kernel's argument structs are mirrored here in ctypes (:class:`_Params`, :class:`_Common`);
-on first use of each kernel variant the mirrors are compared with the layout the compiled kernel
-exports (:func:`check_struct_layout`), and a difference is a :class:`StructLayoutError` (a
-:class:`NotApplicable`: the runner then takes the general path and says why), never a call with
-a wrong layout.
+The kernel's argument structs (``Params``, ``Common``) are generated here in ctypes from the layout
+the compiled kernel exports (:func:`kernel_structs`: each field's name, offset, size and kind), and
+filled from values that must name their fields one for one (:func:`fill_struct`); a difference is a
+:class:`StructLayoutError` (a :class:`NotApplicable`: the runner then takes the general path and
+says why), never a call with a wrong layout.
 """
 
 from __future__ import annotations
@@ -36,19 +36,11 @@ from torch import Tensor
 from torchsga.fast import _build
 
 __all__ = ["FusedSGACrawler", "FusedQCrawler", "FusedJSJCrawler", "NotApplicable", "StructLayoutError", "fused_engine",
-           "check_struct_layout", "check_rng_state"]
+           "check_struct_layout", "check_rng_state", "kernel_struct", "kernel_structs", "fill_struct", "struct_layout"]
 
 
 class NotApplicable(RuntimeError):
     """The fast path cannot run this combination (the reason says why); use the general path."""
-
-
-class _Params(ctypes.Structure):
-    _fields_ = [(name, ctypes.c_double) for name in (
-        "joint_x", "joint_y", "upper_arm", "forearm", "lo1", "hi1", "lo2", "hi2",
-        "motor_low", "motor_high", "noise_std", "contact_theta1", "contact_theta12")] + [
-        (name, ctypes.c_int64) for name in ("substeps", "k", "obs_dim", "running_baseline", "flush_denormals")] + [
-        ("temp_offset", ctypes.c_double), ("n_actions", ctypes.c_int64), ("hist", ctypes.c_int64)]
 
 
 _P = ctypes.c_void_p
@@ -59,43 +51,79 @@ _I = ctypes.c_int64
 HYPERPARAMETERS = ("lr", "gamma", "baseline", "q_alpha", "q_gamma", "temp_numerator", "gamma_t", "increment")
 
 
-class _Common(ctypes.Structure):
-    """The arguments every kernel shares (sga_crawler.c's ``Common``), passed by pointer; ``hp_*``
-    point to ``[K]`` float64 arrays, trial ``i``'s hyperparameters at entry ``i`` (or NULL where the
-    kernel reads none)."""
-
-    _fields_ = [(name, _P) for name in ("theta", "body_x", "env_steps", "obs", "rng", "draws", "curve_acc")] + [
-        ("curve_count", _I), ("bin_size", _I)] + [(name, _P) for name in ("bins_out", "log_acc", "rewards")] + [
-        (f"hp_{name}", _P) for name in HYPERPARAMETERS]
-
-
 class StructLayoutError(NotApplicable):
-    """A ctypes mirror (:class:`_Params`, :class:`_Common`) disagrees with the compiled kernel's struct."""
+    """A kernel struct as ctypes lays it out disagrees with the compiled kernel's export, or the
+    engine's values do not name its fields one for one."""
 
 
-def check_struct_layout(lib: Any, suffix: str, c_name: str, mirror: type[ctypes.Structure]) -> None:
-    """Compare ``mirror`` with the layout of struct ``c_name`` that the kernel variant ``suffix``
-    (``"_f32"``, ``"_f64"``) exports (``torchsga_struct_layout``): the same field names in the
-    same order, each at the same offset with the same size, and the same total size. Raises
-    :class:`StructLayoutError` naming the struct, the field and both offsets."""
-    where = f"struct {c_name} (sga_crawler.c, {suffix[1:]} kernel) vs ctypes {mirror.__name__}"
+#: ctypes types of the exported field kinds ('f' floating, 'i' integer, 'p' pointer) by size in bytes
+_KINDS = {("f", 8): ctypes.c_double, ("f", 4): ctypes.c_float, ("i", 8): ctypes.c_int64, ("i", 4): ctypes.c_int32,
+          ("p", ctypes.sizeof(ctypes.c_void_p)): ctypes.c_void_p}
+
+
+def struct_layout(lib: Any, suffix: str, c_name: str) -> tuple[int, list[tuple[str, int, int, str]]]:
+    """The layout of struct ``c_name`` (``"Params"``, ``"Common"``) that the kernel variant ``suffix``
+    (``"_f32"``, ``"_f64"``) exports (``torchsga_struct_layout``): its size and, in declaration
+    order, each field's name, offset, size and kind (``"f"``, ``"i"``, ``"p"``)."""
+    where = f"struct {c_name} (sga_crawler.c, {suffix[1:]} kernel)"
     try:
         fn = getattr(lib, f"torchsga_struct_layout{suffix}")
     except AttributeError:
         raise StructLayoutError(f"{where}: the kernel library exports no torchsga_struct_layout{suffix}") from None
     fn.argtypes = [ctypes.c_char_p, ctypes.POINTER(_I), ctypes.POINTER(ctypes.c_char_p), ctypes.POINTER(_I),
-                   ctypes.POINTER(_I), _I]
+                   ctypes.POINTER(_I), ctypes.POINTER(_I), _I]
     fn.restype = _I
     cap = 64
-    size, names, offsets, sizes = _I(), (ctypes.c_char_p * cap)(), (_I * cap)(), (_I * cap)()
-    n = fn(c_name.encode(), ctypes.byref(size), names, offsets, sizes, cap)
+    size, names, offsets, sizes, kinds = _I(), (ctypes.c_char_p * cap)(), (_I * cap)(), (_I * cap)(), (_I * cap)()
+    n = fn(c_name.encode(), ctypes.byref(size), names, offsets, sizes, kinds, cap)
     if n < 0:
         raise StructLayoutError(f"{where}: the kernel exports no layout of a struct {c_name} (it has Params, Common)")
     if n > cap:
         raise StructLayoutError(f"{where}: the kernel reports {n} fields (expected at most {cap})")
-    c_fields = [(names[j].decode(), offsets[j], sizes[j]) for j in range(n)]
+    return size.value, [(names[j].decode(), offsets[j], sizes[j], chr(kinds[j])) for j in range(n)]
+
+
+def kernel_struct(lib: Any, suffix: str, c_name: str) -> type[ctypes.Structure]:
+    """A ctypes struct generated from the kernel's export of ``c_name`` (:func:`struct_layout`):
+    its fields, in order, with the ctypes type of each field's kind and size; checked to lay out as
+    the C struct does (:func:`check_struct_layout`)."""
+    _, fields = struct_layout(lib, suffix, c_name)
+    where = f"struct {c_name} (sga_crawler.c, {suffix[1:]} kernel)"
+    ctypes_fields = []
+    for name, _offset, nbytes, kind in fields:
+        if (kind, nbytes) not in _KINDS:
+            raise StructLayoutError(f"{where}: field {name} is of kind {kind!r} with {nbytes} bytes, which has no "
+                                    "ctypes type here")
+        ctypes_fields.append((name, _KINDS[kind, nbytes]))
+    cls = type(c_name, (ctypes.Structure,), {"_fields_": ctypes_fields, "__doc__": f"sga_crawler.c's {c_name}."})
+    check_struct_layout(lib, suffix, c_name, cls)
+    return cls
+
+
+def fill_struct(cls: type[ctypes.Structure], values: dict[str, Any]) -> ctypes.Structure:
+    """An instance of ``cls`` with every field set from ``values``, which must name its fields one
+    for one: a field without a value, or a value for no field, is a :class:`StructLayoutError`
+    (a struct changed on one side only), never a silent zero or a dropped setting."""
+    names = [f[0] for f in cls._fields_]
+    missing = [n for n in names if n not in values]
+    extra = [n for n in values if n not in names]
+    if missing or extra:
+        parts = ([f"no value for {', '.join(missing)}"] if missing else []) + (
+            [f"values for fields the C struct lacks: {', '.join(extra)}"] if extra else [])
+        raise StructLayoutError(f"struct {cls.__name__} (sga_crawler.c) vs the engine's values: {'; '.join(parts)}")
+    return cls(**values)
+
+
+def check_struct_layout(lib: Any, suffix: str, c_name: str, mirror: type[ctypes.Structure]) -> None:
+    """Compare the ctypes struct ``mirror`` with the layout of struct ``c_name`` that the kernel
+    variant ``suffix`` (``"_f32"``, ``"_f64"``) exports: the same field names in the same order,
+    each at the same offset with the same size, and the same total size. Raises
+    :class:`StructLayoutError` naming the struct, the field and both offsets."""
+    where = f"struct {c_name} (sga_crawler.c, {suffix[1:]} kernel) vs ctypes {mirror.__name__}"
+    size, c_fields = struct_layout(lib, suffix, c_name)
+    n = len(c_fields)
     ours = [f[0] for cls in reversed(mirror.__mro__) for f in cls.__dict__.get("_fields_", ())]
-    for j, (name, offset, nbytes) in enumerate(c_fields):
+    for j, (name, offset, nbytes, _kind) in enumerate(c_fields):
         if name not in ours:
             raise StructLayoutError(f"{where}: field {name} (C offset {offset}) is missing from the ctypes struct")
         field = getattr(mirror, name)
@@ -107,25 +135,26 @@ def check_struct_layout(lib: Any, suffix: str, c_name: str, mirror: type[ctypes.
             raise StructLayoutError(f"{where}: field {j} is {name} in C but {ours[j]} in ctypes")
     if len(ours) != n:
         raise StructLayoutError(f"{where}: ctypes has fields the C struct lacks: {', '.join(ours[n:])}")
-    if ctypes.sizeof(mirror) != size.value:
-        raise StructLayoutError(f"{where}: sizeof is {size.value} in C but {ctypes.sizeof(mirror)} in ctypes")
+    if ctypes.sizeof(mirror) != size:
+        raise StructLayoutError(f"{where}: sizeof is {size} in C but {ctypes.sizeof(mirror)} in ctypes")
 
 
-_LAYOUTS_CHECKED: set[tuple[int, str]] = set()  # (id of the library, which _build.load keeps alive; variant)
+_STRUCTS: dict[tuple[int, str], tuple[type[ctypes.Structure], type[ctypes.Structure]]] = {}  # (id(lib), suffix)
 
 
-def _check_struct_layouts(lib: Any, suffix: str) -> None:
-    """The check of :func:`check_struct_layout` for both structs, once per loaded kernel variant."""
-    if (id(lib), suffix) not in _LAYOUTS_CHECKED:
-        check_struct_layout(lib, suffix, "Params", _Params)
-        check_struct_layout(lib, suffix, "Common", _Common)
-        _LAYOUTS_CHECKED.add((id(lib), suffix))
+def kernel_structs(lib: Any, suffix: str) -> tuple[type[ctypes.Structure], type[ctypes.Structure]]:
+    """``(Params, Common)`` generated from kernel variant ``suffix`` (:func:`kernel_struct`), once per
+    loaded library (which ``_build.load`` keeps alive)."""
+    key = (id(lib), suffix)
+    if key not in _STRUCTS:
+        _STRUCTS[key] = (kernel_struct(lib, suffix, "Params"), kernel_struct(lib, suffix, "Common"))
+    return _STRUCTS[key]
 
 
-_ARGTYPES = {
-    "sga": [ctypes.POINTER(_Params), _I, _I, _I, _P, _P, _P, _I, ctypes.POINTER(_Common)],
-    "q": [ctypes.POINTER(_Params), _I, _I, _I, _P, _I, ctypes.POINTER(_Common)],
-    "jsj": [ctypes.POINTER(_Params), _I, _I, _I, _P, _P, _P, _P, _P, _P, _P, _P, _I, ctypes.POINTER(_Common)],
+_ARGTYPES = {  # (Params *, K, n, threads, the learner's arrays and counters, Common *)
+    "sga": [_P, _I, _I, _I, _P, _P, _P, _I, _P],
+    "q": [_P, _I, _I, _I, _P, _I, _P],
+    "jsj": [_P, _I, _I, _I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _P],
 }
 
 
@@ -170,16 +199,12 @@ def _splitmix64(seeds: np.ndarray, n: int) -> np.ndarray:
 SIMD_ISAS = ("generic", "avx2", "avx512")  # narrowest first; "generic": the compiler's default target
 
 
-def _simd_isa(lib: Any, suffix: str, simd: bool | str) -> str | None:
-    """Which build of the SIMD SGA kernel to call: the widest this CPU runs and the library has
-    (``simd=True``), the one named (one of :data:`SIMD_ISAS`), or none (``simd=False``: the
-    scalar kernel). A named build the CPU or the library lacks is a ValueError."""
+def _simd_isa(lib: Any, suffix: str, simd: bool | str) -> str:
+    """Which build of the SGA kernel to call: the widest this CPU runs and the library has
+    (``simd=True``), the one named (one of :data:`SIMD_ISAS`), or the one-lane build
+    (``simd=False``: ``"one"``). A named build the CPU or the library lacks is a ValueError."""
     if simd is False:
-        return None
-    if not hasattr(lib, f"sga_simd_crawler_run{suffix}"):  # built by a compiler without vector extensions
-        if simd is True:
-            return None
-        raise ValueError(f"Invalid simd value: {simd!r} (this kernel library has no SIMD kernel; use simd=False)")
+        return "one"
     isa_fn = getattr(lib, f"torchsga_simd_isa{suffix}")
     isa_fn.restype = _I
     runs = SIMD_ISAS[: int(isa_fn()) + 1]
@@ -230,12 +255,13 @@ class _FusedCrawler:
         if lib is None:
             raise NotApplicable(_build.load_error or "the fused kernel could not be built")
         suffix = "_f32" if env.dtype == torch.float32 else "_f64"
-        _check_struct_layouts(lib, suffix)
+        self._Params, self._Common = kernel_structs(lib, suffix)
         if self.kind != "sga" and simd is not True and simd is not False:
             raise ValueError(f"Invalid simd value: {simd!r} (expected True or False: only the SGA kernel has SIMD builds)")
+        #: the SGA kernel's build ("one", "generic", "avx2", "avx512"); None for the other kernels
         self.isa = _simd_isa(lib, suffix, simd) if self.kind == "sga" else None
-        self.simd = self.isa is not None
-        if self.simd:
+        self.simd = self.isa not in (None, "one")
+        if self.isa is not None:
             variant = suffix + ("" if self.isa == "generic" else f"_{self.isa}")
             self._fn = getattr(lib, f"sga_simd_crawler_run{variant}")
             lanes = getattr(lib, f"sga_simd_lanes{variant}")
@@ -245,8 +271,9 @@ class _FusedCrawler:
             self._fn = getattr(lib, f"{self.kind}_crawler_run{suffix}")
             self.lanes = 1
         self._fn.argtypes = _ARGTYPES[self.kind]
-        self._fn.restype = _I if self.simd else None
-        self.openmp = bool(getattr(lib, "torchsga_openmp", False))
+        self._fn.restype = _I if self.kind == "sga" else None
+        #: whether the kernel runs on an OpenMP runtime: never (it starts and joins its own threads)
+        self.openmp = False
         self.env, self.learner = env, learner
         self.threads = threads
         self.flush_denormals = flush_denormals
@@ -254,6 +281,8 @@ class _FusedCrawler:
         seeds = learner.streams.row_seeds()  # trial k's stream: fixed by (seed, its global index) alone
         self.rng = torch.from_numpy(_splitmix64(seeds.numpy().view(np.uint64), 4).view(np.int64)).contiguous()
         self._chunk = 1  # steps in the next call of the kernel (advance)
+        self._params()  # both structs filled once here: a field named on one side only stops the engine now
+        self._common(None, None, None, None, None, None, None, {})
 
     def _check_learner(self, env: Any, learner: Any) -> None:
         raise NotImplementedError
@@ -262,16 +291,31 @@ class _FusedCrawler:
         """The kernel arguments before the common ones, and the tensors among them."""
         raise NotImplementedError
 
-    def _params(self) -> _Params:
+    def _params(self) -> ctypes.Structure:
+        """The kernel's ``Params``: the crawler's constants and the learner's (:meth:`_learner_params`)."""
         ep = self.env.params
         b1, b12 = _contact_bounds(ep)
-        return _Params(
+        values = dict(
             joint_x=ep.joint_x, joint_y=ep.joint_y, upper_arm=ep.upper_arm, forearm=ep.forearm,
             lo1=ep.theta1_min, hi1=ep.theta1_max, lo2=ep.theta2_min, hi2=ep.theta2_max,
             motor_low=ep.motor_low, motor_high=ep.motor_high, noise_std=ep.noise_std,
             contact_theta1=b1, contact_theta12=b12, substeps=ep.substeps, k=ep.cells_per_joint or 0,
             obs_dim=self.env.obs_dim, flush_denormals=int(self.flush_denormals), hist=self.hist,
-            **self._learner_params())
+            running_baseline=0, temp_offset=0.0, n_actions=0)  # the learner's, where it has them:
+        return fill_struct(self._Params, {**values, **self._learner_params()})
+
+    def _common(self, st: Any, obs: Tensor | None, draws: Tensor | None, curve: Any, bins: Tensor | None,
+                log_acc: Tensor | None, rewards: Tensor | None, hyper: dict[str, Tensor]) -> ctypes.Structure:
+        """The kernel's ``Common``: pointers to the tensors (which the caller keeps alive for the call;
+        ``None`` a null pointer), ``st`` the env's state."""
+        ptr = lambda t: None if t is None else t.data_ptr()  # noqa: E731
+        return fill_struct(self._Common, dict(
+            theta=ptr(st and st.theta), body_x=ptr(st and st.body_x), env_steps=ptr(st and st.steps), obs=ptr(obs),
+            rng=ptr(self.rng),
+            draws=ptr(draws), curve_acc=ptr(None if curve is None else curve.accumulator),
+            curve_count=0 if curve is None else curve.pending_count, bin_size=1 if curve is None else curve.bin_size,
+            bins_out=ptr(bins), log_acc=ptr(log_acc), rewards=ptr(rewards),
+            **{f"hp_{name}": ptr(hyper.get(name)) for name in HYPERPARAMETERS}))
 
     def _learner_params(self) -> dict[str, Any]:
         return {}
@@ -355,15 +399,10 @@ class _FusedCrawler:
         params = self._params()
         hyper = self._hyperparameter_arrays()  # kept alive until the call returns
         threads = self.threads or torch.get_num_threads()
-        ptr = lambda t: None if t is None else t.data_ptr()  # noqa: E731
-        common = _Common(theta=ptr(st.theta), body_x=ptr(st.body_x), env_steps=ptr(st.steps), obs=ptr(obs),
-                         rng=ptr(self.rng), draws=ptr(draws), curve_acc=ptr(curve.accumulator),
-                         curve_count=curve.pending_count,
-                         bin_size=curve.bin_size, bins_out=ptr(bins), log_acc=ptr(log_acc), rewards=ptr(rewards),
-                         **{f"hp_{name}": ptr(hyper.get(name)) for name in HYPERPARAMETERS})
+        common = self._common(st, obs, draws, curve, bins, log_acc, rewards, hyper)
         with torch.no_grad():
-            status = self._fn(ctypes.byref(params), K, n, threads,
-                              *[ptr(a) if isinstance(a, Tensor) else a for a in head], ctypes.byref(common))
+            status = self._fn(ctypes.addressof(params), K, n, threads,
+                              *[a.data_ptr() if isinstance(a, Tensor) else a for a in head], ctypes.addressof(common))
         if status:  # the SIMD kernel changes nothing when it cannot allocate its lane buffers
             raise MemoryError(f"the fused SIMD kernel could not allocate its buffers for obs_dim {self.env.obs_dim}")
         self.learner.after_external_steps(n)
@@ -414,15 +453,14 @@ class FusedSGACrawler(_FusedCrawler):
     Args:
         env: an :class:`envs.Crawler` (after ``reset``), ``max_steps=None``.
         learner: an :class:`~torchsga.learners.SGALearner` built by ``SGALearner.bernoulli``.
-        threads: OpenMP threads (default ``torch.get_num_threads()``).
+        threads: the kernel's threads (default ``torch.get_num_threads()``), started for each call
+            and joined at its end (a waiting thread sleeps, it never spins).
         simd: ``True`` (default): the SIMD kernel, several trials per vector register, in the widest
             build this CPU runs (``"avx512"``, ``"avx2"`` or ``"generic"``; :attr:`isa`, with
-            :attr:`lanes` trials per group); a name: that build; ``False``: the scalar kernel.
-            Every build gives the same bits (tests/test_fast_simd.py), and a trial's numbers
-            depend on its own stream only, never on K or on the lane it lands in. The scalar
-            kernel draws the same random numbers but computes exp, log, sin and cos with libm,
-            so its runs differ from the SIMD kernel's in the last bits (and a trajectory may then
-            part).
+            :attr:`lanes` trials per group); a name: that build; ``False``: the same kernel with
+            one lane (one trial at a time, :attr:`isa` ``"one"``). Every build gives the same bits
+            (tests/test_fast_simd.py), and a trial's numbers depend on its own stream only, never
+            on K or on the lane it lands in.
         flush_denormals: run the kernel with flush-to-zero / denormals-are-zero (x86 MXCSR, set on
             entry and restored on exit, so nothing outside the call changes). Traces of cells left
             unvisited decay geometrically into float32 subnormals after about 830 steps, which

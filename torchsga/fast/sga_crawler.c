@@ -1,10 +1,10 @@
 /* The fused fast path: crawler model v1 + the paper's SGA agent, many steps per call.
  *
  * Every trial is independent, so each trial runs all n steps in an inner loop with its weights,
- * traces and state in cache; trials are spread over threads with OpenMP. SGA runs on the SIMD
- * kernel (sga_simd_crawler_run, below: LANES trials side by side in vector lanes, each lane doing
- * the scalar kernel's arithmetic), built again for AVX2 and AVX-512 by _build.py; the scalar
- * sga_crawler_run stays for simd=False and for compilers without GCC vector extensions. The arithmetic is the
+ * traces and state in cache; trials are spread over threads (run_parallel). SGA has one kernel, the
+ * SIMD kernel (sga_simd_crawler_run, below: LANES trials side by side in vector lanes), built by
+ * _build.py for the compiler's default target, with one lane (simd=False), and for AVX2 and
+ * AVX-512; every build gives the same bits. Q-learning and JSJ run one trial at a time. The arithmetic is the
  * general path's (envs/_crawler_core.py, torchsga.optim.SGAOptimizer with the closed-form
  * eligibility e_ij = x_i (y_j - f_j)); random numbers come from a per-trial xoshiro256++
  * stream, or from caller-supplied draws (tests compare both paths on the same draws).
@@ -28,7 +28,7 @@
  *                          envs._crawler_core.observe (normalized_readings, cell_index), the second
  *                          half of env_step
  *   acc_add                torchsga.experiment.curve.BinnedCurve.add
- *   sga_crawler_run        torchsga.learners.SGALearner.act / learn:
+ *   sga_simd_crawler_run   torchsga.learners.SGALearner.act / learn:
  *     policy               torchsga.policies.BernoulliPolicy (f = sigmoid of the logits) and
  *                          torchsga.policies.sample (Bernoulli: y = [u < f])
  *     eligibility          e_ij = x_i (y_j - f_j), the gradient of BernoulliPolicy's log_prob
@@ -53,9 +53,7 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
-#ifdef _OPENMP
-#include <omp.h>
-#endif
+#include <pthread.h>
 #if defined(__SSE__) || defined(__x86_64__)
 #include <xmmintrin.h>
 #define HAVE_MXCSR 1
@@ -132,6 +130,7 @@ static inline real uniform01(uint64_t *s) {
  * is a backstop that no run reaches. */
 #define POLAR_TRIES 64
 
+#ifndef SIMD_ONLY /* the scalar kernels' (Q-learning, JSJ) only */
 static void normal_pair(uint64_t *s, real *z0, real *z1) {
     real v0 = 0, v1 = 0, q = 1;
     for (int tries = 0; tries < POLAR_TRIES; ++tries) {
@@ -145,6 +144,7 @@ static void normal_pair(uint64_t *s, real *z0, real *z1) {
     *z0 = v0 * f;
     *z1 = v1 * f;
 }
+#endif
 
 /* sin and cos of a small angle by their Taylor series (|x| < 0.1 rad: error below 1e-18, under
  * double rounding); the per-substep increments of a step are at most (16 + 16) / substeps degrees. */
@@ -260,6 +260,49 @@ static inline void acc_add(Acc *a, real r, int64_t bin_size, double *bins_out, i
 #define FTZ_LEAVE()
 #endif
 
+/* Threads: run_parallel runs fn over units [0, units) split into `team` contiguous shares (as a
+ * static schedule would), share 0 on the calling thread and each other share on a thread of its
+ * own, created for the call and joined at its end. A thread that waits for the others sleeps in
+ * pthread_join and never spins, so kernels of several processes on a busy machine take turns
+ * instead of burning the cores they wait for; the engine calls a kernel for a fraction of a
+ * second of work, against some tens of microseconds to start a thread. A share whose thread
+ * cannot be started runs on the calling thread. Trials never interact, so the shares change no
+ * result. Each thread sets flush-to-zero for itself (FTZ_ENTER) and restores it. */
+typedef void (*RangeFn)(void *arg, int64_t begin, int64_t end, int64_t worker);
+typedef struct { RangeFn fn; void *arg; const Params *p; int64_t begin, end, worker; } Share;
+
+static void *run_share(void *arg) {
+    const Share *sh = (const Share *)arg;
+    FTZ_ENTER(sh->p)
+    sh->fn(sh->arg, sh->begin, sh->end, sh->worker);
+    FTZ_LEAVE()
+    return NULL;
+}
+
+/* the threads for `units` units of work: 1 below min_units or when one is asked for, else at
+ * most one a unit */
+static int64_t team_size(int64_t nthreads, int64_t units, int64_t min_units) {
+    if (nthreads <= 1 || units < min_units) return 1;
+    return nthreads < units ? nthreads : units;
+}
+
+static void run_parallel(const Params *p, int64_t team, int64_t units, RangeFn fn, void *arg) {
+    Share one;
+    Share *shares = team > 1 ? (Share *)malloc((size_t)team * sizeof(Share)) : NULL;
+    pthread_t *tids = team > 1 ? (pthread_t *)malloc((size_t)team * sizeof(pthread_t)) : NULL;
+    char *started = team > 1 ? (char *)calloc((size_t)team, 1) : NULL;
+    if (!shares || !tids || !started) { team = 1; free(shares); free(tids); free(started); shares = &one; tids = NULL; started = NULL; }
+    for (int64_t w = 0; w < team; ++w)
+        shares[w] = (Share){fn, arg, p, units * w / team, units * (w + 1) / team, w};
+    for (int64_t w = 1; w < team; ++w) started[w] = pthread_create(&tids[w], NULL, run_share, &shares[w]) == 0;
+    run_share(&shares[0]);
+    for (int64_t w = 1; w < team; ++w) {
+        if (started[w]) pthread_join(tids[w], NULL);
+        else run_share(&shares[w]);
+    }
+    if (shares != &one) { free(shares); free(tids); free(started); }
+}
+
 /* The arguments every kernel shares, in one struct passed by pointer (all per-trial arrays have the
  * trial dimension K first; the layout is the same for both precisions: pointers and int64s):
  *   theta       [K, 2] degrees; body_x [K]; env_steps [K] (in place)
@@ -330,81 +373,6 @@ typedef struct {
     curve_acc[i] = acc.cacc; log_acc[i] = acc.lacc;
 #define TRIAL_END TRIAL_STATE_END obs_write(p, o, cell, x0, x1);
 
-#ifndef SIMD_ONLY /* the scalar kernels and the layout export: only in the full build of each precision */
-/* SGA (Figure 8) with the paper's Bernoulli policy.
- *   W, D        [K, obs_dim, 2]  weights and traces (in place)
- *   reward_mean [K] running baseline (used if p->running_baseline); reward_count: earlier steps
- * With cells and p->hist = m > 1 the observation is m one-hot blocks, newest first (a history
- * window, envs.history.HistoryWindow); the logits add one weight row per block. */
-void FN(sga_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *W, real *D,
-                         real *reward_mean, int64_t reward_count, COMMON_ARGS) {
-    COMMON_UNPACK
-    const int64_t X = p->obs_dim, k = p->k, m = p->hist > 0 ? p->hist : 1, X0 = X / m;
-#pragma omp parallel num_threads(nthreads) if (nthreads > 1 && K >= 32)
-    {
-        FTZ_ENTER(p)
-#pragma omp for schedule(static)
-        for (int64_t i = 0; i < K; ++i) {
-            TRIAL_BEGIN
-            const double lr_i = common->hp_lr[i], gamma_i = common->hp_gamma[i];  /* trial i's settings */
-            const real gamma = (real)gamma_i, scale = (real)(lr_i * (1.0 - gamma_i)), b = (real)common->hp_baseline[i];
-            real *w = W + i * X * 2, *d = D + i * X * 2;
-            real mean = reward_mean[i];
-            int64_t row[MAX_HIST];  /* cells: the weight row of each block, s * X0 + cell_s */
-            if (k > 0) {
-                for (int64_t h = 0; h < m; ++h) {
-                    row[h] = h * X0;
-                    for (int64_t c = 0; c < X0; ++c) if (o[h * X0 + c] > (real)0.5) { row[h] = h * X0 + c; break; }
-                }
-            }
-            for (int64_t t = 0; t < n; ++t) {
-                STEP_DRAWS
-                /* policy: f_j = sigmoid(sum_i x_i w_ij), y_j = [u_j < f_j] */
-                real l0, l1;
-                if (k > 0) {
-                    l0 = w[2 * row[0]]; l1 = w[2 * row[0] + 1];
-                    for (int64_t h = 1; h < m; ++h) { l0 += w[2 * row[h]]; l1 += w[2 * row[h] + 1]; }
-                } else { l0 = x0 * w[0] + x1 * w[2] + w[4]; l1 = x0 * w[1] + x1 * w[3] + w[5]; }
-                real f0 = (real)1 / ((real)1 + EXP(-l0));
-                real f1 = (real)1 / ((real)1 + EXP(-l1));
-                real pu0 = DRAW(0), pu1 = DRAW(1);
-                real y0 = pu0 < f0 ? (real)1 : (real)0, y1 = pu1 < f1 ? (real)1 : (real)0;
-                real mu0 = DRAW(2), mu1 = DRAW(3);
-                real r = crawler_move(p, &pose, &t1, &t2, &bx, y0, y1, mu0, mu1);
-                /* update: W += lr (1 - gamma) (r - b) D */
-                real base = b;
-                if (p->running_baseline) {
-                    base = mean;
-                    mean += (r - mean) * (real)(1.0 / (double)(reward_count + t + 1));
-                }
-                real c = scale * (r - base);
-                /* D = gamma D + e with e_ij = x_i (y_j - f_j), then W += c D */
-                real e0 = y0 - f0, e1 = y1 - f1;
-                if (k > 0) {
-                    for (int64_t q = 0; q < 2 * X; ++q) { d[q] *= gamma; }
-                    for (int64_t h = 0; h < m; ++h) { d[2 * row[h]] += e0; d[2 * row[h] + 1] += e1; }
-                    for (int64_t q = 0; q < 2 * X; ++q) { w[q] += c * d[q]; }
-                } else {
-                    real e[6] = {x0 * e0, x0 * e1, x1 * e0, x1 * e1, e0, e1};
-                    for (int64_t q = 0; q < 6; ++q) { d[q] = d[q] * gamma + e[q]; w[q] += c * d[q]; }
-                }
-                RECORD(r)
-                OBSERVE_NEXT
-                if (k > 0) {  /* the window moves: block s takes block s - 1's cell */
-                    for (int64_t h = m - 1; h > 0; --h) row[h] = row[h - 1] + X0;
-                    row[0] = cell;
-                }
-            }
-            reward_mean[i] = mean;
-            TRIAL_STATE_END
-            if (k > 0) { memset(o, 0, sizeof(real) * X); for (int64_t h = 0; h < m; ++h) o[row[h]] = 1; }
-            else obs_write(p, o, cell, x0, x1);
-        }
-        FTZ_LEAVE()
-    }
-}
-
-#endif /* SIMD_ONLY */
 
 /* ------------------------------------------------------------------------------------------------
  * The SIMD SGA kernel: LANES trials side by side, one per lane of GCC / clang vector types.
@@ -412,21 +380,21 @@ void FN(sga_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
  * The trials are independent, so a group of LANES trials runs the same straight-line code with
  * each trial in its own lane (structure of arrays): the per-trial state is held in vectors, the
  * weights and traces of the group are copied into lane-interleaved buffers [2X][LANES] for the
- * call and back at its end. Every lane computes what sga_crawler_run computes for its trial, with
- * the same operations in the same order, except exp, log, sin and cos (vector polynomials below,
- * within a few units in the last place of libm's) and the square root (IEEE, as libm's). Branches
- * on data become selects: the contact test of the substeps, the clamps, the policy's comparison;
- * where a group needs the substep geometry (some lane may touch the ground) all lanes compute it
- * and a lane that cannot touch keeps the reward 0, as the scalar kernel's early exit does.
+ * call and back at its end. Every lane computes the crawler step of crawler_move and
+ * crawler_observe (the scalar helpers of the Q-learning and JSJ kernels) with the same operations
+ * in the same order, except exp, log, sin and cos (vector polynomials below, within a few units in
+ * the last place of libm's) and the square root (IEEE, as libm's). Branches on data become
+ * selects: the contact test of the substeps, the clamps, the policy's comparison; where a group
+ * needs the substep geometry (some lane may touch the ground) all lanes compute it and a lane that
+ * cannot touch keeps the reward 0, as displacement's early exit does.
  *
  * A lane's numbers depend on its own trial only: lane arithmetic never mixes lanes; the polar
  * method's rejection loop advances only the lanes still drawing; a group whose last lanes lie
  * past K fills them with a copy of its first trial and never writes them back. So a trial gets
  * the same bits whatever K is, whichever group or lane it lands in, and whatever the lane count
  * and instruction set (with -ffp-contract=off nothing is fused): trials 0..49 of K = 100 equal
- * K = 50 (tests/test_fast_simd.py). The random streams are those of the scalar kernel (same
- * xoshiro256++ states, same order of draws, the same uniforms bit for bit); its normals differ
- * from the scalar kernel's only through log.
+ * K = 50 (tests/test_fast_simd.py). The random streams are next_u64's (the same xoshiro256++
+ * states and uniforms as the Q-learning and JSJ kernels draw).
  * ------------------------------------------------------------------------------------------------ */
 #if defined(__GNUC__)
 #define HAVE_SIMD 1
@@ -630,13 +598,30 @@ static inline void vpose_at(vr t1, vr t2, vr *c1, vr *s1, vr *c12, vr *s12) {
     vsincos((t1 + t2) * DEG, s12, c12);
 }
 
-/* The SGA kernel (as sga_crawler_run) on groups of LANES trials, spread over threads. Returns 0,
- * or -1 where the lane buffers could not be allocated (before anything is changed). */
-int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *W, real *D,
-                                 real *reward_mean, int64_t reward_count, COMMON_ARGS) {
+/* SGA (Figure 8) with the paper's Bernoulli policy, on groups of LANES trials spread over threads.
+ *   W, D        [K, obs_dim, 2]  weights and traces (in place)
+ *   reward_mean [K] running baseline (used if p->running_baseline); reward_count: earlier steps
+ * With cells and p->hist = m > 1 the observation is m one-hot blocks, newest first (a history
+ * window, envs.history.HistoryWindow); the logits add one weight row per block. Returns 0, or -1
+ * where the lane buffers could not be allocated (before anything is changed). */
+typedef struct {
+    const Params *p;
+    int64_t K, n;
+    real *W, *D, *reward_mean;
+    int64_t reward_count;
+    const Common *common;
+    vr *buffers;  /* each worker's lane buffers, weights and traces [2X][LANES] */
+} SgaJob;
+
+/* groups [g_begin, g_end) of LANES trials each, on worker `worker`'s lane buffers */
+static void sga_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker) {
+    const SgaJob *job = (const SgaJob *)arg;
+    const Params *p = job->p;
+    const int64_t K = job->K, n = job->n, reward_count = job->reward_count;
+    real *W = job->W, *D = job->D, *reward_mean = job->reward_mean;
+    const Common *common = job->common;
     COMMON_UNPACK
     const int64_t X = p->obs_dim, k = p->k, m = p->hist > 0 ? p->hist : 1, X0 = X / m, Q2 = 2 * X;
-    const int64_t G = (K + LANES - 1) / LANES;
     const double *hp_lr = common->hp_lr, *hp_gamma = common->hp_gamma, *hp_baseline = common->hp_baseline;
     const int running = p->running_baseline != 0;
     const int64_t S = p->substeps;
@@ -645,29 +630,18 @@ int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t 
     const real mlow = (real)p->motor_low, mspan = (real)(p->motor_high - p->motor_low);
     const real lo1 = (real)p->lo1, hi1 = (real)p->hi1, lo2 = (real)p->lo2, hi2 = (real)p->hi2;
     const real sd = (real)p->noise_std;
-    /* each thread's lane buffers, weights and traces [2X][LANES], allocated before anything changes */
-    const int parallel = nthreads > 1 && G >= 4;
-    const int64_t team = parallel ? nthreads : 1;
-    char *mem = (char *)malloc((size_t)team * (size_t)(2 * Q2) * sizeof(vr) + 64);
-    if (!mem) return -1;
-    vr *buffers = (vr *)(((uintptr_t)mem + 63) & ~(uintptr_t)63);  /* 64-byte aligned */
-#pragma omp parallel num_threads(nthreads) if (parallel)
-    {
-        FTZ_ENTER(p)
-#ifdef _OPENMP
-        vr *wl = buffers + (int64_t)omp_get_thread_num() * 2 * Q2, *dl = wl + Q2;
-#else
-        vr *wl = buffers, *dl = wl + Q2;
-#endif
-#pragma omp for schedule(static)
-        for (int64_t g = 0; g < G; ++g) {
+    vr *wl = job->buffers + worker * 2 * Q2, *dl = wl + Q2;
+        for (int64_t g = g_begin; g < g_end; ++g) {
             const int64_t i0 = g * LANES, nl = K - i0 < LANES ? K - i0 : LANES;
             int64_t idx[LANES];  /* each lane's trial; lanes past K copy the group's first */
             for (int l = 0; l < LANES; ++l) idx[l] = i0 + (l < nl ? l : 0);
-            vr t1, t2, bx, mean, gam, scale, b, x0 = VS(0), x1 = VS(0);
-            vd cacc, lacc;
+            /* filled lane by lane below (zeros first, so that no lane is ever read unset) */
+            vr t1 = VS(0), t2 = VS(0), bx = VS(0), mean = VS(0), gam = VS(0), scale = VS(0), b = VS(0), x0 = VS(0),
+               x1 = VS(0);
+            vd cacc = {0}, lacc = {0};
+            uint64_t words[4][LANES];  /* the lanes' xoshiro states, gathered here, then into s */
             vu s[4];
-            vi rows[MAX_HIST];
+            vi rows[MAX_HIST] = {{0}};
             for (int l = 0; l < LANES; ++l) {
                 const int64_t i = idx[l];
                 t1[l] = theta[2 * i]; t2[l] = theta[2 * i + 1]; bx[l] = body_x[i];
@@ -676,7 +650,7 @@ int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t 
                 scale[l] = (real)(hp_lr[i] * (1.0 - hp_gamma[i]));
                 b[l] = running ? (real)0 : (real)hp_baseline[i];
                 cacc[l] = curve_acc[i]; lacc[l] = log_acc[i];
-                for (int j = 0; j < 4; ++j) s[j][l] = rng[4 * i + j];
+                for (int j = 0; j < 4; ++j) words[j][l] = rng[4 * i + j];
                 const real *o = obs + i * X;
                 if (k > 0) {
                     for (int64_t h = 0; h < m; ++h) {
@@ -689,6 +663,7 @@ int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t 
                 const real *w = W + i * Q2, *d = D + i * Q2;
                 for (int64_t q = 0; q < Q2; ++q) { wl[q][l] = w[q]; dl[q][l] = d[q]; }
             }
+            memcpy(s, words, sizeof s);
             int64_t ccount = curve_count, nbin = 0;
             int valid = 0;  /* the pose below holds the current angles' trigonometry (all lanes) */
             vr c1 = VS(0), s1 = VS(0), c12 = VS(0), s12 = VS(0);
@@ -813,8 +788,18 @@ int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t 
                 else { o[0] = x0[l]; o[1] = x1[l]; o[2] = 1; }
             }
         }
-        FTZ_LEAVE()
-    }
+}
+
+int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *W, real *D,
+                                 real *reward_mean, int64_t reward_count, COMMON_ARGS) {
+    const int64_t G = (K + LANES - 1) / LANES, Q2 = 2 * p->obs_dim;
+    const int64_t team = team_size(nthreads, G, 4);
+    /* the lane buffers, allocated before anything changes */
+    char *mem = (char *)malloc((size_t)team * (size_t)(2 * Q2) * sizeof(vr) + 64);
+    if (!mem) return -1;
+    SgaJob job = {p, K, n, W, D, reward_mean, reward_count, common,
+                  (vr *)(((uintptr_t)mem + 63) & ~(uintptr_t)63)};  /* 64-byte aligned */
+    run_parallel(p, team, G, sga_groups, &job);
     free(mem);
     return 0;
 }
@@ -857,15 +842,19 @@ static inline real q_values(const real *tab, int64_t k, int64_t cell, real x0, r
 
 /* One-step Q-learning with Boltzmann exploration (section 4.2.2), tabular (cells: table [K, X, A]) or
  * linear (continuous: table [K, 3, A], Q(a, X) = sum_i x_i w_ia); step0 = learn calls so far. */
-void FN(q_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *table, int64_t step0,
-                       COMMON_ARGS) {
+typedef struct { const Params *p; int64_t K, n; real *table; int64_t step0; const Common *common; } QJob;
+
+static void q_trials(void *arg, int64_t i_begin, int64_t i_end, int64_t worker) {
+    const QJob *job = (const QJob *)arg;
+    const Params *p = job->p;
+    const int64_t K = job->K, n = job->n, step0 = job->step0;
+    real *table = job->table;
+    const Common *common = job->common;
+    (void)worker;
     COMMON_UNPACK
     const int64_t X = p->obs_dim, A = p->n_actions, k = p->k;
-#pragma omp parallel num_threads(nthreads) if (nthreads > 1 && K >= 32)
     {
-        FTZ_ENTER(p)
-#pragma omp for schedule(static)
-        for (int64_t i = 0; i < K; ++i) {
+        for (int64_t i = i_begin; i < i_end; ++i) {
             TRIAL_BEGIN
             const real alpha = (real)common->hp_q_alpha[i], qg = (real)common->hp_q_gamma[i];
             const double numerator = common->hp_temp_numerator[i];
@@ -892,8 +881,13 @@ void FN(q_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, 
             }
             TRIAL_END
         }
-        FTZ_LEAVE()
     }
+}
+
+void FN(q_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *table, int64_t step0,
+                       COMMON_ARGS) {
+    QJob job = {p, K, n, table, step0, common};
+    run_parallel(p, team_size(nthreads, K, 32), K, q_trials, &job);
 }
 
 /* One branch pair of JSJ's evaluation on N entries (section 4.2.3), visited entry j. */
@@ -908,16 +902,28 @@ static inline void jsj_evaluate(int64_t *kc, real *beta, real *est, int64_t N, i
 /* The JSJ method (section 4.2.3): Monte-Carlo evaluation of Q(X, a) and V(X), improvement at X_t.
  * Arrays [K, X, A] (k_xa int64, beta_xa, q, weights) and [K, X] (k_x int64, beta_x, v); reward_mean
  * [K]; step0 = learn calls so far. */
-void FN(jsj_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, int64_t *k_xa, int64_t *k_x,
-                         real *beta_xa, real *beta_x, real *q, real *v, real *weights, real *reward_mean,
-                         int64_t step0, COMMON_ARGS) {
+typedef struct {
+    const Params *p;
+    int64_t K, n;
+    int64_t *k_xa, *k_x;
+    real *beta_xa, *beta_x, *q, *v, *weights, *reward_mean;
+    int64_t step0;
+    const Common *common;
+} JsjJob;
+
+static void jsj_trials(void *arg, int64_t i_begin, int64_t i_end, int64_t worker) {
+    const JsjJob *job = (const JsjJob *)arg;
+    const Params *p = job->p;
+    const int64_t K = job->K, n = job->n, step0 = job->step0;
+    int64_t *k_xa = job->k_xa, *k_x = job->k_x;
+    real *beta_xa = job->beta_xa, *beta_x = job->beta_x, *q = job->q, *v = job->v, *weights = job->weights;
+    real *reward_mean = job->reward_mean;
+    const Common *common = job->common;
+    (void)worker;
     COMMON_UNPACK
     const int64_t X = p->obs_dim, A = p->n_actions;
-#pragma omp parallel num_threads(nthreads) if (nthreads > 1 && K >= 32)
     {
-        FTZ_ENTER(p)
-#pragma omp for schedule(static)
-        for (int64_t i = 0; i < K; ++i) {
+        for (int64_t i = i_begin; i < i_end; ++i) {
             TRIAL_BEGIN
             const real g = (real)common->hp_gamma_t[i], inc = (real)common->hp_increment[i];
             int64_t *kxa = k_xa + i * X * A, *kx = k_x + i * X;
@@ -949,15 +955,21 @@ void FN(jsj_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
             reward_mean[i] = mean;
             TRIAL_END
         }
-        FTZ_LEAVE()
     }
 }
 
-/* The layouts of Params and Common, exported so that torchsga/fast/engine.py checks its ctypes
- * mirrors (_Params, _Common) against the compiled kernel when it loads it: each field's name, offset
- * and size, in declaration order. A field added to a struct but not to its list below stops the
- * compile (the listed sizes must add up to the struct's size: these structs hold only 8-byte
- * members, so they have no padding). */
+void FN(jsj_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, int64_t *k_xa, int64_t *k_x,
+                         real *beta_xa, real *beta_x, real *q, real *v, real *weights, real *reward_mean,
+                         int64_t step0, COMMON_ARGS) {
+    JsjJob job = {p, K, n, k_xa, k_x, beta_xa, beta_x, q, v, weights, reward_mean, step0, common};
+    run_parallel(p, team_size(nthreads, K, 32), K, jsj_trials, &job);
+}
+
+/* The layouts of Params and Common, exported so that torchsga/fast/engine.py builds its ctypes
+ * structs from them when it loads the kernel: each field's name, offset, size and kind ('f' a
+ * floating number, 'i' an integer, 'p' a pointer), in declaration order. A field added to a struct
+ * but not to its list below stops the compile (the listed sizes must add up to the struct's size:
+ * these structs hold only 8-byte members, so they have no padding). */
 #include <stddef.h>
 
 #define PARAMS_FIELDS(F)                                                                    \
@@ -974,18 +986,20 @@ void FN(jsj_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
     F(Common, hp_gamma) F(Common, hp_baseline) F(Common, hp_q_alpha) F(Common, hp_q_gamma)  \
     F(Common, hp_temp_numerator) F(Common, hp_gamma_t) F(Common, hp_increment)
 
-typedef struct { const char *name; int64_t offset, size; } FieldLayout;
+typedef struct { const char *name; int64_t offset, size, kind; } FieldLayout;
+/* GCC's and clang's type classes: 5 a pointer, 8 a real number (anything else here is an integer) */
+#define FIELD_KIND(S, f) (__builtin_classify_type(((S *)0)->f) == 5 ? 'p' : __builtin_classify_type(((S *)0)->f) == 8 ? 'f' : 'i')
 #define FIELD_SIZE(S, f) + sizeof(((S *)0)->f)
-#define FIELD_LAYOUT(S, f) {#f, (int64_t)offsetof(S, f), (int64_t)sizeof(((S *)0)->f)},
+#define FIELD_LAYOUT(S, f) {#f, (int64_t)offsetof(S, f), (int64_t)sizeof(((S *)0)->f), FIELD_KIND(S, f)},
 typedef char params_fields_cover_params[(0 PARAMS_FIELDS(FIELD_SIZE)) == sizeof(Params) ? 1 : -1];
 typedef char common_fields_cover_common[(0 COMMON_FIELDS(FIELD_SIZE)) == sizeof(Common) ? 1 : -1];
 static const FieldLayout params_layout[] = {PARAMS_FIELDS(FIELD_LAYOUT)};
 static const FieldLayout common_layout[] = {COMMON_FIELDS(FIELD_LAYOUT)};
 
 /* struct_name "Params" or "Common": writes its sizeof to *size and the first cap fields' names,
- * offsets and sizes; returns the number of fields (-1 for another name). */
+ * offsets, sizes and kinds; returns the number of fields (-1 for another name). */
 int64_t FN(torchsga_struct_layout)(const char *struct_name, int64_t *size, const char **names, int64_t *offsets,
-                                   int64_t *sizes, int64_t cap) {
+                                   int64_t *sizes, int64_t *kinds, int64_t cap) {
     const FieldLayout *fields;
     int64_t n;
     if (strcmp(struct_name, "Params") == 0) {
@@ -996,9 +1010,17 @@ int64_t FN(torchsga_struct_layout)(const char *struct_name, int64_t *size, const
         return -1;
     }
     for (int64_t j = 0; j < n && j < cap; ++j) {
-        names[j] = fields[j].name; offsets[j] = fields[j].offset; sizes[j] = fields[j].size;
+        names[j] = fields[j].name; offsets[j] = fields[j].offset; sizes[j] = fields[j].size; kinds[j] = fields[j].kind;
     }
     return n;
 }
+
+#if REAL_BITS == 64 /* once per library: what it was built from and with */
+#ifndef TORCHSGA_BUILD_KEY
+#define TORCHSGA_BUILD_KEY "unkeyed"
+#endif
+/* the key of the source and flags the library was built from (torchsga/fast/_build.py's build_key) */
+const char *torchsga_build_key(void) { return TORCHSGA_BUILD_KEY; }
+#endif
 
 #endif /* SIMD_ONLY */
