@@ -437,9 +437,9 @@ def check_rng_state(rng: Any, n_trials: int, name: str = "rng") -> None:
     if rng.dtype != torch.int64 or rng.shape != (n_trials, 4) or rng.device.type != "cpu":
         raise ValueError(f"Invalid {name}: a {rng.dtype} tensor of shape {tuple(rng.shape)} on {rng.device}, "
                          f"expected int64 [{n_trials}, 4] on the CPU (the fast path's rng state for {n_trials} trials)")
-    zero = (rng == 0).all(dim=1)
-    if bool(zero.any()):
-        rows = zero.nonzero().flatten().tolist()
+    zero = (rng.numpy() == 0).all(axis=1)  # NumPy: no trip through torch's thread pool on every call
+    if zero.any():
+        rows = np.flatnonzero(zero).tolist()
         shown = ", ".join(map(str, rows[:5])) + (", ..." if len(rows) > 5 else "")
         raise ValueError(f"Invalid {name}: the xoshiro256++ state of trial(s) {shown} is all zero, a state the "
                          "generator never leaves (a damaged or crafted checkpoint); expected at least one nonzero "
