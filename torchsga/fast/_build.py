@@ -143,13 +143,27 @@ def _key_of(lib: ctypes.CDLL) -> str | None:
     return fn().decode()
 
 
+def _install_folders() -> list[Path]:
+    """Where ``pip install`` put the library: this package (``pip install -e .``, or an installed
+    copy), and the installed distribution's copy of it, which a script run from a source checkout
+    after ``pip install .`` does not import (the checkout comes first on ``sys.path``)."""
+    from importlib.metadata import distributions
+
+    folders = [Path(__file__).parent]
+    for dist in distributions(name="torchsga"):  # every one on sys.path (a checkout's egg-info among them)
+        folder = Path(str(dist.locate_file("torchsga/fast")))
+        if folder.is_dir() and all(folder.resolve() != f.resolve() for f in folders):
+            folders.append(folder)
+    return folders
+
+
 def installed_library(folder: Path | None = None) -> tuple[ctypes.CDLL | None, str]:
-    """The library ``pip install`` built into ``folder`` (default: this package), if it was built
-    from this source with these flags: ``(library, "")``, else ``(None, why not)``."""
-    folder = Path(__file__).parent if folder is None else Path(folder)
-    found = sorted(p for p in folder.glob(LIBRARY + "*") if p.suffix in (".so", ".dylib", ".pyd"))
+    """The library ``pip install`` built into ``folder`` (default: :func:`_install_folders`), if it
+    was built from this source with these flags: ``(library, "")``, else ``(None, why not)``."""
+    folders = _install_folders() if folder is None else [Path(folder)]
+    found = sorted(p for f in folders for p in f.glob(LIBRARY + "*") if p.suffix in (".so", ".dylib", ".pyd"))
     if not found:
-        return None, f"no {LIBRARY} library built at install time in {folder}"
+        return None, f"no {LIBRARY} library built at install time in {' or '.join(map(str, folders))}"
     reasons = []
     for path in found:
         try:
