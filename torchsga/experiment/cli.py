@@ -111,8 +111,8 @@ def _help_values(argv: list[str]) -> tuple[Config, dict[str, Any]] | None:
         return None
 
 
-#: the options that are not Config fields
-_RESERVED = frozenset({"config", "experiment", "out", "workers", "peer_seeds", "peer_budgets", "peer_cache"})
+#: the options that are not Config fields, and ``preset`` (the preset values parse_config took)
+_RESERVED = frozenset({"config", "experiment", "out", "workers", "peer_seeds", "peer_budgets", "peer_cache", "preset"})
 
 
 def parse_config(argv: list[str] | None = None) -> tuple[Config, argparse.Namespace]:
