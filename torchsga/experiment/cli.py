@@ -111,7 +111,7 @@ def _help_values(argv: list[str]) -> tuple[Config, dict[str, Any]] | None:
         return None
 
 
-#: the options that are not Config fields (and `preset`, the preset values parse_config notes on the namespace)
+#: the options that are not Config fields, and ``preset`` (the preset values parse_config took)
 _RESERVED = frozenset({"config", "experiment", "out", "workers", "peer_seeds", "peer_budgets", "peer_cache", "preset"})
 
 
