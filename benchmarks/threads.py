@@ -10,6 +10,7 @@ the two). The settings alternate within a round, ``--rounds`` rounds; a figure i
 rounds. Run:
 
     python benchmarks/threads.py
+    python benchmarks/threads.py --tree /path/to/other/checkout   # the same jobs on another tree
 """
 
 from __future__ import annotations
@@ -29,12 +30,13 @@ JOBS = {"CartPole-v1 --steps 10000": ["--env", "CartPole-v1", "--steps", "10000"
 SETTINGS = {"default": [], "--threads 1": ["--threads", "1"], "--threads 2": ["--threads", "2"]}
 
 
-def loop_times(args: list[str], copies: int) -> list[float]:
-    """Start ``copies`` train.py processes with ``args`` at once; their loop times (s)."""
+def loop_times(tree: Path, args: list[str], copies: int) -> list[float]:
+    """Start ``copies`` train.py processes of ``tree`` with ``args`` at once; their loop times (s)."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
     with tempfile.TemporaryDirectory() as logdir:
-        procs = [subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args, "--logdir", logdir, "--run-name",
+        procs = [subprocess.Popen([sys.executable, str(tree / "train.py"), *args, "--logdir", logdir, "--run-name",
                                    f"r{i}", "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                  text=True, cwd=ROOT) for i in range(copies)]
+                                  text=True, cwd=tree, env=env) for i in range(copies)]
         outs = [p.communicate() for p in procs]
     times = []
     for p, (out, err) in zip(procs, outs):
@@ -48,7 +50,9 @@ def loop_times(args: list[str], copies: int) -> list[float]:
 def main() -> None:
     p = argparse.ArgumentParser(description="loop time of train.py with the default and explicit --threads")
     p.add_argument("--rounds", type=int, default=2)
+    p.add_argument("--tree", type=Path, default=ROOT, help="the checkout whose train.py runs (default: this one)")
     a = p.parse_args()
+    print(f"tree: {a.tree.resolve()}")
     print(f"{os.cpu_count()} CPUs; load average (1, 5, 15 min) at start: " + ", ".join(f"{x:.2f}" for x in os.getloadavg()))
     print(f"loop time (s), median of {a.rounds} rounds; two at once: the slower run\n")
     header = f"{'job':<28} {'runs':>5} " + " ".join(f"{s:>12}" for s in SETTINGS) + f" {'default/best':>13}"
@@ -59,7 +63,7 @@ def main() -> None:
             got: dict[str, list[float]] = {s: [] for s in SETTINGS}
             for _ in range(a.rounds):
                 for setting, extra in SETTINGS.items():
-                    got[setting].append(max(loop_times([*args, *extra], copies)))
+                    got[setting].append(max(loop_times(a.tree.resolve(), [*args, *extra], copies)))
             med = {s: statistics.median(v) for s, v in got.items()}
             best = min(med[s] for s in SETTINGS if s != "default")
             print(f"{job:<28} {copies:>5} " + " ".join(f"{med[s]:>12.2f}" for s in SETTINGS)
