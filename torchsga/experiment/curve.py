@@ -218,7 +218,8 @@ class ScalarHistory:
         # a history saved before records could lack tags: every tag of every record
         present = state.get("present", torch.ones(values.shape, dtype=torch.bool))
         if not isinstance(present, Tensor) or present.dtype != torch.bool or present.shape != values.shape:
-            got = f"a {present.dtype} tensor of shape {tuple(present.shape)}" if isinstance(present, Tensor) else repr(present)
+            got = (f"a {present.dtype} tensor of shape {tuple(present.shape)}" if isinstance(present, Tensor)
+                   else repr(present))
             raise ValueError(f"Invalid history state: present is {got:.100}, expected a bool tensor of the values' "
                              f"shape {tuple(values.shape)}")
         while self.max_records is not None and values.shape[0] > self.max_records:

@@ -176,7 +176,7 @@ class Runner:
 
             try:
                 self.engine = fused_engine(self.env, self.learner, threads=config.run.threads or None)
-                self.path, self.path_note = "fused", "C kernel" + (" + OpenMP" if self.engine.openmp else "")
+                self.path, self.path_note = "fused", "C kernel"
             except NotApplicable as e:
                 self.path_note = f"fast path not used: {e}"
                 warnings.warn(f"torchsga: {self.path_note}; running the general path", stacklevel=3)
@@ -594,16 +594,15 @@ def _loop(config: Config, runner: Runner, history: ScalarHistory, run_dir: Path 
         if not resumed:
             logger.config(config.flat(), final_tags)
     ckpt_path = run_dir / "checkpoint.pt" if run_dir is not None else None
-    # the records' scalars wait here until the loop goes back into the steps; then they are written at
-    # once, waiting for the logger's thread (which computes each event's CRC in Python, holding the
-    # GIL): a thread left to write them meanwhile would take the GIL from the steps' own Python code
+    # the records' scalars wait here until the loop goes back into the steps; then they are queued at
+    # once, and the logger's thread (which computes each event's CRC in Python) writes them while the
+    # steps run in C without the GIL; a checkpoint flushes the queue before it is saved
     pending: list[tuple[int, dict[str, float]]] = []
 
     def emit() -> None:
         if logger is not None and pending:
             for at, rec in pending:
                 logger.scalars(at, rec)
-            logger.flush()
         pending.clear()
 
     def checkpoint() -> None:

@@ -272,8 +272,6 @@ class _FusedCrawler:
             self.lanes = 1
         self._fn.argtypes = _ARGTYPES[self.kind]
         self._fn.restype = _I if self.kind == "sga" else None
-        #: whether the kernel runs on an OpenMP runtime: never (it starts and joins its own threads)
-        self.openmp = False
         self.env, self.learner = env, learner
         self.threads = threads
         self.flush_denormals = flush_denormals
