@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from envs.protocol import TensorEnv
+from envs.protocol import TensorEnv, missing_members, protocol_problems
 
 __all__ = ["check_env", "random_actions"]
 
@@ -60,13 +60,11 @@ def check_env(make_env: Callable[[int, int], TensorEnv], *, num_envs: int = 3, s
     """
     rng_before = torch.get_rng_state()
     env = make_env(num_envs, 0)
+    missing = missing_members(env)
+    assert not missing, f"the env lacks {', '.join(missing)}"
+    problems = protocol_problems(env, num_envs)
+    assert not problems, "; ".join(problems)
     N = env.num_envs
-    assert isinstance(N, int) and N == num_envs, f"num_envs is {N!r}, expected {num_envs}"
-    assert isinstance(env.obs_dim, int) and env.obs_dim >= 1, f"obs_dim is {env.obs_dim!r}"
-    discrete, continuous = env.num_actions is not None, env.action_dim is not None
-    assert discrete != continuous, "exactly one of num_actions and action_dim must be set"
-    assert isinstance(env.dtype, torch.dtype) and env.dtype.is_floating_point, f"dtype is {env.dtype!r}"
-    assert isinstance(env.device, torch.device), f"device is {env.device!r}"
     obs, info = env.reset(seed=0)
     _check_obs("reset", obs, env)
     assert isinstance(info, dict), "reset must return (obs, info) with info a dict"

@@ -56,7 +56,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["TensorEnv", "next_obs_seen"]
+__all__ = ["TensorEnv", "next_obs_seen", "missing_members", "protocol_problems"]
 
 StepResult = tuple[Tensor, Tensor, Tensor, Tensor, dict[str, Any]]
 
@@ -117,3 +117,33 @@ def next_obs_seen(obs: Tensor, terminated: Tensor, truncated: Tensor, info: dict
     if final is None:
         return obs
     return torch.where((terminated | truncated)[:, None], final, obs)
+
+
+#: what the run loop reads of an env: its attributes, then its methods
+_ATTRIBUTES = ("num_envs", "obs_dim", "num_actions", "action_dim", "device", "dtype")
+_METHODS = ("reset", "step", "state_dict", "load_state_dict", "close")
+
+
+def missing_members(env: Any) -> list[str]:
+    """The protocol's attributes and methods that ``env`` lacks (empty when it has them all)."""
+    return [m for m in (*_ATTRIBUTES, *_METHODS) if not hasattr(env, m)]
+
+
+def protocol_problems(env: Any, num_envs: int) -> list[str]:
+    """What keeps ``env`` (built for ``num_envs`` envs, with every member: :func:`missing_members`)
+    from following the protocol on its face, before any step: methods that are not callable,
+    ``num_envs`` not the one asked for, ``obs_dim`` not an int >= 1, not exactly one of
+    ``num_actions`` and ``action_dim``, a dtype that is not floating, a device that is not a
+    ``torch.device``. Empty when there is nothing."""
+    problems = [f"{m} is not callable" for m in _METHODS if not callable(getattr(env, m))]
+    if not isinstance(env.num_envs, int) or isinstance(env.num_envs, bool) or env.num_envs != num_envs:
+        problems.append(f"num_envs is {env.num_envs!r}, not the {num_envs} asked for")
+    if not isinstance(env.obs_dim, int) or isinstance(env.obs_dim, bool) or env.obs_dim < 1:
+        problems.append(f"obs_dim is {env.obs_dim!r}, not an int >= 1")
+    if (env.num_actions is None) == (env.action_dim is None):
+        problems.append("exactly one of num_actions and action_dim must be set")
+    if not isinstance(env.dtype, torch.dtype) or not env.dtype.is_floating_point:
+        problems.append(f"dtype is {env.dtype!r}, not a floating torch dtype")
+    if not isinstance(env.device, torch.device):
+        problems.append(f"device is {env.device!r}, not a torch.device")
+    return problems

@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from envs.protocol import TensorEnv
+from envs.protocol import TensorEnv, missing_members, protocol_problems
 
 __all__ = ["EnvSpec", "register", "make", "spec", "registered_ids", "is_gymnasium_id"]
 
@@ -143,29 +143,17 @@ def make(env_id: str, num_envs: int = 1, *, seed: int | None = None, device: tor
     return _checked(s, s.entry_point(num_envs=num_envs, seed=seed, **extra, **{**s.kwargs, **kwargs}), num_envs)
 
 
-#: what the run loop reads of an env (envs.protocol); envs.checker.check_env tests the behaviour too
-_MEMBERS = ("num_envs", "obs_dim", "num_actions", "action_dim", "device", "dtype", "reset", "step", "state_dict",
-            "load_state_dict", "close")
-
-
 def _checked(s: EnvSpec, env: Any, num_envs: int) -> TensorEnv:
-    """``env`` as the entry point of ``s`` returned it, if it has the protocol's members and sizes;
-    else a TypeError naming the entry point and what is missing."""
+    """``env`` as the entry point of ``s`` returned it, if it follows the protocol on its face
+    (:func:`envs.protocol.missing_members`, :func:`envs.protocol.protocol_problems`;
+    envs.checker.check_env tests the behaviour too); else a TypeError naming the entry point and
+    what is wrong."""
     where = f"the entry point of env {s.id!r} ({getattr(s.entry_point, '__qualname__', s.entry_point)!r})"
-    missing = [m for m in _MEMBERS if not hasattr(env, m)]
+    missing = missing_members(env)
     if missing:
         raise TypeError(f"Invalid env: {where} returned {type(env).__name__}, which lacks {', '.join(missing)} "
                         "(expected a tensor env following envs.protocol.TensorEnv)")
-    calls = [m for m in ("reset", "step", "state_dict", "load_state_dict", "close") if not callable(getattr(env, m))]
-    problems = [f"{m} is not callable" for m in calls]
-    if env.num_envs != num_envs or isinstance(env.num_envs, bool):
-        problems.append(f"num_envs is {env.num_envs!r}, not the {num_envs} asked for")
-    if not isinstance(env.obs_dim, int) or isinstance(env.obs_dim, bool) or env.obs_dim < 1:
-        problems.append(f"obs_dim is {env.obs_dim!r}, not an int >= 1")
-    if (env.num_actions is None) == (env.action_dim is None):
-        problems.append("exactly one of num_actions and action_dim must be set")
-    if not isinstance(env.dtype, torch.dtype) or not env.dtype.is_floating_point:
-        problems.append(f"dtype is {env.dtype!r}, not a floating torch dtype")
+    problems = protocol_problems(env, num_envs)
     if problems:
         raise TypeError(f"Invalid env: {where} returned a {type(env).__name__} whose {'; '.join(problems)} "
                         "(expected a tensor env following envs.protocol.TensorEnv)")
