@@ -244,7 +244,7 @@ def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespac
             return 130
         print(f"report: {result['path']}")
         return 0
-    from torchsga.experiment.runner import RunDiverged, RunInterrupted, run
+    from torchsga.experiment.runner import RunDiverged, RunInterrupted, run, step_size
     from torchsga.optim import NonFiniteRewardError
 
     try:
@@ -270,15 +270,10 @@ def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespac
         return 2
     except NonFiniteRewardError:
         print(f"{parser.prog}: error: the run diverged: a reward is NaN or infinite (the policy's weights or actions "
-              f"overflowed); lower {_step_size(config)}", file=sys.stderr)
+              f"overflowed); lower {step_size(config)}", file=sys.stderr)
         return 2
     if group is None or group.primary:
         print(result.summary() + ("" if group is None else f" | {group.world} processes ({group.backend})"))
     return 0
 
 
-def _step_size(config: Config) -> str:
-    """The flag of the learner's step size, with its value: what to lower when a run diverges."""
-    flag, value = {"sga": ("lr", config.sga.lr), "q": ("q-alpha", config.q.alpha),
-                   "jsj": ("jsj-increment", config.jsj.increment)}[config.run.learner]
-    return f"--{flag} (now {value:g})"

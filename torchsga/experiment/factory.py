@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import ast
 import dataclasses
-import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,7 +18,7 @@ import numpy as np
 import torch
 
 from torchsga.experiment.config import Config, ConfigError, CrawlerConfig
-from torchsga.experiment.preflight import check_policy_memory
+from torchsga.experiment.preflight import check_policy_memory, usable_cpus
 from torchsga.learners import Learner
 
 __all__ = ["resolve_device", "make_env", "make_learner", "parse_kwargs", "seeds", "first_index", "rows", "Rows",
@@ -131,11 +130,7 @@ def default_threads(config: Config) -> int:
     Trials mode: one per :data:`ROWS_PER_THREAD` rows, at most the CPUs this process may run on."""
     if config.mode != "trials":
         return 1
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cpus = os.cpu_count() or 1
-    return max(1, min(cpus, rows(config).reported // ROWS_PER_THREAD))
+    return max(1, min(usable_cpus(), rows(config).reported // ROWS_PER_THREAD))
 
 
 def make_env(config: Config, device: torch.device, first: int | None = None, layout: Rows | None = None) -> Any:
