@@ -8,8 +8,6 @@ runs).
 """
 
 import importlib.util
-import os
-import shutil
 from pathlib import Path
 
 from setuptools import Extension, setup
@@ -43,9 +41,7 @@ class BuildKernel(build_ext):
     def copy_file(self, infile, outfile, *args, **kwargs):
         """The built library into the source tree (pip install -e) by an atomic rename, never by
         writing over the file a running process may have loaded."""
-        staged = f"{outfile}.{os.getpid()}.tmp"
-        shutil.copyfile(infile, staged)
-        os.replace(staged, outfile)
+        _kernel_build().place(Path(infile), Path(outfile))
         return outfile, True
 
 

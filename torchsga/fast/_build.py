@@ -31,7 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 from pathlib import Path
 
-__all__ = ["load", "cache_dir", "compile_library", "build_key", "installed_library"]
+__all__ = ["load", "cache_dir", "compile_library", "build_key", "installed_library", "place"]
 
 SOURCE = Path(__file__).with_name("sga_crawler.c")
 #: the library ``pip install`` builds into this package is named LIBRARY + the extension suffix
@@ -124,10 +124,22 @@ def _compile(cc: str, out: Path) -> None:
             objs = [o for o in pool.map(compile_one, jobs) if o is not None]
         tmp_out = Path(tmp) / out.name
         _run([cc, "-shared", "-pthread", *objs, "-o", str(tmp_out), "-lm"])
-        out.parent.mkdir(parents=True, exist_ok=True)
-        staged = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-        shutil.copyfile(tmp_out, staged)
+        place(tmp_out, out)
+
+
+def place(src: Path, out: Path) -> None:
+    """Copy ``src`` to ``out`` through a temporary file beside it and a rename: a process that has
+    loaded the old ``out``, or reads it meanwhile, never sees a half-written file; the temporary
+    file is removed if the copy fails."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staged = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    try:
+        shutil.copyfile(src, staged)
         os.replace(staged, out)
+    except BaseException:
+        staged.unlink(missing_ok=True)
+        raise
 
 
 def _open(path: Path) -> ctypes.CDLL:
