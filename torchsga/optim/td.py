@@ -475,10 +475,9 @@ def _normalized(z: Tensor, v: Tensor, step: int, d64: float | Tensor, beta2: flo
 
 def _l1(u: Tensor, lead: int | None) -> Tensor:
     """:math:`\\lVert u \\rVert_1` in float64: over the whole tensor, or per slice of its first dimension."""
-    a = u.abs().to(torch.float64)
     if lead is None:
-        return a.sum()
-    return a.reshape(a.shape[0], -1).sum(1) if a.ndim > 0 else a.expand(lead)
+        return torch.linalg.vector_norm(u, 1, dtype=torch.float64)
+    return torch.linalg.vector_norm(u.reshape(u.shape[0], -1), 1, dim=1, dtype=torch.float64)
 
 
 def _reset_(traces: list[Tensor], reset: bool | Tensor) -> None:

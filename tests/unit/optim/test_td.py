@@ -172,6 +172,23 @@ def test_the_bound_does_not_bind_by_hand():
     assert torch.allclose(w, t(0.025, -0.0125), atol=1e-15, rtol=0)
 
 
+def test_the_bound_per_environment_in_float32_by_hand():
+    x = torch.nn.Parameter(torch.zeros(4, 5))
+    opt = TDLambda([x], lr=1.0, kappa=2.0, num_envs=3)
+    delta = torch.tensor([1.0, -0.5, 0.0])
+    opt.step(delta=delta, grads=[torch.ones(3, 4, 5)])
+    # env n: ||z_n||_1 = 20, delta_bar = 1, M = 2 * 20 = 40: s_n = 1/40; w += mean_n(s_n delta_n) * 1
+    assert x.dtype == torch.float32 and opt.state[x]["trace"].shape == (3, 4, 5)
+    assert torch.allclose(x, torch.full((4, 5), (1.0 - 0.5) / 40 / 3), atol=1e-8, rtol=0)
+
+
+def test_grads_given_as_a_list_replace_p_grad():
+    w = param(0.0, 0.0)
+    w.grad = t(100.0, 100.0)  # not read
+    TDLambda([w], lr=0.5).step(delta=2.0, grads=[t(1.0, -1.0)])
+    assert torch.allclose(w, t(1.0, -1.0), atol=1e-15, rtol=0)
+
+
 def test_the_bound_keeps_a_huge_step_from_overshooting_the_target():
     """A linear value v = w.x fitted to a fixed target with lambda = 0: after a bounded step the TD
     error keeps its sign and shrinks; without the bound, lr = 100 overshoots by far."""
