@@ -67,8 +67,9 @@ class TDLambda(Optimizer):
             ``(name, parameter)`` pairs (``module.named_parameters()``: the per-environment
             gradients may then come as a dict by name), or of dicts defining parameter groups;
             every setting below but ``num_envs`` may differ per group.
-        lr: the step size :math:`\ge 0`; a number, or a ``[K]`` tensor for ``K`` agents stacked on
-            the first dimension of every parameter of the group (agent ``k`` uses ``lr[k]``).
+        lr: the step size :math:`\ge 0` (ObGD takes 1.0 with its bound); a number, or a ``[K]``
+            tensor for ``K`` agents stacked on the first dimension of every parameter of the group
+            (agent ``k`` uses ``lr[k]``).
         gamma: the discount :math:`\gamma \in [0, 1]`, a number or ``[K]``.
         lambda_: the trace parameter :math:`\lambda \in [0, 1]`, a number or ``[K]``; the trace
             decays by ``gamma * lambda_`` (formed in float64) at each step.
@@ -135,7 +136,7 @@ class TDLambda(Optimizer):
     def __init__(
         self,
         params: Iterable[Tensor] | Iterable[tuple[str, Tensor]] | Iterable[dict[str, Any]],
-        lr: PerAgent = 1.0,
+        lr: PerAgent = 0.01,
         gamma: PerAgent = 0.99,
         lambda_: PerAgent = 0.8,
         *,
@@ -491,7 +492,7 @@ def _reset_(traces: list[Tensor], reset: bool | Tensor) -> None:
 
 # --- checks --------------------------------------------------------------------------------------
 
-_DEFAULTS = dict(lr=1.0, gamma=0.99, lambda_=0.8, kappa=None, adaptive=False, beta2=0.999, eps=1e-8,
+_DEFAULTS = dict(lr=0.01, gamma=0.99, lambda_=0.8, kappa=None, adaptive=False, beta2=0.999, eps=1e-8,
                  allow_nonfinite=False)
 _PER_AGENT = ("lr", "gamma", "lambda_", "kappa")
 _STATE_KEYS = frozenset({"trace", "second_moment", "step"})
