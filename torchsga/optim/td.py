@@ -113,7 +113,10 @@ class TDLambda(Optimizer):
             w \leftarrow w + \mathrm{lr}\, \tfrac{1}{N} \textstyle\sum_n s_n\, \delta_n\, u_n
         \end{aligned}
 
-    ``[K]`` settings are refused with ``num_envs``.
+    ``valid`` (a bool ``[N]`` tensor) marks the environments whose step is their own: with
+    Gymnasium's next-step autoreset, the step after an episode ended only resets, and is
+    ``valid=False``: its gradient is not folded in and its TD error counts as 0 (0 in the mean over
+    environments; left out of the mean of :math:`v`). ``[K]`` settings are refused with ``num_envs``.
 
     Notes:
         * A parameter whose ``grad`` is ``None`` adds no gradient at that step; its trace still
@@ -218,7 +221,8 @@ class TDLambda(Optimizer):
 
     @torch.no_grad()
     def step(self, closure: Callable[[], Any] | None = None, *, delta: Delta | None = None,
-             reset: bool | Tensor = False, grads: Mapping[str, Tensor] | Sequence[Tensor | None] | None = None) -> Any:
+             reset: bool | Tensor = False, grads: Mapping[str, Tensor] | Sequence[Tensor | None] | None = None,
+             valid: Tensor | None = None) -> Any:
         """Fold the gradients into the traces and step the weights along them by ``delta``.
 
         Args:
@@ -230,6 +234,10 @@ class TDLambda(Optimizer):
             grads: the gradients to fold in, instead of ``p.grad``: a list in parameter order
                 (every group's parameters in turn) or a dict by parameter name; required with
                 ``num_envs``, each then ``[N, *p.shape]``.
+            valid: with ``num_envs``, a bool ``[N]`` tensor, ``False`` for an environment whose step is
+                not one of its own (Gymnasium's next-step autoreset: the step after an episode ended
+                only resets). Its gradient is not folded in and its TD error counts as 0 (so it adds
+                0 to the mean over environments, and stays out of the second moment's mean).
         """
         if closure is not None and not callable(closure):
             raise TypeError(f"TDLambda.step() takes the TD error as a keyword argument: write "
@@ -240,10 +248,10 @@ class TDLambda(Optimizer):
         if closure is not None:
             with torch.enable_grad():
                 loss = closure()
-        self._update(delta, reset, grads)
+        self._update(delta, reset, grads, valid)
         return loss
 
-    def _update(self, delta: Delta, reset: bool | Tensor, grads: Any) -> Tensor | None:
+    def _update(self, delta: Delta, reset: bool | Tensor, grads: Any, valid: Tensor | None) -> Tensor | None:
         # Check and gather everything first, so that a bad call changes no state.
         for gi, group in enumerate(self.param_groups):
             self._check_group(gi, group)
@@ -254,6 +262,7 @@ class TDLambda(Optimizer):
         agents = any(isinstance(group[a], Tensor) for group in self.param_groups for a in _PER_AGENT)
         lead = _check_lead(delta, params, self.num_envs, agents)
         reset = _check_reset(reset, lead)
+        valid = _check_valid(valid, self.num_envs)
         plans, at = [], 0
         for group in self.param_groups:
             ps = group["params"]
@@ -272,7 +281,7 @@ class TDLambda(Optimizer):
                 moments = [(s["second_moment"], s["step"]) for s in states]
             plans.append((group, ps, eligibilities[at:at + len(ps)], [s["trace"] for s in states], moments))
             at += len(ps)
-        return _step_groups(plans, delta, per_env=self.num_envs is not None, lead=lead, reset=reset)
+        return _step_groups(plans, delta, per_env=self.num_envs is not None, lead=lead, reset=reset, valid=valid)
 
     def _check_group(self, gi: int, group: dict[str, Any]) -> None:
         """Check group ``gi``'s settings when they changed since its last step (a scheduler, a
@@ -362,6 +371,7 @@ def td_lambda(
     beta2: float = 0.999,
     eps: float = 1e-8,
     reset: bool | Tensor = False,
+    valid: Tensor | None = None,
     allow_nonfinite: bool = False,
 ) -> Tensor | None:
     r"""Functional form of :class:`TDLambda` (one group): one in-place step on ``params`` and
@@ -374,7 +384,8 @@ def td_lambda(
     ``delta``. A ``None`` grad adds nothing. ``second_moments`` (tensors shaped like ``params``,
     from zeros) make it the adaptive variant, with ``step`` the number of this step (1 at the
     first; the bias correction is :math:`1 - \beta_2^{\,\mathrm{step}}`). ``reset``: as in
-    :meth:`TDLambda.step`, after the update.
+    :meth:`TDLambda.step`, after the update; ``valid`` (per-environment traces only): as in
+    :meth:`TDLambda.step`.
     """
     hyper = _check_hyperparameters(lr=lr, gamma=gamma, lambda_=lambda_, kappa=kappa, adaptive=second_moments is not None,
                                    beta2=beta2, eps=eps, allow_nonfinite=allow_nonfinite)
@@ -408,21 +419,26 @@ def td_lambda(
     agents = any(isinstance(hyper[a], Tensor) for a in _PER_AGENT)
     lead = _check_lead(delta, params, n, agents)
     reset = _check_reset(reset, lead)
+    valid = _check_valid(valid, n)
     with torch.no_grad():
-        return _step_groups([(hyper, params, grads, traces, moments)], delta, per_env=per_env, lead=lead, reset=reset)
+        return _step_groups([(hyper, params, grads, traces, moments)], delta, per_env=per_env, lead=lead, reset=reset,
+                            valid=valid)
 
 
 # --- the step, written once for the optimizer and the functional form ----------------------------
 
 
 def _step_groups(plans: list[Any], delta: Delta, *, per_env: bool, lead: int | None,
-                 reset: bool | Tensor) -> Tensor | None:
+                 reset: bool | Tensor, valid: Tensor | None = None) -> Tensor | None:
     """One step of every group: ``plans`` holds ``(settings, params, grads, traces, moments)`` with
     ``moments`` ``None`` or ``[(second_moment, step), ...]``. Phase one folds the gradients and
     forms the directions (and each bounded group's share of :math:`M`); phase two steps. ``lead``:
-    the number of agents (environments) along the first dimension, ``None`` for one agent."""
+    the number of agents (environments) along the first dimension, ``None`` for one agent. ``valid``:
+    a bool ``[N]`` tensor (per-environment traces); ``False`` adds no gradient and zeroes the TD error."""
     device = plans[0][1][0].device
     d64 = torch.as_tensor(delta, dtype=torch.float64, device=device) if isinstance(delta, Tensor) else float(delta)
+    if valid is not None:
+        d64 = torch.where(valid.to(device), d64, 0.0)
     bound: Tensor | None = None
     phases = []
     for group, params, grads, traces, moments in plans:
@@ -430,10 +446,10 @@ def _step_groups(plans: list[Any], delta: Delta, *, per_env: bool, lead: int | N
         for z, g in zip(traces, grads):
             z.mul_(per_agent(decay, z))
             if g is not None:
-                z.add_(g)
+                z.add_(g if valid is None else g * agent_view(valid.to(device=g.device, dtype=g.dtype), g))
         directions = list(traces)
         if moments is not None:
-            directions = [_normalized(z, v, step, d64, group["beta2"], group["eps"], per_env)
+            directions = [_normalized(z, v, step, d64, group["beta2"], group["eps"], per_env, valid)
                           for z, (v, step) in zip(traces, moments)]
         if group["kappa"] is not None:
             norm = sum(_l1(u, lead) for u in directions)  # float64: 0-d, or [K] / [N]
@@ -463,13 +479,15 @@ def _step_groups(plans: list[Any], delta: Delta, *, per_env: bool, lead: int | N
 
 
 def _normalized(z: Tensor, v: Tensor, step: int, d64: float | Tensor, beta2: float, eps: float,
-                per_env: bool) -> Tensor:
+                per_env: bool, valid: Tensor | None = None) -> Tensor:
     r""":math:`v \leftarrow \beta_2 v + (1-\beta_2)(\delta z)^2` (the mean over environments where
     ``per_env``), in place; returns :math:`z / (\sqrt{v / (1 - \beta_2^{step})} + \epsilon)`."""
     d = d64.to(z.dtype) if isinstance(d64, Tensor) else d64
     u = z * (agent_view(d, z) if isinstance(d, Tensor) else d)
     sq = u * u
-    v.mul_(beta2).add_(sq.mean(0) if per_env else sq, alpha=1.0 - beta2)
+    if per_env:  # the mean over the valid environments (their TD errors are 0 elsewhere)
+        sq = sq.mean(0) if valid is None else sq.sum(0) / valid.sum().clamp_min(1).to(device=sq.device, dtype=sq.dtype)
+    v.mul_(beta2).add_(sq, alpha=1.0 - beta2)
     denom = (v / (1.0 - beta2 ** step)).sqrt_().add_(eps)
     return z / denom
 
@@ -590,6 +608,17 @@ def _check_reset(reset: Any, lead: int | None) -> bool | Tensor:
                              f"True, False or a {want})")
         return reset
     return check_bool(reset, "reset")
+
+
+def _check_valid(valid: Any, num_envs: int | None) -> Tensor | None:
+    if valid is None:
+        return None
+    if num_envs is None:
+        raise ValueError("Invalid valid: masks of environments need per-environment traces (num_envs=N)")
+    if not isinstance(valid, Tensor) or valid.dtype != torch.bool or valid.shape != (num_envs,):
+        got = f"a {valid.dtype} tensor of shape {tuple(valid.shape)}" if isinstance(valid, Tensor) else repr(valid)
+        raise ValueError(f"Invalid valid value: {got} (expected None or a [{num_envs}] bool tensor)")
+    return valid
 
 
 def _check_td_state(state_dict: Any, groups: list[dict[str, Any]], num_envs: int | None) -> None:

@@ -249,6 +249,23 @@ def test_per_environment_traces_match_the_equations_and_resets_clear_one_env(ada
         assert torch.allclose(p, e, atol=1e-12, rtol=0)
 
 
+def test_an_invalid_environment_step_adds_no_gradient_and_no_td_error_by_hand():
+    w = torch.nn.Parameter(torch.zeros(2, dtype=F64))
+    opt = TDLambda([w], lr=0.5, gamma=1.0, lambda_=0.5, adaptive=True, beta2=0.5, num_envs=2)
+    opt.step(delta=t(1.0, 1.0), grads=[t(0.0, 0.0, 0.0, 0.0).view(2, 2)])  # empty traces, v stays 0
+    opt.state[w]["trace"].copy_(t(1.0, 2.0, 3.0, 4.0).view(2, 2))
+    opt.step(delta=t(2.0, 7.0), grads=[t(1.0, 1.0, 5.0, 5.0).view(2, 2)], valid=torch.tensor([True, False]))
+    # env 0: z = 0.5 [1, 2] + [1, 1] = [1.5, 2]; env 1: z = 0.5 [3, 4] (no gradient), delta 0
+    assert torch.allclose(opt.state[w]["trace"], t(1.5, 2.0, 1.5, 2.0).view(2, 2), atol=1e-15, rtol=0)
+    # v = 0.5 (delta_0 z_0)^2 over the one valid env = [4.5, 8]; v / (1 - 0.5^2) = [6, 32/3]
+    v = t(4.5, 8.0)
+    assert torch.allclose(opt.state[w]["second_moment"], v, atol=1e-15, rtol=0)
+    u = t(1.5, 2.0) / ((v / 0.75).sqrt() + 1e-8)
+    assert torch.allclose(w, 0.5 * (2.0 * u) / 2, atol=1e-15, rtol=0)  # the mean over N = 2 environments
+    with pytest.raises(ValueError, match=r"Invalid valid value: a torch.bool tensor of shape \(3,\)"):
+        opt.step(delta=t(1.0, 1.0), grads=[torch.zeros(2, 2, dtype=F64)], valid=torch.ones(3, dtype=torch.bool))
+
+
 def test_one_environment_is_the_single_environment_update_and_grads_by_name():
     g = torch.Generator().manual_seed(3)
     lin = torch.nn.Linear(3, 1).double()
