@@ -482,7 +482,7 @@ def _normalized(z: Tensor, v: Tensor, step: int, d64: float | Tensor, beta2: flo
                 per_env: bool, valid: Tensor | None = None) -> Tensor:
     r""":math:`v \leftarrow \beta_2 v + (1-\beta_2)(\delta z)^2` (the mean over environments where
     ``per_env``), in place; returns :math:`z / (\sqrt{v / (1 - \beta_2^{step})} + \epsilon)`."""
-    d = d64.to(z.dtype) if isinstance(d64, Tensor) else d64
+    d = d64.to(device=z.device, dtype=z.dtype) if isinstance(d64, Tensor) else d64
     u = z * (agent_view(d, z) if isinstance(d, Tensor) else d)
     sq = u * u
     if per_env:  # the mean over the valid environments (their TD errors are 0 elsewhere)
