@@ -108,12 +108,15 @@ class SGAOptimizer(Optimizer):
         * a tensor of shape ``[K]``: ``K`` independent agents stacked on the first dimension of
           every parameter (e.g. :class:`torchsga.policies.BernoulliPolicy` with ``n_agents=K``);
           agent ``k``'s slice of every parameter is scaled by ``reward[k]``;
-        * NumPy scalars count as numbers and NumPy arrays as tensors. Under ``torch.compile`` pass
+        * NumPy scalars (``np.float32(1.0)``) count as numbers, and NumPy arrays (0-d, or a
+          vector env's ``[K]`` rewards) as tensors of their dtype: the step is the one that
+          ``float(r)`` or ``torch.tensor(r)`` gives, to the bit. Under ``torch.compile`` pass
           tensors: a Python number is a constant of the graph, and a new value recompiles it.
 
     Refused steps (non-finite rewards, and the weights with ``check_weights``):
-        * A number reward is checked on the host: NaN, infinity or an integer too large for a
-          float raises :class:`NonFiniteRewardError` at once, before anything changes.
+        * A number reward, and a NumPy scalar or array (its values are on the host already), is
+          checked on the host: NaN, infinity or an integer too large for a float raises
+          :class:`NonFiniteRewardError` at once, before anything changes.
         * A tensor reward is checked on its device, without a host synchronization (no
           ``.item()``, no ``bool()``): a verdict flag (a 0-d bool tensor) is ANDed with "every
           entry is finite", and while it is ``False`` each step's advantage is 0 and the running
@@ -298,21 +301,23 @@ class SGAOptimizer(Optimizer):
         compiling = torch.compiler.is_compiling()
         if compiling and not isinstance(reward, Tensor):  # traced as a graph input: checked on the device
             reward = torch.as_tensor(reward, dtype=torch.float64)
+        on_host = True  # the reward's values are on the host: checked at once (a number, a NumPy array)
         if type(reward) is float:  # the common case, checked inline
             if check_reward and not math.isfinite(reward):
                 raise NonFiniteRewardError(f"Invalid reward value: {reward} is not finite; {_SKIP_HINT}")
         else:
+            on_host = not isinstance(reward, Tensor)
             reward = _check_reward(reward, check_finite=check_reward, on_host=False)
-        if not compiling and (self._unread >= _READ_EVERY or (self._unread and not isinstance(reward, Tensor))):
+        if not compiling and (self._unread >= _READ_EVERY or (self._unread and on_host)):
             self.check_nonfinite()  # earlier steps' verdicts: before this step changes anything
         loss = None
         if closure is not None:
             with torch.enable_grad():
                 loss = closure()
-        deferred = self._update(reward, check_reward and isinstance(reward, Tensor), compiling)
+        deferred = self._update(reward, check_reward and not on_host, compiling)
         if deferred and not compiling:
             self._unread += 1
-            if not isinstance(reward, Tensor):  # a number reward: the host synchronizes here anyway
+            if on_host:  # a number or NumPy reward: the host synchronizes here anyway
                 self.check_nonfinite()
         return loss
 
@@ -427,8 +432,11 @@ class SGAOptimizer(Optimizer):
         Args:
             mask: ``None`` to clear every trace, or a boolean tensor of shape ``[K]`` selecting the
                 agents (the first dimension of every parameter) whose traces are cleared, e.g. the
-                environments whose episode just ended. The running baseline is kept.
+                environments whose episode just ended (a NumPy bool array also does). The running
+                baseline is kept.
         """
+        if _is_numpy_array(mask) and mask.dtype.kind == "b":
+            mask = torch.tensor(mask)  # a copy on the host; moved to each trace's device below
         if mask is not None:
             if not isinstance(mask, Tensor) or mask.dtype != torch.bool or mask.ndim != 1:
                 got = f"a {mask.dtype} tensor of shape {tuple(mask.shape)}" if isinstance(mask, Tensor) else repr(mask)
@@ -477,8 +485,8 @@ def sga(
     from ``{}``), updated in place: ``"reward_mean"``, a tensor shaped like the reward in the
     parameter's dtype, and ``"reward_count"``, an ``int``.
 
-    A reward that is not finite: a number raises :class:`NonFiniteRewardError` before anything
-    changes. A tensor is checked on the host (one synchronization) and raises likewise, unless
+    A reward that is not finite: a number (or a NumPy scalar or array, read as in
+    :class:`SGAOptimizer`) raises :class:`NonFiniteRewardError` before anything changes. A tensor is checked on the host (one synchronization) and raises likewise, unless
     ``reward_ok`` is given: a 0-d bool tensor that the step ANDs with "the reward is finite",
     on the device; where it ends ``False``, the step leaves the weights and the running mean
     unchanged (the traces still fold in the gradients) and the caller reads the flag when it
@@ -727,11 +735,17 @@ def _check_params_iterable(params: Any, name: str) -> None:
 
 def _check_reward(reward: Any, *, check_finite: bool, on_host: bool = True, hint: str = _SKIP_HINT) -> Reward:
     """The reward as a float or a floating 0-d / ``[K]`` tensor (NumPy scalars as numbers, NumPy
-    arrays as tensors). A number is checked for finiteness here, on the host; a tensor too if
-    ``on_host`` (a synchronization), else its check is the caller's, on the device."""
-    if type(reward).__module__ == "numpy" and not is_real(reward) and hasattr(reward, "__array__"):
+    arrays as tensors: a CPU copy, in the array's dtype). A number is checked for finiteness here,
+    on the host; a tensor too if ``on_host`` (a synchronization), else its check is the caller's, on
+    the device. A NumPy array is checked here whatever ``on_host`` says: its values are on the host
+    already, so the check synchronizes nothing, and a non-finite one is refused at once, as a number is."""
+    what = "tensor"
+    if _is_numpy_array(reward):
+        what, on_host = f"NumPy {reward.dtype} array", True
         try:
-            reward = torch.tensor(reward)
+            if not reward.dtype.isnative:  # big-endian data, which torch does not read
+                reward = reward.astype(reward.dtype.newbyteorder("="))
+            reward = torch.tensor(reward)  # a copy: a vector env may reuse its reward buffer
         except (TypeError, ValueError, RuntimeError) as e:
             raise TypeError(f"Invalid reward: a NumPy array of dtype {getattr(reward, 'dtype', '?')} that torch "
                             f"cannot read ({e}); expected numbers") from None
@@ -743,11 +757,12 @@ def _check_reward(reward: Any, *, check_finite: bool, on_host: bool = True, hint
                              "(a number or a tensor on the parameters' device)")
         if reward.ndim > 1:
             raise ValueError(
-                f"Invalid reward shape {tuple(reward.shape)}: expected a number, a 0-d tensor, "
+                f"Invalid reward shape {tuple(reward.shape)} (a {what}): expected a number, a 0-d tensor, "
                 "or a 1-d tensor [K] with one reward per agent"
             )
         if reward.dtype == torch.bool or reward.is_complex():
-            raise TypeError(f"Invalid reward dtype {reward.dtype}: expected a real floating or integer tensor")
+            raise TypeError(f"Invalid reward dtype {reward.dtype} (a {what}): expected a real floating or "
+                            "integer tensor")
         if not reward.is_floating_point():
             reward = reward.to(torch.get_default_dtype())
         if check_finite and on_host and not bool(torch.isfinite(reward).all()):
@@ -768,6 +783,13 @@ def _check_reward(reward: Any, *, check_finite: bool, on_host: bool = True, hint
     if check_finite and not math.isfinite(value):
         raise NonFiniteRewardError(f"Invalid reward value: {value} is not finite; {hint}")
     return value
+
+
+def _is_numpy_array(x: Any) -> bool:
+    """Whether ``x`` is a NumPy array or a NumPy scalar that is not a real number (``numpy.bool_``,
+    a complex or a string scalar): what :func:`_check_reward` reads as a tensor. NumPy is not
+    imported: a value of its types means the caller has it."""
+    return type(x).__module__ == "numpy" and not is_real(x) and hasattr(x, "__array__")
 
 
 def _check_agent_dim(reward: Reward, p: Tensor, name: str) -> None:

@@ -15,7 +15,8 @@ from torch.optim.optimizer import _default_to_fused_or_foreach
 from torchsga.checks import check_int, is_int
 from torchsga.optim._core import (advantage, agent_view, decay_and_fold_, direction_factor, running_advantage,
                                   scale_directions)
-from torchsga.optim.sga import _check_agent_dim, _check_hyperparameters, _check_params_iterable, _check_reward
+from torchsga.optim.sga import (_check_agent_dim, _check_hyperparameters, _check_params_iterable, _check_reward,
+                                _is_numpy_array)
 
 __all__ = ["EligibilityTraces"]
 
@@ -153,22 +154,26 @@ class EligibilityTraces:
             valid: ``[N]`` bool: ``False`` for a step that is not the environment's own (see the
                 class docstring). ``num_envs=N`` only.
         """
+        given = f"a NumPy {reward.dtype} array" if _is_numpy_array(reward) else None
         reward = _check_reward(reward, check_finite=True, hint="EligibilityTraces takes finite rewards only (in "
                                "training, a sign that the policy diverged: lower the learning rate)")
         elig = self._eligibilities(eligibility)
         lead = self.num_envs
         if lead is not None:
             if not isinstance(reward, Tensor) or reward.shape != (lead,):
-                raise ValueError(f"Invalid reward: with num_envs={lead} expected a [{lead}] tensor, got "
-                                 f"{tuple(reward.shape) if isinstance(reward, Tensor) else type(reward).__name__}")
+                got = tuple(reward.shape) if isinstance(reward, Tensor) else type(reward).__name__
+                raise ValueError(f"Invalid reward: with num_envs={lead} expected a [{lead}] tensor, got {got}"
+                                 f"{f' ({given})' if given else ''}: one reward per environment, a tensor "
+                                 "or a NumPy array")
         else:
             if valid is not None:
                 raise ValueError("Invalid valid: masks of environments need num_envs=N")
             for i, p in enumerate(self.params):
                 _check_agent_dim(reward, p, f"parameter {self.names[i]}")
-        mask = _check_mask("valid", valid, lead)
+        device = self.traces[0].device
+        mask = _check_mask("valid", valid, lead, device)
         agents = reward.shape[0] if isinstance(reward, Tensor) and reward.ndim == 1 else None
-        done = _check_mask("done", done, lead if lead is not None else agents)
+        done = _check_mask("done", done, lead if lead is not None else agents, device)
         advantages = self._advantages(reward, mask)  # one per dtype and device; the last check that can refuse
         if mask is not None:  # an invalid step adds no eligibility
             elig = [e if e is None else e * agent_view(mask.to(e.dtype), e) for e in elig]
@@ -189,7 +194,12 @@ class EligibilityTraces:
         return directions
 
     def reset(self, mask: Tensor | None = None) -> None:
-        """Zero every trace, or those of the environments (agents) where ``mask`` is True."""
+        """Zero every trace, or those of the environments (agents) where ``mask`` (a bool tensor or
+        NumPy array) is True."""
+        if _is_numpy_array(mask):
+            if mask.dtype.kind != "b":
+                raise ValueError(f"Invalid mask: a NumPy {mask.dtype} array (expected bool)")
+            mask = torch.tensor(mask, device=self.traces[0].device)
         if mask is None:
             for t in self.traces:
                 t.zero_()
@@ -295,10 +305,20 @@ def _check_traces_state(state: Any, traces: EligibilityTraces) -> None:
         raise ValueError(f"Invalid state_dict: reward_count is {got} (expected {expected})")
 
 
-def _check_mask(arg: str, mask: Tensor | None, n: int | None) -> Tensor | None:
+def _check_mask(arg: str, mask: Any, n: int | None, device: torch.device) -> Tensor | None:
+    """``mask`` as a ``[n]`` bool tensor; a NumPy bool array (a vector env's ``terminated |
+    truncated``) becomes one on ``device``, the traces' device."""
     if mask is None:
         return None
-    if not isinstance(mask, Tensor) or mask.dtype != torch.bool or n is None or mask.shape != (n,):
-        got = f"{mask.dtype} {tuple(mask.shape)}" if isinstance(mask, Tensor) else type(mask).__name__
-        raise ValueError(f"Invalid {arg}: expected a [{n if n is not None else 'K'}] bool tensor, got {got}")
+    numpy = _is_numpy_array(mask)
+    ok = n is not None and tuple(getattr(mask, "shape", ())) == (n,)
+    if numpy and ok and mask.dtype.kind == "b":
+        return torch.tensor(mask, device=device)  # a copy: the array may be read-only or reused
+    if not isinstance(mask, Tensor) or mask.dtype != torch.bool or not ok:
+        if numpy:
+            got = f"a NumPy {mask.dtype} array of shape {tuple(mask.shape)}"
+        else:
+            got = f"{mask.dtype} {tuple(mask.shape)}" if isinstance(mask, Tensor) else type(mask).__name__
+        raise ValueError(f"Invalid {arg}: expected a [{n if n is not None else 'K'}] bool tensor, got {got} (a "
+                         "NumPy bool array also does)")
     return mask
