@@ -146,13 +146,18 @@ class EligibilityTraces:
         parameter) and, with ``write_grad``, set ``p.grad = -direction``.
 
         Args:
-            reward: a number / 0-d / ``[K]`` tensor (``num_envs=None``) or a ``[N]`` tensor.
+            reward: a number / 0-d / ``[K]`` tensor (``num_envs=None``) or a ``[N]`` tensor; NumPy
+                scalars count as numbers and NumPy arrays as tensors (a vector env's rewards go in
+                as they come, with the same bits as ``torch.tensor(reward)``).
             eligibility: per-environment gradients (``num_envs=N``: required), or ``None`` to read
                 ``p.grad`` (``num_envs=None``; a ``None`` grad is zero eligibility).
             done: ``[N]`` (or ``[K]``) bool: episodes that ended at this step; their traces are
                 cleared after the reward is credited.
             valid: ``[N]`` bool: ``False`` for a step that is not the environment's own (see the
                 class docstring). ``num_envs=N`` only.
+
+        ``done`` and ``valid`` are bool tensors or NumPy bool arrays (``terminated | truncated``
+        as a vector env returns them), the latter copied to the traces' device.
         """
         given = f"a NumPy {reward.dtype} array" if _is_numpy_array(reward) else None
         reward = _check_reward(reward, check_finite=True, hint="EligibilityTraces takes finite rewards only (in "
