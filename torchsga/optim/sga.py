@@ -486,11 +486,11 @@ def sga(
     parameter's dtype, and ``"reward_count"``, an ``int``.
 
     A reward that is not finite: a number (or a NumPy scalar or array, read as in
-    :class:`SGAOptimizer`) raises :class:`NonFiniteRewardError` before anything changes. A tensor is checked on the host (one synchronization) and raises likewise, unless
-    ``reward_ok`` is given: a 0-d bool tensor that the step ANDs with "the reward is finite",
-    on the device; where it ends ``False``, the step leaves the weights and the running mean
-    unchanged (the traces still fold in the gradients) and the caller reads the flag when it
-    syncs. ``allow_nonfinite=True`` skips both (a non-finite reward then reaches the weights).
+    :class:`SGAOptimizer`) raises :class:`NonFiniteRewardError` before anything changes. A tensor
+    is checked on the host (one synchronization) and raises likewise, unless ``reward_ok`` is
+    given: a 0-d bool tensor that the step ANDs with "the reward is finite", on the device; where
+    it ends ``False``, the step leaves the weights and the running mean unchanged (the traces still
+    fold in the gradients) and the caller reads the flag when it syncs. ``allow_nonfinite=True`` skips both (a non-finite reward then reaches the weights).
     Under :func:`torch.func.vmap` over a batched reward, pass ``allow_nonfinite=True`` (a host
     check cannot read a batched value).
 
