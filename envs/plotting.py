@@ -7,7 +7,10 @@
   steps, in the style of the paper's Figures 11 and 17;
 - :func:`plot_contact_map`: the joint-angle plane with the contact region (``ty <= 0``) and a
   ``k x k`` observation grid over it (cf. the paper's Figure 3);
-- :func:`render_rgb`: one state as an RGB array (for ``render_mode="rgb_array"``).
+- :func:`render_rgb`: one state as an RGB array (for ``render_mode="rgb_array"``);
+- :func:`gait_frames` and :func:`animate_gait`: successive states as frames of a view that follows
+  the body over a marked ground, and those frames as an animated GIF (a learned gait:
+  ``train.py --experiment watch``).
 
 The pictures in ``docs/img/`` come from::
 
@@ -23,19 +26,21 @@ from __future__ import annotations
 import argparse
 import os
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from torchsga._atomic import save_figure
+from torchsga._atomic import save_figure, write_with
 from torchsga.checks import check_float, check_int
 from torchsga.envs._crawler_core import CrawlerParams, elbow_position, in_contact, tip_position
 from torchsga.envs.crawler import Crawler, scripted_gait
 
 __all__ = [
-    "draw_crawler", "plot_state", "plot_trajectory", "plot_contact_map", "record_trajectory", "render_rgb", "main",
+    "draw_crawler", "plot_state", "plot_trajectory", "plot_contact_map", "record_trajectory", "render_rgb",
+    "gait_frames", "animate_gait", "main",
 ]
 
 BODY_SIZE = (32.0, 24.0)
@@ -260,6 +265,64 @@ def render_rgb(params: CrawlerParams, theta: Tensor | Sequence[float], body_x: f
     ax.set_ylim(-6, params.joint_y + params.upper_arm + 4)
     fig.canvas.draw()
     return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+
+def gait_frames(params: CrawlerParams, thetas: Any, body_xs: Any, *, title: str | None = None,
+                figsize: tuple[float, float] = (4.8, 2.0), dpi: int = 80,
+                body_size: tuple[float, float] = BODY_SIZE) -> list[np.ndarray]:
+    """One ``uint8 [H, W, 3]`` frame per state of ``thetas [T, 2]`` (degrees) and ``body_xs [T]``:
+    the robot in a view that follows its body, over a ground marked every 10 units (so that the
+    crawl shows), with the step and the distance moved so far (and ``title``) above it."""
+    thetas, body_xs = np.asarray(thetas, dtype=np.float64), np.asarray(body_xs, dtype=np.float64)
+    if thetas.ndim != 2 or thetas.shape[1] != 2 or body_xs.shape != thetas.shape[:1] or not len(thetas):
+        raise ValueError(f"Invalid trajectory: thetas {thetas.shape}, body_xs {body_xs.shape} (expected [T, 2] and [T], "
+                         "T >= 1)")
+    if not (np.isfinite(thetas).all() and np.isfinite(body_xs).all()):
+        raise ValueError("Invalid trajectory: thetas and body_xs must be finite")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=dpi)  # one fixed layout for every frame: no layout pass per frame
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    fig.subplots_adjust(left=0.02, right=0.98, bottom=0.03, top=0.86)
+    reach = params.joint_x + params.upper_arm + params.forearm
+    top = max(body_size[1], params.joint_y + params.upper_arm) + 4
+    frames = []
+    ax.set_axis_off()  # no ticks to lay out: the frames differ only in what is drawn
+    for t, (th, x) in enumerate(zip(thetas, body_xs)):
+        for artist in [*ax.lines, *ax.patches, *ax.collections]:
+            artist.remove()
+        x0, x1 = x - 8, x + reach + 8
+        _ground(ax, x0, x1)
+        ax.plot([x0, x1], [-6, -6], color="0.3", lw=1, zorder=0)
+        for mark in np.arange(np.floor(x0 / 10) * 10, x1 + 10, 10):
+            ax.plot([mark, mark - 3], [0, -5], color="0.55", lw=1, zorder=0)
+        draw_crawler(ax, params, th, x, body_size=body_size)
+        ax.set_ylim(-6, top)
+        head = f"{title}: " if title else ""
+        ax.set_title(f"{head}step {t}, moved {x - body_xs[0]:+.1f}", fontsize=8)
+        fig.canvas.draw()
+        frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+    return frames
+
+
+def animate_gait(params: CrawlerParams, thetas: Any, body_xs: Any, path: str | os.PathLike[str], *,
+                 fps: float = 8.0, title: str | None = None, dpi: int = 80) -> Path:
+    """The states of ``thetas [T, 2]`` and ``body_xs [T]`` (e.g. from :func:`record_trajectory`) as
+    an animated GIF at ``path`` (:func:`gait_frames`, ``fps`` frames a second, looping), written
+    atomically; returns the path. Needs matplotlib and Pillow (matplotlib's own dependency)."""
+    from PIL import Image
+
+    fps = check_float(fps, "fps", min=0.1, max=100.0, expected="frames per second in [0.1, 100]")
+    frames = [Image.fromarray(f).quantize(colors=32, method=Image.Quantize.FASTOCTREE)
+              for f in gait_frames(params, thetas, body_xs, title=title, dpi=dpi)]
+    path = Path(path)
+    if path.suffix.lower() != ".gif":
+        raise ValueError(f"Invalid path value: {str(path)!r} (expected a .gif file)")
+    duration = int(round(1000 / fps))
+    return write_with(path, lambda fh: frames[0].save(fh, format="GIF", save_all=True, append_images=frames[1:],
+                                                      duration=duration, loop=0, optimize=True))
 
 
 def main(argv: Sequence[str] | None = None) -> None:

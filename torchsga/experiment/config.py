@@ -8,6 +8,7 @@ section       what it sets
 ``run``       mode (independent ``trials`` or one ``shared`` policy), learner, sizes, seed, device, kernel
 ``shared``    shared-policy mode: environments, the torch optimizer taking the SGA direction
 ``log``       run folder, TensorBoard intervals, checkpoints, curves, summary
+``eval``      evaluation during training on an environment of its own (``eval/*`` scalars, ``eval.csv``)
 (learners)    one or more sections per registered learner (:mod:`torchsga.learners.registry`): ``sga``
               and ``policy`` (learner ``sga``), ``q`` (learner ``q``), ``jsj`` (learner ``jsj``)
 ============  ==================================================================================
@@ -60,7 +61,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 __all__ = [
     "Config", "ConfigError", "EnvConfig", "CrawlerConfig", "RunConfig", "SGAConfig", "PolicyConfig",
-    "SharedConfig", "QConfig", "JSJConfig", "LogConfig", "PRESETS", "RESUMABLE", "load_toml", "read_toml",
+    "SharedConfig", "QConfig", "JSJConfig", "LogConfig", "EvalConfig", "PRESETS", "RESUMABLE", "load_toml", "read_toml",
     "canonical", "settings_table", "applies",
 ]
 
@@ -203,9 +204,27 @@ class LogConfig:
                              f"folder name of at most {NAME_MAX} bytes, the longest a file system allows)")
 
 
+@dataclass
+class EvalConfig:
+    """[eval]: evaluation during training, on an environment of its own with seeds of its own (the
+    training's numbers are the same with and without it); torchsga.experiment.callbacks.Evaluate."""
+
+    every: int = _f(0, "run steps between evaluations (0: none); each is logged as eval/* scalars and a row of "
+                    "eval.csv", int_range(0), alias="eval_every")
+    episodes: int = _f(10, "episodes per evaluation: trials mode, each trial's policy plays this many on its own env "
+                       "(the mean over trials is reported, with its CI); shared mode, the one policy plays this many, "
+                       "one env each", int_range(1), alias="eval_episodes")
+    steps: int = _f(1_000, "the longest an evaluation episode runs before it is cut; a continuing task (the crawler) "
+                    "reports its mean reward per step over episodes of this many steps", int_range(1),
+                    alias="eval_steps")
+    deterministic: bool = _f(False, "evaluate (and watch) with the most probable action (discrete actions) or the "
+                             "policy's mean (Gaussian) instead of sampling", alias="deterministic")
+
+
 #: the engine's own sections, with where each applies (None: always); the learners' come from their registry
 _ENGINE_SECTIONS: tuple[tuple[str, type], ...] = (
     ("env", EnvConfig), ("crawler", CrawlerConfig), ("run", RunConfig), ("shared", SharedConfig), ("log", LogConfig),
+    ("eval", EvalConfig),
 )
 
 
@@ -234,11 +253,11 @@ class Setting:
 
 
 def sections() -> dict[str, type]:
-    """``{section: dataclass}``: env, crawler, run, the registered learners' sections, shared, log."""
+    """``{section: dataclass}``: env, crawler, run, the registered learners' sections, shared, log, eval."""
     engine = dict(_ENGINE_SECTIONS)
     out = {s: engine[s] for s in ("env", "crawler", "run")}
     out.update({s: cls for s, (_, cls, _) in learner_sections().items()})
-    out.update({s: engine[s] for s in ("shared", "log")})
+    out.update({s: engine[s] for s in ("shared", "log", "eval")})
     return out
 
 

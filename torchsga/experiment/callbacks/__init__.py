@@ -9,6 +9,7 @@ each hook is called, and docs/guides/callbacks.md for an example.
 from torchsga.experiment.callbacks.base import Callback, CallbackList, OnInterval, check_callbacks
 from torchsga.experiment.callbacks.checkpoints import Checkpoints
 from torchsga.experiment.callbacks.defaults import builtin_callbacks
+from torchsga.experiment.callbacks.evaluate import Evaluate
 from torchsga.experiment.callbacks.files import RunFiles
 from torchsga.experiment.callbacks.progress import ProgressBar
 from torchsga.experiment.callbacks.signals import SignalHandler
@@ -17,4 +18,4 @@ from torchsga.experiment.callbacks.tensorboard import Histograms, TensorBoardSca
 
 __all__ = ["Callback", "CallbackList", "Checkpoints", "Histograms", "OnInterval", "ProgressBar", "RunFiles",
            "SignalHandler", "StopOnTarget", "TensorBoardScalars", "builtin_callbacks",
-           "check_callbacks"]
+           "check_callbacks", "Evaluate"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from torchsga.experiment.callbacks.base import Callback
 from torchsga.experiment.callbacks.checkpoints import Checkpoints
+from torchsga.experiment.callbacks.evaluate import Evaluate
 from torchsga.experiment.callbacks.files import RunFiles
 from torchsga.experiment.callbacks.progress import ProgressBar
 from torchsga.experiment.callbacks.signals import SignalHandler
@@ -18,11 +19,14 @@ def builtin_callbacks(config: Config, run_folder: bool, progress: bool | None = 
                       primary: bool = True) -> list[Callback]:
     """The callbacks a run of ``config`` has before the user's, in the order they are called: the
     progress bar (``log.progress``, or ``progress`` if given; the process that writes the run folder
-    only), with a run folder TensorBoard scalars, histograms, checkpoints and the final files,
-    :class:`StopOnTarget` with ``log.stop_at_target``, and last the signal handler (so that it is
-    still installed while the others end: a second signal during the last checkpoint is seen)."""
+    only), :class:`Evaluate` with ``eval.every`` above 0, with a run folder TensorBoard scalars,
+    histograms, checkpoints and the final files, :class:`StopOnTarget` with ``log.stop_at_target``,
+    and last the signal handler (so that it is still installed while the others end: a second signal
+    during the last checkpoint is seen)."""
     show = config.log.progress if progress is None else progress
     out: list[Callback] = [ProgressBar()] if show and primary else []
+    if config.eval.every:
+        out.append(Evaluate())
     if run_folder:
         out += [TensorBoardScalars(), Histograms(), Checkpoints(), RunFiles()]
     if config.log.stop_at_target:
