@@ -63,7 +63,7 @@ def _config(**settings):
     return Config.from_flat(**{**CRAWLER, **EVAL, **settings})
 
 
-@pytest.mark.slow  # three runs that write their folders (TensorBoard, figures): about 3 s on an idle machine
+@pytest.mark.slow  # three runs that write their folders (TensorBoard events, figures)
 def test_eval_csv_and_scalars_at_the_multiples_and_a_resumed_run_evaluates_at_the_same_steps(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
