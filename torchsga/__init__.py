@@ -5,8 +5,9 @@ Approximation": a memory-less stochastic policy improved by stochastic gradient 
 """
 
 from torchsga.optim import SGAOptimizer, sga
-from torchsga.policies import BernoulliPolicy, CategoricalPolicy, GaussianPolicy
+from torchsga.policies import BernoulliPolicy, CategoricalPolicy, GaussianPolicy, load_policy, policy_info, save_policy
 
 __version__ = "0.1.0"
 
-__all__ = ["SGAOptimizer", "sga", "BernoulliPolicy", "CategoricalPolicy", "GaussianPolicy", "__version__"]
+__all__ = ["SGAOptimizer", "sga", "BernoulliPolicy", "CategoricalPolicy", "GaussianPolicy", "load_policy", "policy_info",
+           "save_policy", "__version__"]

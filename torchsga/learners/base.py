@@ -100,6 +100,14 @@ class Learner(ABC):
     def parameters_per_trial(self) -> dict[str, Tensor]:
         """The learned quantities, each ``[K, ...]`` (policy weights, Q table, ...)."""
 
+    def policy_module(self) -> torch.nn.Module:
+        """The policy the learner acts with now, as a policy module (``forward(obs)`` returns a
+        ``torch.distributions`` object; trials mode: ``n_agents=K``, one agent per trial): a
+        detached copy, not the learner's own tensors. Runs save it as ``policy.pt``
+        (:mod:`torchsga.policies.artifacts`). A learner without one raises NotImplementedError."""
+        raise NotImplementedError(f"{type(self).__name__} does not give its policy as a module (Learner.policy_module): "
+                                  "its runs write no policy.pt")
+
     def after_external_steps(self, n: int) -> None:
         """Told that code outside :meth:`act` / :meth:`learn` (the fused fast path) advanced this
         learner ``n`` steps by writing its tensors in place: bring the Python-side counters up to

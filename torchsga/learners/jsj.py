@@ -7,13 +7,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from torchsga._per_agent import PerAgent, check_per_agent, finite, per_agent
 from torchsga._primitives import DrawSource, categorical_sample
 from torchsga.checks import check_device, check_dtype, check_positive_int
 from torchsga.learners.base import Learner, check_draws, make_streams
-from torchsga.learners.qlearning import _check_per_trial, discrete_actions, one_hot_index
+from torchsga.learners.qlearning import _check_per_trial, discrete_actions, linear_categorical, one_hot_index
 from torchsga.learners.registry import BuildContext, number_range, register_learner, setting
 
 __all__ = ["JSJLearner"]
@@ -219,6 +219,13 @@ class JSJLearner(Learner):
 
     def parameters_per_trial(self) -> dict[str, Tensor]:
         return {"weights": self.weights, "q": self.q, "v": self.v}
+
+    def policy_module(self) -> nn.Module:
+        r"""The stochastic table policy :math:`\pi(a \mid X) = w(X, a)`: a linear
+        :class:`~torchsga.policies.CategoricalPolicy` without bias (``n_agents=K``) whose weight is
+        :math:`\ln w`, so that on a one-hot cell its probabilities are the row :math:`w(X, \cdot)`
+        (to rounding)."""
+        return linear_categorical(self.weights.log())
 
     def state_dict(self) -> dict[str, Any]:
         state: dict[str, Any] = {key: getattr(self, key).clone() for key in _STATE_KEYS}

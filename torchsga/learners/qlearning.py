@@ -14,15 +14,16 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from torchsga._per_agent import PerAgent, add_scaled_, check_per_agent, finite, per_agent
 from torchsga._primitives import DrawSource, categorical_sample
 from torchsga.checks import check_device, check_dtype, check_float, check_positive_int, is_real
 from torchsga.learners.base import Learner, check_draws, check_obs, make_streams
 from torchsga.learners.registry import BuildContext, number_range, register_learner, setting
+from torchsga.policies import CategoricalPolicy
 
-__all__ = ["BoltzmannSchedule", "boltzmann_probs", "TabularQLearner", "LinearQLearner"]
+__all__ = ["BoltzmannSchedule", "boltzmann_probs", "TabularQLearner", "LinearQLearner", "linear_categorical"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -207,6 +208,14 @@ class _BoltzmannQLearner(Learner):
     def parameters_per_trial(self) -> dict[str, Tensor]:
         return {self._table_key: self.table}
 
+    def policy_module(self) -> nn.Module:
+        r"""The Boltzmann policy of the next action: a linear
+        :class:`~torchsga.policies.CategoricalPolicy` without bias (``n_agents=K``) whose weight is
+        :math:`Q / \mathrm{temp}` at the current temperature, so that its logits are
+        :math:`Q(\cdot, X) / \mathrm{temp}` (tabular: on one-hot cells) and its probabilities
+        :meth:`action_probs` (to rounding: :func:`boltzmann_probs` subtracts the max first)."""
+        return linear_categorical(self.table / per_agent(self.current_temperature(), self.table))
+
     def state_dict(self) -> dict[str, Any]:
         state: dict[str, Any] = {self._table_key: self.table.clone(), "step": self.step,
                                  "streams": self.streams.state_dict()}
@@ -340,6 +349,17 @@ class LinearQLearner(_BoltzmannQLearner):
     def _add(self, x: Tensor, action: Tensor, step: Tensor) -> None:
         # w[k, :, a_k] += step_k * x_k
         self.table[self._rows, :, action] += step[:, None] * x
+
+
+def linear_categorical(weight: Tensor) -> nn.Module:
+    """A linear :class:`~torchsga.policies.CategoricalPolicy` without bias, one agent per row of
+    ``weight`` ``[K, obs_dim, A]`` (logits ``x W``), holding a copy of ``weight``."""
+    K, X, A = weight.shape
+    policy = CategoricalPolicy(X, A, (), n_agents=K, bias=False, device=weight.device, dtype=weight.dtype,
+                               generator=torch.Generator(device=weight.device))  # overwritten: no global RNG
+    with torch.no_grad():
+        policy.net[0].weight.copy_(weight)
+    return policy
 
 
 def one_hot_index(obs: Tensor, n_trials: int, obs_dim: int, who: str) -> Tensor:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy as _copy
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -125,6 +126,10 @@ class SGALearner(Learner):
     def parameters_per_trial(self) -> dict[str, Tensor]:
         return {name: p.detach() for name, p in self.policy.named_parameters()}
 
+    def policy_module(self) -> nn.Module:
+        """A copy of :attr:`policy` (``n_agents=K``), without gradients."""
+        return detached_copy(self.policy)
+
     def state_dict(self) -> dict[str, Any]:
         return {"policy": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "streams": self.streams.state_dict()}
@@ -204,6 +209,14 @@ class PolicyConfig:
                 sizes = [0]
             if any(h < 1 for h in sizes):
                 raise ValueError(f"Invalid hidden_sizes value: {text!r} (expected sizes separated by commas, '' or auto)")
+
+
+def detached_copy(policy: nn.Module) -> nn.Module:
+    """A deep copy of ``policy`` that shares no tensor with it and holds no gradients."""
+    copy = _copy.deepcopy(policy)
+    for p in copy.parameters():
+        p.grad = None
+    return copy
 
 
 def hidden_sizes(config: Any) -> tuple[int, ...]:

@@ -12,7 +12,7 @@ from torchsga.checks import check_float, check_positive_int
 from torchsga.func import per_env_grads
 from torchsga.learners.base import Learner, episode_ends, make_streams
 from torchsga.learners.registry import BuildContext, register_learner
-from torchsga.learners.sga import hidden_sizes, make_policy
+from torchsga.learners.sga import detached_copy, hidden_sizes, make_policy
 from torchsga.optim import EligibilityTraces
 from torchsga.policies import sample
 
@@ -135,6 +135,10 @@ class SharedPolicyLearner(Learner):
 
     def parameters_per_trial(self) -> dict[str, Tensor]:
         return {name: p.detach().unsqueeze(0) for name, p in self.policy.named_parameters()}
+
+    def policy_module(self) -> nn.Module:
+        """A copy of :attr:`policy` (one policy, no agent dimension), without gradients."""
+        return detached_copy(self.policy)
 
     def state_dict(self) -> dict[str, Any]:
         return {"policy": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),

@@ -29,6 +29,7 @@ from torch.distributions import Bernoulli, Categorical, Distribution, Independen
 from torchsga._primitives import Randomness
 from torchsga.checks import check_positive_int
 from torchsga.policies._layers import AgentLinear, AgentMLP
+from torchsga.policies.artifacts import register_policy
 
 __all__ = ["BernoulliPolicy", "CategoricalPolicy", "GaussianPolicy"]
 
@@ -71,6 +72,12 @@ class BernoulliPolicy(nn.Module):
             generator=generator, device=device, dtype=dtype,
         )
         self.validate_args = validate_args
+        self._settings = {"in_features": self.linear.in_features, "n_outputs": self.linear.out_features,
+                          "n_agents": self.linear.n_agents, "init_scale": float(init_scale)}
+
+    def export_settings(self) -> dict:
+        """The constructor's settings, typed (what :func:`~torchsga.policies.artifacts.save_policy` stores)."""
+        return dict(self._settings, dtype=str(self.weight.dtype).removeprefix("torch."))
 
     @property
     def weight(self) -> nn.Parameter:
@@ -126,6 +133,13 @@ class CategoricalPolicy(nn.Module):
             out_init_scale=init_scale, generator=generator, device=device, dtype=dtype,
         )
         self.validate_args = validate_args
+        self._settings = {"in_features": self.net[0].in_features, "num_actions": num_actions,
+                          "hidden_sizes": tuple(int(h) for h in hidden_sizes), "n_agents": self.n_agents,
+                          "activation": activation, "bias": bool(bias), "init_scale": float(init_scale)}
+
+    def export_settings(self) -> dict:
+        """The constructor's settings, typed (what :func:`~torchsga.policies.artifacts.save_policy` stores)."""
+        return dict(self._settings, dtype=str(self.net[0].weight.dtype).removeprefix("torch."))
 
     def forward(self, obs: Tensor) -> Distribution:
         return Categorical(logits=self.net(obs), validate_args=self.validate_args)
@@ -177,6 +191,14 @@ class GaussianPolicy(nn.Module):
         lead = () if n_agents is None else (n_agents,)
         self.log_std = nn.Parameter(torch.full((*lead, action_dim), float(init_log_std), device=device, dtype=dtype))
         self.validate_args = validate_args
+        self._settings = {"in_features": self.net[0].in_features, "action_dim": action_dim,
+                          "hidden_sizes": tuple(int(h) for h in hidden_sizes), "n_agents": self.n_agents,
+                          "init_log_std": float(init_log_std), "activation": activation, "bias": bool(bias),
+                          "init_scale": float(init_scale)}
+
+    def export_settings(self) -> dict:
+        """The constructor's settings, typed (what :func:`~torchsga.policies.artifacts.save_policy` stores)."""
+        return dict(self._settings, dtype=str(self.log_std.dtype).removeprefix("torch."))
 
     def forward(self, obs: Tensor) -> Distribution:
         mean = self.net(obs)
@@ -185,3 +207,13 @@ class GaussianPolicy(nn.Module):
             log_std = log_std.view(self.n_agents, *([1] * (mean.ndim - 2)), -1)
         std = log_std.exp().expand_as(mean)
         return Independent(Normal(mean, std, validate_args=self.validate_args), 1)
+
+
+register_policy(BernoulliPolicy, {"in_features": "size", "n_outputs": "size", "n_agents": "agents",
+                                  "init_scale": "scale", "dtype": "dtype"})
+register_policy(CategoricalPolicy, {"in_features": "size", "num_actions": "size", "hidden_sizes": "sizes",
+                                    "n_agents": "agents", "activation": "activation", "bias": "bool",
+                                    "init_scale": "scale", "dtype": "dtype"})
+register_policy(GaussianPolicy, {"in_features": "size", "action_dim": "size", "hidden_sizes": "sizes",
+                                 "n_agents": "agents", "init_log_std": "number", "activation": "activation",
+                                 "bias": "bool", "init_scale": "scale", "dtype": "dtype"})
