@@ -308,7 +308,7 @@ def gait_frames(params: CrawlerParams, thetas: Any, body_xs: Any, *, title: str 
 
 
 def animate_gait(params: CrawlerParams, thetas: Any, body_xs: Any, path: str | os.PathLike[str], *,
-                 fps: float = 8.0, title: str | None = None, dpi: int = 80) -> Path:
+                 fps: float = 8.0, title: str | None = None, dpi: int = 100) -> Path:
     """The states of ``thetas [T, 2]`` and ``body_xs [T]`` (e.g. from :func:`record_trajectory`) as
     an animated GIF at ``path`` (:func:`gait_frames`, ``fps`` frames a second, looping), written
     atomically; returns the path. Needs matplotlib and Pillow (matplotlib's own dependency)."""
