@@ -20,7 +20,7 @@ from torch import Tensor
 
 from torchsga._atomic import save_figure
 from torchsga._primitives import categorical_sample
-from torchsga.envs.plotting import plot_trajectory
+from torchsga.envs.plotting import animate_gait, plot_trajectory
 from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.preflight import check_folder
 from torchsga.experiment.runner import Runner
@@ -522,7 +522,7 @@ def run_paper(
     for i, pr in enumerate(runs):
         rc, runner = _run_one(pr, base, trials)
         results[pr.key] = rc
-        if pr.key == "sga_cont":
+        if pr.key in ("sga_cont", "sga_c16"):
             kept[pr.key] = runner
         m, h = mean_ci(rc.final)
         log(f"[{i + 1}/{len(runs)}] {pr.label:34s} {pr.steps:>6,} steps: final {m:+.3f} ± {h:.3f}  ({rc.wall_time:.1f} s)")
@@ -551,6 +551,8 @@ def run_paper(
         stochasticity = (ent, low)
         files["fig17"] = _figure17(out / "fig17.png", kept["sga_cont"], thetas[-41:], xs[-41:], continuous_steps,
                                    typical, float(final[typical]))
+    if "sga_c16" in kept:  # the learned gait of trial 0 of the 16-cell SGA run, as an animation
+        files["gait"] = _gait(out / "gait_sga_c16.gif", kept["sga_c16"], discrete_steps)
     for name, (title, keys) in FIGURES.items():
         if all(k in results for k in keys):
             files[name] = _plot(out / f"{name}.png", title, [results[k] for k in keys])
@@ -592,6 +594,12 @@ def _figure17(path: Path, runner: Runner, thetas: list, xs: list, steps: int, tr
                                 f"{level:.2f}/step); 40 steps, body {xs[-1] - xs[0]:+.1f}")
     save_figure(fig, path, dpi=110)
     return path
+
+
+def _gait(path: Path, runner: Runner, steps: int, frames: int = 80) -> Path:
+    """The first ``frames`` steps of trial 0 acting on after its run, its policy frozen, as a GIF."""
+    _, _, thetas, xs = _frozen_rollout(runner, frames, record=0)
+    return animate_gait(runner.env.params, thetas, xs, path, title=f"SGA, 16 cells, trial 0 after {steps:,} steps")
 
 
 def _write_csv(path: Path, results: dict[str, RunCurves]) -> Path:
@@ -670,6 +678,10 @@ def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunC
         if name in files:
             lines.append(f"![{name}]({files[name].name})")
             lines.append("")
+    if "gait" in files:
+        lines += [f"![the learned gait of SGA at 16 cells, trial 0]({files['gait'].name})", "",
+                  "The learned gait: trial 0 of the SGA run at 16 cells, acting on after its run with its policy "
+                  "frozen (torchsga.envs.plotting.animate_gait).", ""]
     lines.append(f"Curves as CSV: [{files['curves'].name}]({files['curves'].name}).")
     return write_markdown(path, lines)
 
