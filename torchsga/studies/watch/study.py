@@ -161,7 +161,7 @@ def watch(run: str | os.PathLike[str], *, episodes: int = 3, trial: int | None =
             raise ConfigError(f"Invalid trial value: {trial!r} (a {mode}-mode run has one policy, no trials)")
         k = None
         policy = load_policy(run)
-        config = config.replace(**{"shared.num_envs": 1, "run.resume": ""})
+        config = config.replace(**{"shared.num_envs": 1, "run.resume": "", "run.device": "cpu"})
     horizon = config.eval.steps if horizon is None else horizon
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
         raise ConfigError(f"Invalid eval_steps value: {horizon!r} (expected an int >= 1)")
