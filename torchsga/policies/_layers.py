@@ -98,9 +98,10 @@ class AgentLinear(nn.Module):
             )
         batch = x.shape[1:-1]
         rows = x.reshape(K, -1, self.in_features)
-        if rows.shape[1] * self.in_features * self.out_features <= 512:
+        if not torch.compiler.is_exporting() and rows.shape[1] * self.in_features * self.out_features <= 512:
             # Many tiny per-agent products (the paper's 16 x 2 weights): a broadcast multiply-sum is
-            # several times faster than bmm's per-batch GEMM calls, forward and backward.
+            # several times faster than bmm's per-batch GEMM calls, forward and backward. (Not under
+            # torch.export, ONNX's exporter: a choice by the batch size would fix the batch axis.)
             y = (rows.unsqueeze(-1) * self.weight.unsqueeze(1)).sum(-2)
         else:
             y = torch.bmm(rows, self.weight)

@@ -70,9 +70,13 @@ def export_torchscript(policy: nn.Module, path: str | os.PathLike[str], example_
     (``torch.jit.load(path)(obs)`` returns the tuple of parameters). Written atomically."""
     graph = DistributionParameters(policy).eval()
     example_obs = _check_example(policy, example_obs)
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        # the layers' shape checks become constants of the trace (they hold for any batch size), and
+        # torch marks TorchScript itself deprecated in favour of torch.export (what export_onnx uses)
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+        warnings.filterwarnings("ignore", category=DeprecationWarning, message=r".*torch\.jit")
         traced = torch.jit.trace(graph, (example_obs,), check_trace=False)
-    return write_with(path, lambda fh: torch.jit.save(traced, fh))
+        return write_with(path, lambda fh: torch.jit.save(traced, fh))
 
 
 def export_onnx(policy: nn.Module, path: str | os.PathLike[str], example_obs: Tensor) -> Path:
