@@ -224,8 +224,9 @@ class JSJLearner(Learner):
         r"""The stochastic table policy :math:`\pi(a \mid X) = w(X, a)`: a linear
         :class:`~torchsga.policies.CategoricalPolicy` without bias (``n_agents=K``) whose weight is
         :math:`\ln w`, so that on a one-hot cell its probabilities are the row :math:`w(X, \cdot)`
-        (to rounding)."""
-        return linear_categorical(self.weights.log())
+        (to rounding; a weight that has underflowed to 0 counts as the dtype's smallest normal number,
+        so that the logits stay finite)."""
+        return linear_categorical(self.weights.clamp_min(torch.finfo(self.weights.dtype).tiny).log())
 
     def state_dict(self) -> dict[str, Any]:
         state: dict[str, Any] = {key: getattr(self, key).clone() for key in _STATE_KEYS}

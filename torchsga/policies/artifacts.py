@@ -233,7 +233,7 @@ def select_agents(policy: nn.Module, agents: int | Sequence[int] | range) -> nn.
     index = [agents] if single else list(agents)
     if not index or not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < K for i in index):
         raise ValueError(f"Invalid trial value: {agents!r} (expected an int in [0, {K}) or a non-empty sequence of "
-                         "them: the policy holds {K} trials)".replace("{K}", str(K)))
+                         f"them: the policy holds {K} trials)")
     p0 = next(iter(policy.state_dict().values()))
     idx = torch.tensor(index, dtype=torch.long, device=p0.device)
     state = {k: (v.detach()[index[0]] if single else v.detach().index_select(0, idx)).clone()

@@ -175,3 +175,14 @@ def test_loading_leaves_the_global_rng_alone(policy_file):
     state = torch.get_rng_state()
     load_policy(policy_file[0])
     assert torch.equal(torch.get_rng_state(), state)
+
+
+def test_a_jsj_weight_that_underflowed_to_zero_gives_finite_logits():
+    from torchsga.learners.jsj import JSJLearner
+
+    learner = JSJLearner(4, 2, num_actions=3, seed=0)
+    learner.weights[1, 2] = torch.tensor([0.0, 0.5, 0.5])
+    policy = learner.policy_module()
+    assert bool(torch.isfinite(policy.net[0].weight).all())
+    probs = policy(torch.eye(4)[torch.tensor([0, 2])]).probs
+    assert torch.allclose(probs, learner.weights[torch.arange(2), torch.tensor([0, 2])], atol=1e-6, rtol=0)

@@ -47,7 +47,10 @@ class Checkpoints(Callback):
             warnings.warn(f"torchsga: no {POLICY_FILE} for this run ({e})", stacklevel=2)
             return
         if runner.primary and policy is not None:
-            save_policy(policy, self.loop.run_dir / POLICY_FILE, meta=policy_meta(self.loop.config, runner))
+            try:
+                save_policy(policy, self.loop.run_dir / POLICY_FILE, meta=policy_meta(self.loop.config, runner))
+            except ValueError as e:  # non-finite weights: the run's own checks say more; the last file stays
+                warnings.warn(f"torchsga: {POLICY_FILE} not written at step {runner.steps_done:,} ({e})", stacklevel=2)
 
     def step_interval(self, runner: Any) -> int:
         every = self.loop.config.log.checkpoint_interval
