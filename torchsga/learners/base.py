@@ -105,8 +105,8 @@ class Learner(ABC):
         ``torch.distributions`` object; trials mode: ``n_agents=K``, one agent per trial): a
         detached copy, not the learner's own tensors. Runs save it as ``policy.pt``
         (:mod:`torchsga.policies.artifacts`). A learner without one raises NotImplementedError."""
-        raise NotImplementedError(f"{type(self).__name__} does not give its policy as a module (Learner.policy_module): "
-                                  "its runs write no policy.pt")
+        raise NotImplementedError(f"{type(self).__name__} does not give its policy as a module (it does not define "
+                                  "Learner.policy_module)")
 
     def after_external_steps(self, n: int) -> None:
         """Told that code outside :meth:`act` / :meth:`learn` (the fused fast path) advanced this
