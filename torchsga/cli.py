@@ -29,7 +29,7 @@ from torchsga.experiment.config import (
 from torchsga.experiment.distributed import RankFailure, init_from_env
 from torchsga.experiment.loop import RunDiverged, RunInterrupted, step_size
 from torchsga.experiment.preflight import check_threads
-from torchsga.experiment.runner import run
+from torchsga.experiment.runner import run, run_sweep
 from torchsga.learners.registry import learner_spec, registered_learners
 from torchsga.optim import NonFiniteRewardError
 from torchsga.studies.registry import (
@@ -247,7 +247,8 @@ def _main(parser: argparse.ArgumentParser, config: Config, ns: argparse.Namespac
         except ValueError as e:  # ConfigError among them
             parser.error(str(e))
     try:
-        result = run(config, group=group)
+        # a shared-mode sweep is one run per setting (run_sweep); a trials-mode one is one batched run
+        result = (run_sweep if config.run.sweep and config.mode == "shared" else run)(config, group=group)
     except RunInterrupted as e:  # the resumed run's settings come from the checkpoint
         how = "python train.py" if group is None else f"torchrun --nproc-per-node {group.world} train.py"
         resume = f"; resume with: {how} --resume {e.checkpoint}" if e.checkpoint is not None else ""

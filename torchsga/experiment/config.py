@@ -125,9 +125,9 @@ class RunConfig:
     first_trial: int = _f(0, "index of the run's first trial: trial k draws from the streams of (seed, first_trial + k) "
                           "alone, so --first-trial 50 --trials 50 gives trials 50-99 of a --trials 100 run exactly",
                           int_range(0), mode="trials")
-    sweep: str = _f("", "hyperparameter grid run as one batch, e.g. 'sga.lr=0.1,0.2,0.4 sga.gamma=log:0.5:0.99:5' "
-                    "(each setting x --trials agents; torchsga.experiment.sweep); writes sweep.csv and a sensitivity "
-                    "figure", mode="trials")
+    sweep: str = _f("", "hyperparameter grid, e.g. 'sga.lr=0.1,0.2,0.4 sga.gamma=log:0.5:0.99:5': trials mode runs "
+                    "each setting x --trials agents as one batch, shared mode one run per setting "
+                    "(torchsga.experiment.sweep); writes sweep.csv (trials mode: and a sensitivity figure)")
     steps: int = _f(10_000, "steps per trial (trials mode); environment steps in total over all envs (shared mode)",
                     int_range(1))
     seed: int = _f(1, "seed of every random stream of the run (learner, policy, environments)", int_range(0))

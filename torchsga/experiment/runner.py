@@ -47,10 +47,11 @@ from torchsga.experiment.loop import (
 )
 from torchsga.experiment.preflight import check_run
 from torchsga.experiment.rundir import RunLock, claim_run_dir
+from torchsga.experiment.sweep import SweepResult, setting_folder, sweep_settings, write_shared_sweep_csv
 from torchsga.fast import NotApplicable, fused_engine
 from torchsga.learners.registry import learner_spec
 
-__all__ = ["PAD_ROWS", "Runner", "run"]
+__all__ = ["PAD_ROWS", "Runner", "run", "run_sweep"]
 
 #: trials mode, general path, tensor envs the runner builds: the batch is padded to a multiple of this
 #: many rows (extra trials that are stepped but never reported), so that no trial's numbers fall in
@@ -381,6 +382,10 @@ def run(
     run folder, and every rank returns the merged result (see :mod:`~torchsga.experiment.distributed`).
     """
     config.validate()
+    if config.run.sweep and config.mode == "shared":
+        raise ConfigError(f"Invalid sweep value: {config.run.sweep!r} in shared mode (a shared-mode sweep is one run "
+                          "per setting: call torchsga.experiment.runner.run_sweep(config), which returns every "
+                          "setting's result)")
     check_run(config, log=log)  # the log folder can be written, the buffers fit in memory
     if config.log.stop_at_target and not config.log.target_return:
         raise ConfigError("Invalid stop_at_target value: True (expected a target: set target_return, "
@@ -399,6 +404,47 @@ def run(
             return _run(config, runner, ckpt, log, progress, callbacks)
         finally:
             runner.close()
+
+
+def run_sweep(config: Config, *, log: bool = True, progress: bool | None = None, callbacks: Sequence[Callback] = (),
+              group: Any = None) -> Any:
+    """Run the grid of ``config.run.sweep``. Trials mode: one batched run (:func:`run`; its
+    :class:`~torchsga.experiment.loop.RunResult` has ``sweep``). Shared mode: one run per setting, one
+    after another in this process, each with the config's seed, so that setting ``s`` computes exactly
+    what ``run(config.replace(sweep="", **setting))`` computes; returns a
+    :class:`~torchsga.experiment.sweep.SweepResult`. With ``log`` the runs go in one folder,
+    ``<logdir>/<run name>`` (claimed as a run folder is), each in ``<setting>``
+    (:func:`~torchsga.experiment.sweep.setting_folder`), beside ``sweep.csv``. ``callbacks`` are
+    called in every setting's run.
+    """
+    config.validate()
+    if not config.run.sweep:
+        raise ConfigError("Invalid sweep value: '' (expected a grid, e.g. sga.lr=0.01,0.03)")
+    if config.mode == "trials":
+        return run(config, log=log, progress=progress, callbacks=callbacks, group=group)
+    if group is not None:
+        raise ConfigError("Invalid sweep in shared mode under torchrun: a shared-mode sweep runs its settings one "
+                          "after another in one process (start it without torchrun, or run each setting as its "
+                          "own torchrun job)")
+    if config.run.resume:
+        raise ConfigError(f"Invalid resume value: {config.run.resume!r} with a shared-mode sweep (each setting is a "
+                          "run of its own: resume the setting's checkpoint without --sweep)")
+    settings = sweep_settings(config)
+    configs = [config.replace(sweep="", **setting) for setting in settings]  # every check before any work
+    for c in configs:
+        check_run(c, log=log)
+    if not log:
+        results = [run(c, log=False, progress=progress, callbacks=callbacks) for c in configs]
+        return SweepResult(config, settings, results)
+    folder, lock = claim_run_dir(config)
+    try:
+        results = [run(c.replace(**{"log.logdir": str(folder), "log.run_name": setting_folder(setting)}),
+                       progress=progress, callbacks=callbacks) for c, setting in zip(configs, settings)]
+        result = SweepResult(config, settings, results, folder)
+        result.files["sweep_csv"] = write_shared_sweep_csv(folder / "sweep.csv", result)
+    finally:
+        lock.release()
+    return result
 
 
 def _run(config: Config, runner: Runner, ckpt: dict[str, Any] | None, log: bool, progress: bool | None,

@@ -13,7 +13,14 @@ trial index ``first_trial + k`` (common random numbers): every setting meets the
 weights, start states and noise, and row ``(s, k)`` computes exactly what trial ``k`` of a plain run
 with setting ``s`` computes. Each setting's figures are over its own ``trials``.
 
-Per setting (:class:`SweepTable`, ``sweep.csv``): the final level (the run's final figure: mean
+In shared mode (one policy over many envs, e.g. a Gymnasium task) a grid cannot be one batch: the
+settings are run one after another in this process (:func:`torchsga.experiment.runner.run_sweep`),
+each its own run folder ``<logdir>/<sweep folder>/<setting>`` (``sga.lr=0.01__sga.gamma=0.9``) with
+the config's seed, so each computes exactly what a plain run of its setting computes; the result is a
+:class:`SweepResult` (the settings' final figures, each with its run's 95% interval; ``sweep.csv`` in
+the sweep folder).
+
+Per setting of a trials-mode sweep (:class:`SweepTable`, ``sweep.csv``): the final level (the run's final figure: mean
 reward per step over the last ``summary_window`` steps, or of the last 100 episodes), the area under
 the curve (the mean reward per step over the whole run) and the early level (mean reward per step
 over the first tenth of the run), each as the mean over trials with its 95% t-interval.
@@ -24,7 +31,7 @@ from __future__ import annotations
 import csv
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +44,7 @@ from torchsga.plots.figures import agg_figure, finish_axes
 from torchsga.stats import t_quantile
 
 __all__ = ["sweepable", "parse_sweep", "check_sweep", "sweep_settings", "SweepTable", "sweep_table",
-           "write_sweep_csv", "plot_sensitivity"]
+           "write_sweep_csv", "plot_sensitivity", "SweepResult", "setting_folder", "write_shared_sweep_csv"]
 
 
 def sweep_settings(config: Config) -> list[dict[str, float]]:
@@ -185,3 +192,77 @@ def plot_sensitivity(table: SweepTable, path: Path, *, reference: dict[str, floa
         fig.tight_layout()
     save_figure(fig, path, dpi=110)
     return fig
+
+
+# ---- shared mode: one run per setting ------------------------------------------------------------------
+def setting_folder(setting: dict[str, float]) -> str:
+    """The run folder's name of one setting of a shared-mode sweep: ``sga.lr=0.01__sga.gamma=0.9``."""
+    return "__".join(f"{k}={v:g}" for k, v in setting.items())
+
+
+@dataclass
+class SweepResult:
+    """A shared-mode sweep: one :class:`~torchsga.experiment.loop.RunResult` per setting, in the
+    grid's order (:func:`sweep_settings`). ``run_dir``: the folder holding the settings' run folders
+    and ``sweep.csv`` (None without logging)."""
+
+    config: Config
+    settings: list[dict[str, float]]
+    results: list[Any]
+    run_dir: Path | None = None
+    files: dict[str, Path] = field(default_factory=dict)
+
+    @property
+    def final(self) -> list[float]:
+        """Each setting's final figure (its run's ``final_mean``)."""
+        return [r.final_mean for r in self.results]
+
+    @property
+    def best(self) -> int:
+        """The setting with the highest final figure (NaN last)."""
+        finals = [-math.inf if math.isnan(f) else f for f in self.final]
+        return finals.index(max(finals))
+
+    @property
+    def figure(self) -> str:
+        """What the final figure is: the mean report figure of the last 100 episodes, or the mean
+        reward per step over the last ``summary_window`` steps."""
+        r = self.results[0]
+        if r.episodic:
+            return f"mean {'return' if r.config.log.report == 'return' else 'episode length'} of the last 100 episodes"
+        return f"mean reward per step over the last {r.window:,} steps"
+
+    def table(self) -> list[str]:
+        """The settings' final figures as the lines of a Markdown table, the best marked with ``*``."""
+        names = list(self.settings[0])
+        lines = ["| " + " | ".join([*names, "final", "95% CI", "env steps", "run folder"]) + " |",
+                 "|" + "---:|" * (len(names) + 3) + "---|"]
+        for s, (setting, r) in enumerate(zip(self.settings, self.results)):
+            mark = " *" if s == self.best else ""
+            folder = r.run_dir.name if r.run_dir is not None else "-"
+            lines.append("| " + " | ".join([*(f"{v:g}" for v in setting.values()), f"{r.final_mean:.3f}{mark}",
+                                            f"+- {r.final_ci:.3f}", f"{r.runner.steps_done:,}", folder]) + " |")
+        return lines
+
+    def summary(self) -> str:
+        b, r = self.best, self.results[self.best]
+        where = f" | {self.run_dir}" if self.run_dir is not None else ""
+        wall = sum(x.wall_time for x in self.results)
+        return "\n".join([*self.table(),
+                          f"{self.config.run.learner} sweep on {r.runner.label} in shared mode, {len(self.settings)} "
+                          f"settings, one run each ({self.figure}): best {sweep_label(self.settings[b])}: "
+                          f"{r.final_mean:.3f} +- {r.final_ci:.3f} | {wall:.1f} s{where}"])
+
+
+def write_shared_sweep_csv(path: Path, result: SweepResult) -> Path:
+    """``sweep.csv`` of a shared-mode sweep: one row per setting: its values, the final figure with its
+    run's 95% CI bounds, the env steps run and the setting's run folder."""
+    with atomic_open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["setting", *result.settings[0], "final_mean", "final_ci95_low", "final_ci95_high", "env_steps",
+                    "run_dir"])
+        for s, (setting, r) in enumerate(zip(result.settings, result.results)):
+            m, h = r.final_mean, r.final_ci
+            w.writerow([s, *(f"{v:g}" for v in setting.values()), f"{m:.6g}", f"{m - h:.6g}", f"{m + h:.6g}",
+                        r.runner.steps_done, r.run_dir.name if r.run_dir is not None else ""])
+    return Path(path)
