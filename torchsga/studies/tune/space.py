@@ -119,7 +119,8 @@ def _dimension(spec: str) -> Dimension:
         raise _error(spec, f"{key} is not a setting; expected a dotted name such as sga.lr or a short flag's name "
                      "such as lr (train.py --help lists them)")
     if name in NOT_SEARCHED or name.startswith("log."):
-        raise _error(spec, f"{name} is not searched: {NOT_SEARCHED.get(name, 'the log section sets the figure and the files')}")
+        why = NOT_SEARCHED.get(name, "the log section sets the figure and the files")
+        raise _error(spec, f"{name} is not searched: {why}")
     if body.startswith("choice:"):
         text = body[len("choice:"):]
         parts = text.split("|") if "|" in text else text.split(",")

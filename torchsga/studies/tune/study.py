@@ -18,12 +18,13 @@ streams). Where every searched setting is one the learner takes per agent (its r
 run per seed (``--trials 1 --first-trial first_trial + i``), which computes the same numbers. Shared
 mode: one run per seed, seed ``run.seed + i``.
 
-Pruning (``--pruner median``): at each logging interval the interval record's counterpart of the
-final figure (``charts/mean_<report>_100`` where episodes have ended, else ``charts/mean_reward``)
-goes to ``trial.report``; a run the pruner stops ends there and the trial is pruned. Seed ``i`` of a
-trial run one after another reports at steps ``i * steps + step``, so the pruner compares trials at
-the same seed and step. A run that diverges prunes its trial too (the user attribute
-``diverged`` says so).
+Pruning (``--pruner median``, Optuna's ``MedianPruner`` as the RL Zoo sets it: no trial is pruned
+before five have finished, nor in the first third of its first run): at each logging interval the
+interval record's counterpart of the final figure (``charts/mean_<report>_100`` where episodes have
+ended, else ``charts/mean_reward``) goes to ``trial.report``; a run the pruner stops ends there and
+the trial is pruned. Seed ``i`` of a trial run one after another reports at steps ``i * steps +
+step``, so the pruner compares trials at the same seed and step. A run that diverges prunes its
+trial too (the user attribute ``diverged`` says so).
 
 Storage. The study lives in an Optuna RDB storage (``--storage``, default
 ``sqlite:///<out>/study.db``) under ``--study-name``: rerunning the command resumes it, and several
@@ -119,7 +120,8 @@ def trial_configs(base: Config, params: dict[str, Any], seeds: int, number: int,
     mode = base.mode
     for i in [0] if batch else range(seeds):
         if mode == "trials":
-            settings: dict[str, Any] = {"run.trials": seeds if batch else 1, "run.first_trial": base.run.first_trial + i}
+            settings: dict[str, Any] = {"run.trials": seeds if batch else 1,
+                                        "run.first_trial": base.run.first_trial + i}
         else:
             settings = {"run.seed": base.run.seed + i}
         name = f"trial{number:04d}__" + (f"seeds0-{seeds - 1}" if batch else f"seed{i}")
@@ -168,9 +170,9 @@ def _sampler(optuna: Any, name: str, seed: int) -> Any:
     raise ConfigError(f"Invalid sampler value: {name!r} (expected one of {', '.join(SAMPLERS)})")
 
 
-def _pruner(optuna: Any, pruner: Any) -> Any:
-    if pruner == "median":
-        return optuna.pruners.MedianPruner()
+def _pruner(optuna: Any, pruner: Any, steps: int) -> Any:
+    if pruner == "median":  # as the RL Zoo's: five trials first, and none pruned in its first third
+        return optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=steps // 3)
     if pruner == "none":
         return optuna.pruners.NopPruner()
     if isinstance(pruner, optuna.pruners.BasePruner):
@@ -226,12 +228,14 @@ def tune(config: Config, search: Sequence[str], *, trials: int = 20, seeds: int 
     held = len(optuna.load_study(study_name=study_name, storage=rdb).trials) if existing else 0
     seed = int(np.random.SeedSequence([config.run.seed, held]).generate_state(1)[0])
     study = optuna.create_study(storage=rdb, study_name=study_name, direction="maximize", load_if_exists=True,
-                                sampler=_sampler(optuna, sampler, seed), pruner=_pruner(optuna, pruner))
+                                sampler=_sampler(optuna, sampler, seed),
+                                pruner=_pruner(optuna, pruner, config.run.steps))
     if existing:
         differ = [k for k, v in identity.items() if study.user_attrs.get(k) != v]
         if differ:
             raise ConfigError(f"Invalid study_name value: {study_name!r} (the study in {where} was made with other "
-                              f"{' and '.join(differ)}: choose another --study-name, or the same settings to resume it)")
+                              f"{' and '.join(differ)}: choose another --study-name, or the same settings to "
+                              "resume it)")
     else:
         for k, v in identity.items():
             study.set_user_attr(k, v)
