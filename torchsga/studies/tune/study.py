@@ -395,8 +395,8 @@ def from_command_line(call: StudyCall) -> int:
     except ModuleNotFoundError as e:
         call.log(f"train.py: error: {e}")
         return 2
-    except KeyboardInterrupt:  # Ctrl-C in a run (its checkpoint saved): the trial is left failed in the storage
+    except KeyboardInterrupt as e:  # Ctrl-C in a run (its checkpoint saved): the trial is left failed in the storage
         call.log("\ninterrupted: the study keeps its finished trials; rerun the same command to resume it")
-        return 130
+        return getattr(e, "exit_status", 130)  # 128 + the signal's number, as train.py exits on one
     call.log(result.summary())
     return 0
