@@ -93,11 +93,11 @@ def test_trials_mode_runs_a_trials_seeds_as_one_batch_equal_to_one_run_per_seed(
     assert figures == one.user_attrs["figures"]
 
 
-def test_shared_mode_runs_one_run_per_seed_named_by_trial_and_seed() -> None:
+def test_shared_mode_runs_one_run_per_seed_named_by_trial_and_seed(tmp_path) -> None:
     base = Config.for_env("CartPole-v1", steps=200, num_envs=2, log_interval=100, progress=False)
     result = tune(base, ["policy.hidden_sizes=choice:8|16", "sga.lr=log:0.005:0.05"], trials=2, seeds=2,
-                  sampler="random", pruner="none", storage=optuna.storages.InMemoryStorage(), log=False,
-                  echo=lambda _: None)
+                  sampler="random", pruner="none", storage=optuna.storages.InMemoryStorage(), out=tmp_path,
+                  log=False, echo=lambda _: None)
     assert _states(result.study) == {"COMPLETE": 2}
     t = result.study.trials[1]
     runs = trial_configs(base, t.params, 2, t.number, Path("out/runs"), batch=False)
@@ -208,7 +208,15 @@ def test_train_py_runs_a_study_and_its_best_toml(tmp_path, capsys) -> None:
 def test_same_seed_same_study(tmp_path) -> None:
     """A study is reproducible: the same command on a fresh storage draws the same settings and figures."""
     kw = dict(trials=2, seeds=2, sampler="tpe", pruner="none", log=False, echo=lambda _: None, out=tmp_path)
-    a = tune(Config.from_flat(**CRAWLER), ["lr=log:0.1:1"], storage=optuna.storages.InMemoryStorage(), **kw).study.trials
-    b = tune(Config.from_flat(**CRAWLER), ["lr=log:0.1:1"], storage=optuna.storages.InMemoryStorage(), **kw).study.trials
+    a, b = (tune(Config.from_flat(**CRAWLER), ["lr=log:0.1:1"], storage=optuna.storages.InMemoryStorage(),
+                 **kw).study.trials for _ in range(2))
     assert [(t.params, t.value) for t in a] == [(t.params, t.value) for t in b]
     assert torch.tensor([t.params["sga.lr"] for t in a]).unique().numel() == 2
+    # each trial's draws are seeded by its number: a study resumed (2, then 4 trials) draws what a fresh one does
+    kw.update(sampler="random", seeds=1)
+    fresh = tune(Config.from_flat(**CRAWLER), ["lr=log:0.1:1"], storage=optuna.storages.InMemoryStorage(),
+                 **{**kw, "trials": 4}).study.trials
+    storage = optuna.storages.InMemoryStorage()
+    tune(Config.from_flat(**CRAWLER), ["lr=log:0.1:1"], storage=storage, **kw)
+    resumed = tune(Config.from_flat(**CRAWLER), ["lr=log:0.1:1"], storage=storage, **{**kw, "trials": 4}).study.trials
+    assert [t.params for t in resumed] == [t.params for t in fresh]

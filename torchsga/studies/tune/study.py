@@ -33,8 +33,9 @@ trials the study holds when it is done: a process stops once the storage holds N
 study runs only the rest; processes working together may finish a few more). A trial interrupted
 (Ctrl-C, a kill) is left failed in the storage and not counted. Each run writes its own folder,
 ``<out>/runs/trial<number>__seed<i>`` (``__seeds<a>-<b>`` for a batch): trial numbers come from the
-storage, so two processes never write the same folder. The sampler is seeded from ``run.seed`` and the
-number of trials the storage holds when the process starts.
+storage, so two processes never write the same folder. Each trial draws from a sampler seeded by
+``run.seed`` and its number: the same command on a fresh storage draws the same trials, and
+processes working on one study draw different ones.
 
 At the end (under a lock of the out folder, so that one process writes at a time): ``best.toml``, the
 base config with the best trial's settings, which ``train.py --config best.toml`` runs, and
@@ -155,7 +156,7 @@ class TuneResult:
             best = self.study.best_trial
         except ValueError:
             return f"study {self.study.study_name}: {len(states)} trials ({done}), none complete"
-        params = " ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in best.params.items())
+        params = _params(best.params)
         ci = best.user_attrs.get("ci95", math.nan)
         return (f"study {self.study.study_name}: {len(states)} trials ({done}; {self.ran} run by this process): best "
                 f"trial {best.number}: {params}: {best.value:.3f} +- {ci:.3f} (mean of {best.user_attrs.get('seeds')} "
@@ -178,6 +179,22 @@ def _pruner(optuna: Any, pruner: Any, steps: int) -> Any:
     if isinstance(pruner, optuna.pruners.BasePruner):
         return pruner
     raise ConfigError(f"Invalid pruner value: {pruner!r} (expected one of {', '.join(PRUNERS)} or an optuna pruner)")
+
+
+def _rdb_storage(optuna: Any, url: str) -> Any:
+    """Optuna's RDB storage at ``url``. Processes started together on a new SQLite file race to create
+    its tables and stamp its schema's version, and the loser's statement fails (the table exists, the
+    version row is there): it tries again, finding them made."""
+    import sqlalchemy.exc
+
+    for attempt in range(5):
+        try:
+            return optuna.storages.RDBStorage(url)
+        except (sqlalchemy.exc.OperationalError, sqlalchemy.exc.IntegrityError):
+            if attempt == 4:
+                raise
+            time.sleep(0.1 * (attempt + 1))
+    raise AssertionError("unreachable")
 
 
 def _identity(base: Config, space: Sequence[Dimension], seeds: int) -> dict[str, str]:
@@ -218,17 +235,15 @@ def tune(config: Config, search: Sequence[str], *, trials: int = 20, seeds: int 
     if isinstance(storage, optuna.storages.BaseStorage):
         rdb = storage
     elif isinstance(storage, str) and "://" in storage:
-        rdb = optuna.storages.RDBStorage(storage)
+        rdb = _rdb_storage(optuna, storage)
     else:
         raise ConfigError(f"Invalid storage value: {storage!r} (expected a database URL such as sqlite:///tune.db, "
                           "or an optuna storage)")
     where = storage if isinstance(storage, str) else f"the {type(storage).__name__}"
     identity = _identity(config, space, seeds)
     existing = [s for s in optuna.study.get_all_study_summaries(rdb) if s.study_name == study_name]
-    held = len(optuna.load_study(study_name=study_name, storage=rdb).trials) if existing else 0
-    seed = int(np.random.SeedSequence([config.run.seed, held]).generate_state(1)[0])
     study = optuna.create_study(storage=rdb, study_name=study_name, direction="maximize", load_if_exists=True,
-                                sampler=_sampler(optuna, sampler, seed),
+                                sampler=_sampler(optuna, sampler, config.run.seed),
                                 pruner=_pruner(optuna, pruner, config.run.steps))
     if existing:
         differ = [k for k, v in identity.items() if study.user_attrs.get(k) != v]
@@ -246,8 +261,6 @@ def tune(config: Config, search: Sequence[str], *, trials: int = 20, seeds: int 
     ran = 0
 
     def objective(trial: Any) -> float:
-        nonlocal ran
-        ran += 1
         params = {d.name: d.suggest(trial) for d in space}
         figures: list[float] = []
         dirs = []
@@ -276,9 +289,29 @@ def tune(config: Config, search: Sequence[str], *, trials: int = 20, seeds: int 
     if left > 0:
         echo(f"study {study_name} in {where}: {left} of {trials} trials to run ({'one batch' if batch else 'one run'} "
              f"{'of' if batch else 'per'} {seeds} seed{'s' * (seeds > 1)} per trial)")
-        study.optimize(objective, n_trials=left,
-                       callbacks=[optuna.study.MaxTrialsCallback(trials, states=finished)])
+    # ask and tell: each trial's draws come from a sampler seeded by (run.seed, trial number), so that a
+    # study is reproducible and processes working on one study draw different settings
+    while len(study.get_trials(deepcopy=False, states=finished)) < trials:
+        trial = study.ask()
+        study.sampler = _sampler(optuna, sampler, int(np.random.SeedSequence([config.run.seed, trial.number])
+                                                      .generate_state(1)[0]))
+        ran += 1
+        try:
+            value = objective(trial)
+        except optuna.TrialPruned as e:
+            study.tell(trial, state=optuna.trial.TrialState.PRUNED)
+            echo(f"trial {trial.number}: {_params(trial.params)}: pruned ({e})")
+            continue
+        except BaseException:  # an error, Ctrl-C: the trial is stored as failed, and the study stops
+            study.tell(trial, state=optuna.trial.TrialState.FAIL)
+            raise
+        study.tell(trial, value)
+        echo(f"trial {trial.number}: {_params(trial.params)}: {value:.4g}")
     return TuneResult(study, _write_results(study, config, out, echo), ran)
+
+
+def _params(params: dict[str, Any]) -> str:
+    return " ".join(f"{k}={_shown(v)}" for k, v in params.items())
 
 
 def _setting_value(name: str, value: Any) -> Any:
