@@ -65,7 +65,7 @@ from torchsga.studies.registry import StudyCall
 from torchsga.studies.tune.space import Dimension, parse_search
 from torchsga.studies.writing import markdown_table, write_csv
 
-__all__ = ["tune", "TuneResult", "ReportToTrial", "trial_configs", "toml_text", "SAMPLERS", "PRUNERS"]
+__all__ = ["tune", "TuneResult", "ReportToTrial", "batched", "trial_configs", "toml_text", "SAMPLERS", "PRUNERS"]
 
 SAMPLERS = ("tpe", "random")
 PRUNERS = ("median", "none")
@@ -287,8 +287,8 @@ def tune(config: Config, search: Sequence[str], *, trials: int = 20, seeds: int 
         return mean
 
     if left > 0:
-        echo(f"study {study_name} in {where}: {left} of {trials} trials to run ({'one batch' if batch else 'one run'} "
-             f"{'of' if batch else 'per'} {seeds} seed{'s' * (seeds > 1)} per trial)")
+        how = f"one batch of {seeds} seeds" if batch else f"one run per seed, {seeds} seed{'s' * (seeds > 1)}"
+        echo(f"study {study_name} in {where}: {left} of {trials} trials to run ({how} per trial)")
     # ask and tell: each trial's draws come from a sampler seeded by (run.seed, trial number), so that a
     # study is reproducible and processes working on one study draw different settings
     while len(study.get_trials(deepcopy=False, states=finished)) < trials:
