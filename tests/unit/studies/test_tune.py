@@ -150,6 +150,7 @@ class _Interrupt(Callback):
             raise KeyboardInterrupt
 
 
+@pytest.mark.slow  # SQLite: creating a study's tables takes about 1 s, and each trial commits several times
 def test_an_interrupted_study_resumes_from_its_sqlite_storage_losing_and_repeating_no_trial(tmp_path) -> None:
     base = Config.from_flat(**CRAWLER)
     storage = f"sqlite:///{tmp_path / 'tune.db'}"
