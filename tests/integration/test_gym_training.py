@@ -108,10 +108,11 @@ def test_train_py_env_cartpole_smoke(tmp_path, capsys):
 
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     acc.Reload()
-    assert {"charts/episodic_return", "charts/episodic_length", "charts/mean_length_100",
+    # the report figure is the length: the training return goes by its own name in TensorBoard
+    assert {"charts/episodic_train_return", "charts/episodic_length", "charts/mean_length_100",
             "policy/entropy"} <= set(acc.Tags()["scalars"])
     lengths = [float(line.split(",")[3]) for line in lines[1:]]
-    assert all(-1.0 <= e.value <= 0.0 for e in acc.Scalars("charts/episodic_return"))
+    assert all(-1.0 <= e.value <= 0.0 for e in acc.Scalars("charts/episodic_train_return"))
     assert all(8.0 <= e.value <= 500.0 for e in acc.Scalars("charts/episodic_length"))
     final = acc.Scalars("final/mean_length_100")[0].value
     assert final == pytest.approx(sum(lengths[-100:]) / len(lengths[-100:]), rel=1e-6)

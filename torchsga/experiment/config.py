@@ -189,8 +189,18 @@ class LogConfig:
                      "length (CartPole's standard return when training on another reward)",
                      choices=("return", "length"))
     progress: bool = _f(True, "show a progress bar")
+    track: bool = _f(False, "mirror the run to Weights & Biases (pip install 'torchsga[track]'): the config, every "
+                     "record's scalars, the TensorBoard event files, the learning-curve figure and the videos of the "
+                     "run folder; offline (no network) with WANDB_MODE=offline, synced later by 'wandb sync'")
+    wandb_project: str = _f("", "--track: the W&B project (empty: $WANDB_PROJECT, else W&B's default)")
+    wandb_entity: str = _f("", "--track: the W&B entity, a user or team (empty: $WANDB_ENTITY, else your default)")
 
     def validate(self) -> None:
+        for name in ("wandb_project", "wandb_entity"):
+            value = getattr(self, name)
+            if value and not self.track:
+                raise ValueError(f"Invalid {name} value: {value!r} (a --track setting; it has no effect without "
+                                 "--track: add --track or leave it empty)")
         if self.summary_window % self.curve_bin:
             raise ValueError(f"Invalid summary_window value: {self.summary_window!r} (expected a multiple of "
                              f"curve_bin={self.curve_bin})")
@@ -567,7 +577,7 @@ def blame_preset(error: ConfigError, preset: dict[str, Any], settings: dict[str,
 #: settings that may differ between a checkpoint and the run resuming it (they do not change the numbers)
 RESUMABLE = frozenset({"run.steps", "log.logdir", "log.run_name", "log.log_interval", "log.hist_interval",
                        "log.checkpoint_interval", "log.checkpoint_seconds", "log.progress", "run.resume",
-                       "run.threads", "log.stop_at_target"})
+                       "run.threads", "log.stop_at_target", "log.track", "log.wandb_project", "log.wandb_entity"})
 
 
 # ---- sweep specs (torchsga.experiment.sweep runs them) ---------------------------------------------

@@ -14,7 +14,9 @@ from torchsga.experiment.callbacks.progress import ProgressBar
 from torchsga.experiment.callbacks.signals import SignalHandler
 from torchsga.experiment.callbacks.stop import StopOnTarget
 from torchsga.experiment.callbacks.tensorboard import Histograms, TensorBoardScalars
+from torchsga.experiment.callbacks.wandb import WandbTracker
 
 __all__ = ["Callback", "CallbackList", "Checkpoints", "Histograms", "OnInterval", "ProgressBar", "RunFiles",
            "SignalHandler", "StopOnTarget", "TensorBoardScalars", "builtin_callbacks",
            "check_callbacks"]
+__all__ += ["WandbTracker"]

@@ -9,6 +9,7 @@ from torchsga.experiment.callbacks.progress import ProgressBar
 from torchsga.experiment.callbacks.signals import SignalHandler
 from torchsga.experiment.callbacks.stop import StopOnTarget
 from torchsga.experiment.callbacks.tensorboard import Histograms, TensorBoardScalars
+from torchsga.experiment.callbacks.wandb import WandbTracker
 from torchsga.experiment.config import Config
 
 __all__ = ["builtin_callbacks"]
@@ -19,7 +20,8 @@ def builtin_callbacks(config: Config, run_folder: bool, progress: bool | None = 
     """The callbacks a run of ``config`` has before the user's, in the order they are called: the
     progress bar (``log.progress``, or ``progress`` if given; the process that writes the run folder
     only), with a run folder TensorBoard scalars, histograms, checkpoints and the final files,
-    :class:`StopOnTarget` with ``log.stop_at_target``, and last the signal handler (so that it is
+    :class:`StopOnTarget` with ``log.stop_at_target``, :class:`WandbTracker` with ``log.track`` (the
+    process that writes the run folder only), and last the signal handler (so that it is
     still installed while the others end: a second signal during the last checkpoint is seen)."""
     show = config.log.progress if progress is None else progress
     out: list[Callback] = [ProgressBar()] if show and primary else []
@@ -27,5 +29,7 @@ def builtin_callbacks(config: Config, run_folder: bool, progress: bool | None = 
         out += [TensorBoardScalars(), Histograms(), Checkpoints(), RunFiles()]
     if config.log.stop_at_target:
         out.append(StopOnTarget(config.log.target_return, key=f"charts/mean_{config.log.report}_100"))
+    if config.log.track and primary:  # after the final files, whose figure it logs
+        out.append(WandbTracker(config.log.wandb_project or None, config.log.wandb_entity or None))
     out.append(SignalHandler())
     return out

@@ -6,12 +6,24 @@ from typing import Any
 
 from torchsga.experiment.callbacks.base import Callback
 
-__all__ = ["ProgressBar"]
+__all__ = ["ProgressBar", "headline"]
+
+
+def headline(record: dict[str, float], report: str) -> tuple[str, float]:
+    """``(name, value)``: the figure of ``record`` that a run reports (``log.report``): the mean
+    ``report`` (return or episode length) of the last 100 episodes once an episode has ended
+    (``mean_length_100`` on CartPole, whose training reward is -1 at a fall), else the interval's mean
+    reward per step (``mean_reward``; a continuing task)."""
+    key = f"charts/mean_{report}_100"
+    if key not in record:
+        key = "charts/mean_reward"
+    return key.split("/", 1)[1], float(record[key])
 
 
 class ProgressBar(Callback):
     """A tqdm bar of the run steps, updated after each chunk of steps that ended a logging interval,
-    with the last record's mean return of 100 episodes (or mean reward per step)."""
+    with the run's report figure of the last record (:func:`headline`) and its name, e.g.
+    ``mean_length_100=212.4``."""
 
     reads_runner = False
 
@@ -32,8 +44,8 @@ class ProgressBar(Callback):
         rec, self._last = self._last, None
         if rec is not None and self.bar is not None:
             self.bar.update(min(runner.steps_done, self.loop.config.run.steps) - self.bar.n)
-            key = "charts/mean_return_100" if "charts/mean_return_100" in rec else "charts/mean_reward"
-            self.bar.set_postfix({key.split("/")[1]: f"{rec[key]:.3f}"})
+            name, value = headline(rec, self.loop.config.log.report)
+            self.bar.set_postfix({name: f"{value:.4g}"})
 
     def on_training_end(self, runner: Any, result: Any) -> None:
         if self.bar is not None:

@@ -6,12 +6,30 @@ from typing import Any
 
 from torchsga.experiment.callbacks.base import Callback
 
-__all__ = ["Histograms", "TensorBoardScalars"]
+__all__ = ["Histograms", "TensorBoardScalars", "TRAIN_RETURN_TAGS", "shown_scalars"]
+
+#: a record's tags of the training return, and their names where the run reports another figure
+#: (``log.report = "length"``): then the return is the reward the learner trains on (CartPole's
+#: Sutton-Barto reward, -1 at a fall), not the task's figure, and is shown under its own name
+TRAIN_RETURN_TAGS = {"charts/episodic_return": "charts/episodic_train_return",
+                     "charts/mean_return_100": "charts/mean_train_return_100"}
+
+
+def shown_scalars(record: dict[str, float], report: str) -> dict[str, float]:
+    """A record's scalars as TensorBoard and the trackers show them: without ``step``, and with
+    ``report`` other than ``"return"`` the training return's tags renamed (:data:`TRAIN_RETURN_TAGS`),
+    so that no chart called *return* shows a reward that is not the task's; the report figure
+    (``charts/mean_length_100``, ``charts/episodic_length``) keeps its name. The run's records
+    (``result.history``, what callbacks get) keep the names the loop gives them."""
+    rename = TRAIN_RETURN_TAGS if report != "return" else {}
+    return {rename.get(k, k): v for k, v in record.items() if k != "step"}
 
 
 class TensorBoardScalars(Callback):
-    """The config (as text and hparams) at the start, every record's scalars, and the final figure
-    with its CI at the end (``final/mean_reward`` or ``final/mean_<report>_100``).
+    """The config (as text and hparams) at the start, every record's scalars (:func:`shown_scalars`:
+    with ``log.report = "length"`` the training return as ``charts/mean_train_return_100`` and
+    ``charts/episodic_train_return``), and the final figure with its CI at the end
+    (``final/mean_reward`` or ``final/mean_<report>_100``).
 
     The records of a chunk of steps wait until the chunk's end; then they are queued at once, and the
     logger's thread (which computes each event's CRC in Python) writes them while the next steps run
@@ -38,8 +56,9 @@ class TensorBoardScalars(Callback):
         self._emit()
 
     def _emit(self) -> None:
+        report = self.loop.config.log.report
         for rec in self._pending:
-            self.loop.logger.scalars(int(rec["step"]), {k: v for k, v in rec.items() if k != "step"})
+            self.loop.logger.scalars(int(rec["step"]), shown_scalars(rec, report))
         self._pending.clear()
 
     def on_training_end(self, runner: Any, result: Any) -> None:

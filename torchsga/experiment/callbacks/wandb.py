@@ -1,0 +1,155 @@
+"""A run mirrored to Weights & Biases (``train.py --track``; the ``track`` extra).
+
+:class:`WandbTracker` opens a W&B run when training starts, named as the run folder and kept in it
+(``<run folder>/wandb/``), with the run's settings (dotted names) as its config; logs every record's
+scalars at the record's step, under the names TensorBoard shows
+(:func:`~torchsga.experiment.callbacks.tensorboard.shown_scalars`); and at the end puts the final
+figure in the run's summary, logs the learning-curve figure and the videos of the run folder's
+``videos/`` folder, saves the TensorBoard event files with the run, and finishes it, also when a
+signal, a KeyboardInterrupt or an error ended the training (its exit code then 128 + the signal's
+number, or 1). W&B's own environment variables apply: ``WANDB_MODE=offline`` keeps everything on
+disk (``wandb sync <run folder>/wandb/offline-run-*`` uploads it later), ``WANDB_PROJECT``,
+``WANDB_ENTITY``, ``WANDB_API_KEY``.
+
+Under torchrun only the process that writes the run folder tracks. The tracker leaves the process as
+it found it: no W&B run open after the training ends (a run the caller had opened with
+``wandb.init`` is logged into and left open) and the environment variables as they were.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+from typing import Any
+
+from torchsga.experiment.callbacks.base import Callback
+from torchsga.experiment.callbacks.tensorboard import shown_scalars
+from torchsga.experiment.config import ConfigError
+
+__all__ = ["WandbMissing", "WandbTracker", "import_wandb"]
+
+
+class WandbMissing(ConfigError, ImportError):
+    """``--track`` (or a :class:`WandbTracker`) where wandb is not installed: the message names the
+    extra that installs it. A :class:`~torchsga.experiment.config.ConfigError` (``train.py`` prints it
+    as a one-line error) and an ImportError."""
+
+
+def import_wandb() -> Any:
+    """The ``wandb`` module, or :class:`WandbMissing` naming the extra to install."""
+    try:
+        import wandb
+    except ImportError as e:
+        raise WandbMissing('--track mirrors the run to Weights & Biases, which is not installed: '
+                           'pip install "torchsga[track]" (or pip install wandb)') from e
+    return wandb
+
+
+class WandbTracker(Callback):
+    """Mirrors a run to Weights & Biases (what ``train.py --track`` adds to a run's callbacks).
+
+    ``project``, ``entity``: the W&B project and entity (None: W&B's defaults, which read
+    ``WANDB_PROJECT`` and ``WANDB_ENTITY``); ``init_kwargs`` go to ``wandb.init`` over the tracker's
+    own (``name``: the run folder's name, ``dir``: the run folder, ``config``: the run's settings as
+    dotted names, ``mode`` from ``WANDB_MODE``), e.g. ``tags=["cartpole"]`` or ``group="lr-sweep"``.
+
+    ``run``: the W&B run while training runs (None before and after, and in a torchrun process other
+    than rank 0's). Example, on the command line ``WANDB_MODE=offline python train.py --env
+    CartPole-v1 --track``, or in Python::
+
+        from torchsga.experiment import Config, run
+        from torchsga.experiment.callbacks import WandbTracker
+
+        config = Config.for_env("CartPole-v1", steps=20_000, progress=False)
+        run(config, callbacks=[WandbTracker(project="cartpole", tags=["sga"])])
+    """
+
+    reads_runner = False
+
+    def __init__(self, project: str | None = None, entity: str | None = None, **init_kwargs: Any) -> None:
+        for name, value in (("project", project), ("entity", entity)):
+            if value is not None and (not isinstance(value, str) or not value.strip()):
+                raise ValueError(f"Invalid {name} value: {value!r} (expected a W&B {name} name, or None for W&B's "
+                                 "default)")
+        self.project, self.entity, self.init_kwargs = project, entity, init_kwargs
+        self.run: Any = None
+        self._owned = False  # whether this tracker opened the run (and so finishes it)
+        self._environ: dict[str, str] | None = None
+
+    def on_training_start(self, runner: Any) -> None:
+        if not runner.primary:
+            return
+        wandb = import_wandb()
+        loop = self.loop
+        settings = loop.config.flat()
+        if wandb.run is not None:  # the caller's own run: log into it, leave it open
+            self.run, self._owned = wandb.run, False
+            self.run.config.update(settings, allow_val_change=True)
+            return
+        kwargs: dict[str, Any] = {"project": self.project, "entity": self.entity, "config": settings}
+        if loop.run_dir is not None:
+            kwargs.update(name=loop.run_dir.name, dir=str(loop.run_dir))
+        kwargs.update(self.init_kwargs)
+        self._environ = dict(os.environ)
+        try:
+            self.run, self._owned = wandb.init(**kwargs), True
+        except BaseException:
+            self._restore_environ()
+            raise
+
+    def on_interval(self, runner: Any, record: dict[str, float]) -> None:
+        if self.run is not None:
+            self.run.log(shown_scalars(record, self.loop.config.log.report), step=int(record["step"]))
+
+    def on_training_end(self, runner: Any, result: Any) -> None:
+        if self.run is None:
+            return
+        try:
+            if result is not None:
+                self._final(runner, result)
+        finally:
+            run, self.run = self.run, None
+            if self._owned:
+                try:
+                    run.finish(exit_code=self._exit_code(result))
+                finally:
+                    self._restore_environ()
+
+    def _final(self, runner: Any, result: Any) -> None:
+        """The final figure in the summary; the figure, the videos and the TensorBoard events."""
+        import wandb
+
+        tag = (f"final/mean_{result.config.log.report}_100" if result.episodic else "final/mean_reward")
+        self.run.summary.update({tag: result.final_mean, f"{tag}_ci95": result.final_ci})
+        run_dir = self.loop.run_dir
+        if run_dir is None:
+            return
+        media: dict[str, Any] = {}
+        figure = result.files.get("learning_curve")
+        if figure is not None and Path(figure).is_file():
+            media["charts/learning_curve"] = wandb.Image(str(figure))
+        for video in sorted((run_dir / "videos").glob("*.mp4")):
+            media[f"videos/{video.stem}"] = wandb.Video(str(video), format="mp4")
+        if media:
+            self.run.log(media, step=runner.steps_done)
+        if self.loop.logger is not None:
+            self.loop.logger.flush()  # every event so far on disk before the files are taken
+        if any(run_dir.glob("events.out.tfevents.*")):
+            self.run.save(str(run_dir / "events.out.tfevents.*"), base_path=str(run_dir), policy="now")
+
+    def _exit_code(self, result: Any) -> int:
+        if result is not None:
+            return 0
+        return 128 + (self.loop.signum or signal.SIGINT) if self.loop.interrupted else 1
+
+    def _restore_environ(self) -> None:
+        """The environment variables as they were before ``wandb.init`` (which sets some of its own)."""
+        before, self._environ = self._environ, None
+        if before is None:
+            return
+        for key in [k for k in os.environ if k not in before]:
+            del os.environ[key]
+        for key, value in before.items():
+            if os.environ.get(key) != value:
+                os.environ[key] = value
