@@ -32,6 +32,7 @@ def test_the_headline_is_the_report_figure_and_the_return_is_renamed_only_when_n
     assert set(TRAIN_RETURN_TAGS.values()) == {"charts/mean_train_return_100", "charts/episodic_train_return"}
 
 
+@pytest.mark.slow  # a Gymnasium vector env, TensorBoard and the figure: about 3-5 s
 def test_a_cartpole_run_shows_the_mean_length_in_the_bar_and_in_tensorboard(tmp_path, capsys):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 

@@ -17,7 +17,7 @@ import pytest
 from torchsga.cli import main
 from torchsga.experiment import Config, ConfigError, RunInterrupted, run
 from torchsga.experiment.callbacks import Callback, WandbTracker, builtin_callbacks
-from torchsga.experiment.callbacks.wandb import WandbMissing
+from torchsga.experiment.callbacks.wandb import WandbError, WandbMissing
 
 SMALL = dict(env="aliased-cycle", trials=4, steps=600, log_interval=100, curve_bin=100, summary_window=100,
              hist_interval=0, progress=False, threads=1)
@@ -105,9 +105,8 @@ def test_track_offline_leaves_a_run_with_the_records_config_figure_events_and_vi
 
 def test_without_wandb_track_is_an_error_naming_the_extra(tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "wandb", None)  # import wandb raises ImportError
-    config = Config.from_flat(**SMALL, logdir=str(tmp_path), run_name="a", track=True)
     with pytest.raises(WandbMissing, match=r'not installed: pip install "torchsga\[track\]"') as err:
-        run(config)
+        run(Config.from_flat(**SMALL, track=True), log=False)
     assert isinstance(err.value, ImportError) and isinstance(err.value, ConfigError)
     assert main(["--env", "aliased-cycle", "--trials", "2", "--steps", "200", "--no-progress", "--logdir",
                  str(tmp_path), "--run-name", "b", "--track"]) == 2
@@ -143,11 +142,12 @@ def fake_wandb(monkeypatch, active=None):
     module.run = active
 
     def init(**kwargs):
-        calls.append(("init", kwargs["name"], kwargs["dir"]))
+        calls.append(("init", kwargs.get("name"), kwargs.get("dir")))
         os.environ["WANDB_FAKE_SERVICE"] = "1"
         return FakeRun(calls)
 
     module.init, module.Image, module.Video = init, lambda *a, **k: a, lambda *a, **k: a
+    module.errors = types.SimpleNamespace(Error=type("Error", (Exception,), {}))
     monkeypatch.setitem(sys.modules, "wandb", module)
     return calls
 
@@ -158,24 +158,41 @@ class Interrupt(Callback):
             raise KeyboardInterrupt
 
 
-def test_an_interrupted_run_finishes_its_wandb_run_with_the_signals_status(tmp_path, monkeypatch):
+def test_an_interrupted_run_finishes_its_wandb_run_with_the_signals_status(monkeypatch):
     calls = fake_wandb(monkeypatch)
-    config = Config.from_flat(**SMALL, logdir=str(tmp_path), run_name="i", track=True)
     with pytest.raises(RunInterrupted):
-        run(config, callbacks=[Interrupt()])
-    assert calls[0] == ("init", "i", str(tmp_path / "i"))
+        run(Config.from_flat(**SMALL, track=True), log=False, callbacks=[Interrupt()])
+    assert calls[0] == ("init", None, None)  # no run folder: W&B's own name and folder
     assert [c[1] for c in calls if c[0] == "log"] == [100, 200, 300]
     assert calls[-1] == ("finish", 130)  # 128 + SIGINT, as the process's exit status
     assert "WANDB_FAKE_SERVICE" not in os.environ
 
 
-def test_a_callers_own_wandb_run_is_logged_into_and_left_open(tmp_path, monkeypatch):
+def test_a_callers_own_wandb_run_is_logged_into_and_left_open(monkeypatch):
     calls = []
     fake_wandb(monkeypatch, active=FakeRun(calls))
-    run(Config.from_flat(**SMALL, logdir=str(tmp_path), run_name="o"), callbacks=[WandbTracker()])
+    run(Config.from_flat(**SMALL), log=False, callbacks=[WandbTracker()])
     assert calls[0] == ("config", len(Config().flat()))
     assert [c[1] for c in calls if c[0] == "log"][:6] == [100, 200, 300, 400, 500, 600]
     assert not any(c[0] == "finish" for c in calls)
+
+
+def test_a_run_that_wandb_refuses_to_start_is_an_error_saying_how_to_log_in_or_go_offline(monkeypatch):
+    fake_wandb(monkeypatch)
+    wandb = sys.modules["wandb"]
+
+    class Error(Exception):
+        pass
+
+    def init(**kwargs):
+        os.environ["WANDB_FAKE_SERVICE"] = "1"
+        raise Error("No API key configured. Use `wandb login` to log in.")
+
+    wandb.errors, wandb.init = types.SimpleNamespace(Error=Error), init
+    with pytest.raises(WandbError, match=r"W&B could not start a run \(Error: No API key configured.*wandb login.*"
+                                         r"WANDB_MODE=offline"):
+        run(Config.from_flat(**SMALL, track=True), log=False)
+    assert "WANDB_FAKE_SERVICE" not in os.environ
 
 
 def test_only_the_primary_process_tracks():

@@ -27,13 +27,18 @@ from torchsga.experiment.callbacks.base import Callback
 from torchsga.experiment.callbacks.tensorboard import shown_scalars
 from torchsga.experiment.config import ConfigError
 
-__all__ = ["WandbMissing", "WandbTracker", "import_wandb"]
+__all__ = ["WandbError", "WandbMissing", "WandbTracker", "import_wandb"]
 
 
 class WandbMissing(ConfigError, ImportError):
     """``--track`` (or a :class:`WandbTracker`) where wandb is not installed: the message names the
     extra that installs it. A :class:`~torchsga.experiment.config.ConfigError` (``train.py`` prints it
     as a one-line error) and an ImportError."""
+
+
+class WandbError(ConfigError):
+    """``wandb.init`` refused to start a run (not logged in, no network online, a bad project or
+    entity); the message says how to log in or to run offline."""
 
 
 def import_wandb() -> Any:
@@ -94,6 +99,11 @@ class WandbTracker(Callback):
         self._environ = dict(os.environ)
         try:
             self.run, self._owned = wandb.init(**kwargs), True
+        except wandb.errors.Error as e:  # not logged in, no network, a bad project or entity
+            self._restore_environ()
+            raise WandbError(f"--track: W&B could not start a run ({type(e).__name__}: {e}); log in with 'wandb "
+                             "login', or set WANDB_MODE=offline to keep the run on disk and upload it later with "
+                             "'wandb sync'") from e
         except BaseException:
             self._restore_environ()
             raise
