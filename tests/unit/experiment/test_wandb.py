@@ -98,6 +98,9 @@ def test_track_offline_leaves_a_run_with_the_records_config_figure_events_and_vi
     files = {f.path for r in records if r.WhichOneof("record_type") == "files" for f in r.files.files}
     events = {p.name for p in run_dir.glob("events.out.tfevents.*")}
     assert events and events <= files  # the TensorBoard events, saved with the run
+    for name in events:  # copied into the W&B run (a link would break when the run folder moves)
+        copy = offline / "files" / name
+        assert not copy.is_symlink() and copy.read_bytes() == (run_dir / name).read_bytes()
     assert any(f.startswith("media/images/charts/learning_curve") for f in files)
     assert any(f.startswith("media/videos/videos/clip") for f in files)
     assert kinds[-1] == "exit" and records[-1].exit.exit_code == 0

@@ -19,6 +19,7 @@ it found it: no W&B run open after the training ends (a run the caller had opene
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 from pathlib import Path
 from typing import Any
@@ -145,8 +146,12 @@ class WandbTracker(Callback):
             self.run.log(media, step=runner.steps_done)
         if self.loop.logger is not None:
             self.loop.logger.flush()  # every event so far on disk before the files are taken
-        if any(run_dir.glob("events.out.tfevents.*")):
-            self.run.save(str(run_dir / "events.out.tfevents.*"), base_path=str(run_dir), policy="now")
+        # copies in the W&B run's own folder (wandb.save of a file elsewhere links to it by its absolute
+        # path, which a run folder moved to another machine before `wandb sync` would break)
+        files = Path(self.run.dir)
+        for events in sorted(run_dir.glob("events.out.tfevents.*")):
+            shutil.copy2(events, files / events.name)
+            self.run.save(str(files / events.name), base_path=str(files), policy="now")
 
     def _exit_code(self, result: Any) -> int:
         if result is not None:
