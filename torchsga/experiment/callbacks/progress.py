@@ -43,9 +43,9 @@ class ProgressBar(Callback):
     def on_step(self, runner: Any) -> None:
         rec, self._last = self._last, None
         if rec is not None and self.bar is not None:
-            self.bar.update(min(runner.steps_done, self.loop.config.run.steps) - self.bar.n)
             name, value = headline(rec, self.loop.config.log.report)
-            self.bar.set_postfix({name: f"{value:.4g}"})
+            self.bar.set_postfix({name: f"{value:.4g}"}, refresh=False)  # drawn with the update: once
+            self.bar.update(min(runner.steps_done, self.loop.config.run.steps) - self.bar.n)
 
     def on_training_end(self, runner: Any, result: Any) -> None:
         if self.bar is not None:
