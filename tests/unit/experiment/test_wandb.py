@@ -122,8 +122,9 @@ def test_without_wandb_track_is_an_error_naming_the_extra(tmp_path, monkeypatch,
 
 
 class FakeRun:
-    def __init__(self, calls):
+    def __init__(self, calls, folder=None):
         self.calls, self.summary, self.config = calls, {}, types.SimpleNamespace(update=self._config)
+        self.dir = folder
 
     def _config(self, settings, allow_val_change=False):
         self.calls.append(("config", len(settings)))
@@ -146,8 +147,12 @@ def fake_wandb(monkeypatch, active=None):
 
     def init(**kwargs):
         calls.append(("init", kwargs.get("name"), kwargs.get("dir")))
+        calls.append(("resume", kwargs.get("id"), kwargs.get("resume")))
         os.environ["WANDB_FAKE_SERVICE"] = "1"
-        return FakeRun(calls)
+        folder = Path(kwargs["dir"]) / "fake-wandb-files" if kwargs.get("dir") else None
+        if folder is not None:
+            folder.mkdir(exist_ok=True)
+        return FakeRun(calls, str(folder) if folder is not None else None)
 
     module.init, module.Image, module.Video = init, lambda *a, **k: a, lambda *a, **k: a
     module.errors = types.SimpleNamespace(Error=type("Error", (Exception,), {}))
@@ -196,6 +201,20 @@ def test_a_run_that_wandb_refuses_to_start_is_an_error_saying_how_to_log_in_or_g
                                          r"WANDB_MODE=offline"):
         run(Config.from_flat(**SMALL, track=True), log=False)
     assert "WANDB_FAKE_SERVICE" not in os.environ
+
+
+def test_a_resumed_run_goes_on_in_the_wandb_run_of_its_first_part(tmp_path, monkeypatch):
+    calls = fake_wandb(monkeypatch)
+    first = run(Config.from_flat(**{**SMALL, "steps": 300}, logdir=str(tmp_path), run_name="r", track=True))
+    assert ("resume", None, None) in calls  # a new run: a new W&B run
+    folders = tmp_path / "r" / "wandb"  # the folders wandb.init makes, the latest part's last
+    for name in ("offline-run-20261222_050000-abc123", "offline-run-20261222_060000-def456",
+                 "offline-run-20261222_060000-def456-1", "run-nodate-xyz", "offline-run-20261222_070000-Bad!"):
+        (folders / name).mkdir(parents=True)
+    calls.clear()
+    run(Config.from_flat(**SMALL, logdir=str(tmp_path), resume=str(first.files["checkpoint"]), track=True))
+    assert calls[:2] == [("init", "r", str(tmp_path / "r")), ("resume", "def456", "allow")]
+    assert [c[1] for c in calls if c[0] == "log"][:3] == [400, 500, 600]  # its steps follow the first part's
 
 
 def test_only_the_primary_process_tracks():

@@ -11,7 +11,8 @@ number, or 1). W&B's own environment variables apply: ``WANDB_MODE=offline`` kee
 disk (``wandb sync <run folder>/wandb/offline-run-*`` uploads it later), ``WANDB_PROJECT``,
 ``WANDB_ENTITY``, ``WANDB_API_KEY``.
 
-Under torchrun only the process that writes the run folder tracks. The tracker leaves the process as
+A resumed run goes on in the same W&B run. Under torchrun only the process that writes the run
+folder tracks. The tracker leaves the process as
 it found it: no W&B run open after the training ends (a run the caller had opened with
 ``wandb.init`` is logged into and left open) and the environment variables as they were.
 """
@@ -19,6 +20,7 @@ it found it: no W&B run open after the training ends (a run the caller had opene
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 from pathlib import Path
@@ -28,7 +30,7 @@ from torchsga.experiment.callbacks.base import Callback
 from torchsga.experiment.callbacks.tensorboard import shown_scalars
 from torchsga.experiment.config import ConfigError
 
-__all__ = ["WandbError", "WandbMissing", "WandbTracker", "import_wandb"]
+__all__ = ["WandbError", "WandbMissing", "WandbTracker", "import_wandb", "tracked_id"]
 
 
 class WandbMissing(ConfigError, ImportError):
@@ -52,6 +54,21 @@ def import_wandb() -> Any:
     return wandb
 
 
+#: the folders that W&B keeps a run in, ``<dir>/wandb/[offline-]run-<date>_<time>-<id>[-<n>]``
+_RUN_FOLDER = re.compile(r"^(?:offline-)?run-(\d{8}_\d{6})-([a-z0-9]{1,64})(?:-(\d+))?$")
+
+
+def tracked_id(run_dir: Path) -> str | None:
+    """The id of the W&B run that a tracked run folder's latest part went to (read from the names of
+    the folders W&B keeps in ``<run_dir>/wandb``), or None if the run was not tracked."""
+    found = []
+    for path in (run_dir / "wandb").glob("*run-*"):
+        m = _RUN_FOLDER.match(path.name)
+        if m and path.is_dir():
+            found.append((m.group(1), int(m.group(3) or 0), m.group(2)))
+    return max(found)[2] if found else None
+
+
 class WandbTracker(Callback):
     """Mirrors a run to Weights & Biases (what ``train.py --track`` adds to a run's callbacks).
 
@@ -59,6 +76,10 @@ class WandbTracker(Callback):
     ``WANDB_PROJECT`` and ``WANDB_ENTITY``); ``init_kwargs`` go to ``wandb.init`` over the tracker's
     own (``name``: the run folder's name, ``dir``: the run folder, ``config``: the run's settings as
     dotted names, ``mode`` from ``WANDB_MODE``), e.g. ``tags=["cartpole"]`` or ``group="lr-sweep"``.
+
+    A resumed run (``--resume``) goes on in the W&B run of the run folder's first part
+    (:func:`tracked_id`; ``resume="allow"``), so its charts continue; offline, W&B keeps each part in
+    a folder of its own, and ``wandb sync`` puts them together.
 
     ``run``: the W&B run while training runs (None before and after, and in a torchrun process other
     than rank 0's). Example, on the command line ``WANDB_MODE=offline python train.py --env
@@ -96,6 +117,9 @@ class WandbTracker(Callback):
         kwargs: dict[str, Any] = {"project": self.project, "entity": self.entity, "config": settings}
         if loop.run_dir is not None:
             kwargs.update(name=loop.run_dir.name, dir=str(loop.run_dir))
+            earlier = tracked_id(loop.run_dir) if loop.resumed else None
+            if earlier is not None:  # a resumed run goes on in the W&B run of its first part
+                kwargs.update(id=earlier, resume="allow")
         kwargs.update(self.init_kwargs)
         self._environ = dict(os.environ)
         try:
