@@ -148,6 +148,7 @@ def fake_wandb(monkeypatch, active=None):
     def init(**kwargs):
         calls.append(("init", kwargs.get("name"), kwargs.get("dir")))
         calls.append(("resume", kwargs.get("id"), kwargs.get("resume")))
+        calls.append(("mode", kwargs.get("mode"), kwargs.get("project")))
         os.environ["WANDB_FAKE_SERVICE"] = "1"
         folder = Path(kwargs["dir"]) / "fake-wandb-files" if kwargs.get("dir") else None
         if folder is not None:
@@ -168,9 +169,13 @@ class Interrupt(Callback):
 
 def test_an_interrupted_run_finishes_its_wandb_run_with_the_signals_status(monkeypatch):
     calls = fake_wandb(monkeypatch)
+    # read at each run: W&B itself reads its variables once per process, when it is first used
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_PROJECT", "from-env")
     with pytest.raises(RunInterrupted):
         run(Config.from_flat(**SMALL, track=True), log=False, callbacks=[Interrupt()])
     assert calls[0] == ("init", None, None)  # no run folder: W&B's own name and folder
+    assert ("mode", "offline", "from-env") in calls
     assert [c[1] for c in calls if c[0] == "log"] == [100, 200, 300]
     assert calls[-1] == ("finish", 130)  # 128 + SIGINT, as the process's exit status
     assert "WANDB_FAKE_SERVICE" not in os.environ

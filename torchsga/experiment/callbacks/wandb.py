@@ -114,7 +114,11 @@ class WandbTracker(Callback):
             self.run, self._owned = wandb.run, False
             self.run.config.update(settings, allow_val_change=True)
             return
-        kwargs: dict[str, Any] = {"project": self.project, "entity": self.entity, "config": settings}
+        # W&B reads its variables once per process, when first used: read them here, at each run
+        kwargs: dict[str, Any] = {"project": self.project or os.environ.get("WANDB_PROJECT"),
+                                  "entity": self.entity or os.environ.get("WANDB_ENTITY"), "config": settings}
+        if os.environ.get("WANDB_MODE"):
+            kwargs["mode"] = os.environ["WANDB_MODE"]
         if loop.run_dir is not None:
             kwargs.update(name=loop.run_dir.name, dir=str(loop.run_dir))
             earlier = tracked_id(loop.run_dir) if loop.resumed else None
