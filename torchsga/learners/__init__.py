@@ -10,6 +10,7 @@ from torchsga.learners.sga import SGALearner  # isort: skip  (registration order
 from torchsga.learners.shared import SharedPolicyLearner  # isort: skip
 from torchsga.learners.qlearning import BoltzmannSchedule, LinearQLearner, TabularQLearner, boltzmann_probs  # isort: skip
 from torchsga.learners.jsj import JSJLearner  # isort: skip
+from torchsga.learners.stream_ac import StreamACLearner  # isort: skip
 from torchsga.learners.registry import (
     BuildContext, LearnerSpec, learner_spec, register_kernel, register_learner, registered_learners,
 )
