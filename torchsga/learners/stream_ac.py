@@ -20,7 +20,6 @@ from torch.distributions import Categorical, Independent, Normal
 from torch.nn import functional as F
 
 from torchsga.checks import check_bool, check_choice, check_float, check_int_list, check_positive_int
-from torchsga.func import per_env_grads
 from torchsga.learners.base import Learner, check_obs, make_streams
 from torchsga.learners.registry import BuildContext, number_range, register_learner, setting
 from torchsga.optim import TDLambda
@@ -128,32 +127,69 @@ def sparse_init_(layer: AgentLinear, sparsity: float, generator: torch.Generator
 
 
 class StreamMLP(nn.Module):
-    """``Linear -> [LayerNorm] -> LeakyReLU`` per hidden layer, then a linear output layer.
+    r"""``Linear -> [LayerNorm] -> LeakyReLU`` per hidden layer, then a linear output layer, with
+    the gradient of each row's output taken by hand.
 
-    The layer norms have no learnable affine (as in the stream-x networks), so that every
-    parameter is a linear layer's and :func:`torchsga.func.per_env_grads` takes the per-environment
-    gradients from one batched backward pass.
+    The layer norms have no learnable affine (as in the stream-x networks). :meth:`row_grads`
+    gives, for a batch of ``N`` rows and the gradient :math:`g_n` of some per-row function at the
+    output, each row's gradient with respect to every parameter (``[N, *p.shape]``): one forward
+    and one backward pass of the batch, without autograd, as :func:`torchsga.func.per_env_grads`'
+    closed form does for torchsga's policies (tests check it against one autograd pass per row).
     """
+
+    #: the layer norms' epsilon and the leaky ReLU's negative slope (torch's defaults)
+    LN_EPS, SLOPE = 1e-5, 0.01
 
     def __init__(self, in_features: int, hidden: tuple[int, ...], out_features: int, *, layer_norm: bool = True,
                  sparsity: float = 0.0, generator: torch.Generator, device: Any = None, dtype: Any = None) -> None:
         super().__init__()
-        layers: list[nn.Module] = []
-        dims = [in_features, *hidden]
-        for a, b in zip(dims, dims[1:]):
-            layers.append(AgentLinear(a, b, generator=generator, device=device, dtype=dtype))
-            if layer_norm:
-                layers.append(nn.LayerNorm(b, elementwise_affine=False))
-            layers.append(nn.LeakyReLU())
-        layers.append(AgentLinear(dims[-1], out_features, generator=generator, device=device, dtype=dtype))
-        self.net = nn.Sequential(*layers)
+        dims = [in_features, *hidden, out_features]
+        self.layers = nn.ModuleList(AgentLinear(a, b, generator=generator, device=device, dtype=dtype)
+                                    for a, b in zip(dims, dims[1:]))
+        self.layer_norm = layer_norm
         if sparsity > 0:
-            for layer in self.net:
-                if isinstance(layer, AgentLinear):
-                    sparse_init_(layer, sparsity, generator)
+            for layer in self.layers:
+                sparse_init_(layer, sparsity, generator)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.net(x)
+        return self.forward_cached(x)[0]
+
+    def forward_cached(self, x: Tensor) -> tuple[Tensor, list[Any]]:
+        """The output for ``x`` ``[N, in]`` and what :meth:`row_grads` needs of the pass."""
+        cache = []
+        h = x
+        for layer in self.layers[:-1]:
+            pre = torch.addmm(layer.bias, h, layer.weight)
+            rstd = None
+            if self.layer_norm:
+                centred = pre - pre.mean(-1, keepdim=True)
+                rstd = torch.rsqrt((centred * centred).mean(-1, keepdim=True) + self.LN_EPS)
+                pre = centred * rstd
+            cache.append((h, pre, rstd))
+            h = F.leaky_relu(pre, self.SLOPE)
+        last = self.layers[-1]
+        cache.append(h)
+        return torch.addmm(last.bias, h, last.weight), cache
+
+    @torch.no_grad()
+    def row_grads(self, cache: list[Any], g: Tensor) -> list[Tensor]:
+        r"""Per row ``n``, the gradient of :math:`\sum_j g_{nj} y_{nj}` (``g``: ``[N, out]``, the
+        per-row function's gradient at the output ``y``) with respect to every parameter, in
+        :meth:`parameters` order, each ``[N, *p.shape]``."""
+        out: list[Tensor] = []
+        h = cache[-1]
+        last = self.layers[-1]
+        out += [g, h.unsqueeze(-1) * g.unsqueeze(-2)]  # bias, weight (reversed below)
+        g = g @ last.weight.T
+        for i in range(len(self.layers) - 2, -1, -1):
+            h_in, normed, rstd = cache[i]
+            g = torch.where(normed > 0, g, g * self.SLOPE)
+            if rstd is not None:  # the layer norm's backward, per row
+                g = rstd * (g - g.mean(-1, keepdim=True) - normed * (g * normed).mean(-1, keepdim=True))
+            out += [g, h_in.unsqueeze(-1) * g.unsqueeze(-2)]
+            if i > 0:
+                g = g @ self.layers[i].weight.T
+        return out[::-1]  # weight, bias of layer 0, then layer 1, ...
 
 
 class _Actor(nn.Module):
@@ -163,51 +199,39 @@ class _Actor(nn.Module):
     def __init__(self, obs_dim: int, num_actions: int | None, action_dim: int | None, **mlp: Any) -> None:
         super().__init__()
         self.continuous = num_actions is None
-        out = 2 * action_dim if self.continuous else num_actions
-        self.mlp = StreamMLP(obs_dim, out_features=out, **mlp)
+        self.num_out = action_dim if self.continuous else num_actions
+        self.mlp = StreamMLP(obs_dim, out_features=2 * action_dim if self.continuous else num_actions, **mlp)
 
     def forward(self, x: Tensor) -> Categorical | Independent:
-        y = self.mlp(x)
+        return self.distribution(self.mlp(x))
+
+    def distribution(self, y: Tensor) -> Categorical | Independent:
+        """The policy at the network's output ``y``."""
         if not self.continuous:
             return Categorical(logits=y, validate_args=False)
         mean, pre_std = y.chunk(2, -1)
         return Independent(Normal(mean, F.softplus(pre_std), validate_args=False), 1, validate_args=False)
 
-
-class _Score:
-    """What :func:`per_env_grads` differentiates per row: ``log_prob`` returns the given function."""
-
-    def __init__(self, fn: Any) -> None:
-        self.fn = fn
-
-    def log_prob(self, action: Tensor) -> Tensor:
-        return self.fn(action)
-
-
-class _ActorObjective(nn.Module):
-    r""":math:`\ln\pi(a_n \mid x_n) + c_n H(\pi(\cdot \mid x_n))` per row, for :func:`per_env_grads`."""
-
-    def __init__(self, actor: _Actor) -> None:
-        super().__init__()
-        self.actor = actor
-        self.coef: Tensor | None = None
-
-    def forward(self, x: Tensor) -> _Score:
-        dist = self.actor(x)
-        coef = self.coef
-        return _Score(lambda a: dist.log_prob(a) + coef * dist.entropy() if coef is not None else dist.log_prob(a))
-
-
-class _CriticObjective(nn.Module):
-    r""":math:`\hat v(x_n)` per row, for :func:`per_env_grads` (the ``action`` is ignored)."""
-
-    def __init__(self, critic: StreamMLP) -> None:
-        super().__init__()
-        self.critic = critic
-
-    def forward(self, x: Tensor) -> _Score:
-        v = self.critic(x).squeeze(-1)
-        return _Score(lambda _: v)
+    @torch.no_grad()
+    def output_grad(self, y: Tensor, action: Tensor, coef: Tensor | None) -> Tensor:
+        r"""The gradient at the output ``y`` of :math:`\ln\pi(a_n \mid \cdot) + c_n H(\pi)` per row
+        (``coef`` :math:`c`, ``[N]``, or ``None`` for 0), in closed form."""
+        if not self.continuous:
+            logp = torch.log_softmax(y, -1)
+            p = logp.exp()
+            g = -p
+            g.scatter_add_(-1, action.long().unsqueeze(-1), torch.ones_like(g[:, :1]))  # onehot(a) - softmax
+            if coef is not None:  # dH/dy = -p (log p + H)
+                entropy = -(p * logp).sum(-1, keepdim=True)
+                g = g - coef.unsqueeze(-1) * p * (logp + entropy)
+            return g
+        mean, pre_std = y.chunk(2, -1)
+        std = F.softplus(pre_std)
+        z = (action.to(y.dtype) - mean) / std
+        g_std = (z * z - 1) / std  # d ln N(a; mean, std) / d std
+        if coef is not None:  # H = sum log std + const
+            g_std = g_std + coef.unsqueeze(-1) / std
+        return torch.cat([z / std, g_std * torch.sigmoid(pre_std)], -1)
 
 
 class StreamACLearner(Learner):
@@ -286,7 +310,7 @@ class StreamACLearner(Learner):
                  gamma: float = 0.99, lambda_: float = 0.8, kappa_actor: float | None = 3.0,
                  kappa_critic: float | None = 2.0, adaptive: bool = False, entropy_coef: float = 0.01,
                  obs_norm: bool = True, reward_scale: bool = True, layer_norm: bool = True, sparsity: float = 0.9,
-                 combine: str = "mean", init_seed: int | None = None, seed: int | None = None, first_index: int = 0,
+                 combine: str = "sum", init_seed: int | None = None, seed: int | None = None, first_index: int = 0,
                  device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> None:
         self.obs_dim = check_positive_int(obs_dim, "obs_dim")
         self._num_envs = N = check_positive_int(num_envs, "num_envs")
@@ -314,7 +338,6 @@ class StreamACLearner(Learner):
                    device=device, dtype=dtype)
         self.actor = _Actor(self.obs_dim, self.num_actions, self.action_dim, **mlp)
         self.critic = StreamMLP(self.obs_dim, out_features=1, **mlp)
-        self._actor_objective, self._critic_objective = _ActorObjective(self.actor), _CriticObjective(self.critic)
         # the sum of N updates is the mean at N times the step size, with the bound's kappa * lr kept
         scale = N if self.combine == "sum" else 1
         td = dict(gamma=self.gamma, lambda_=lambda_, adaptive=adaptive, num_envs=N)
@@ -331,6 +354,7 @@ class StreamACLearner(Learner):
         self.streams = make_streams(seed, N, first_index, dtype=p0.dtype, device=p0.device)
         self._x: Tensor | None = None
         self._action: Tensor | None = None
+        self._actor_pass: tuple[Tensor, list[Any]] | None = None
         self.last_delta: Tensor | None = None
 
     # ---- the step --------------------------------------------------------------------------------
@@ -348,8 +372,9 @@ class StreamACLearner(Learner):
         x = self._input(obs, self.fresh if not bool(self.fresh.all()) else None)
         self.fresh = torch.zeros_like(self.fresh)
         with torch.no_grad():
-            action = sample(self.actor(x), self.streams)
-        self._x, self._action = x, action
+            y, cache = self.actor.mlp.forward_cached(x)  # the actor is unchanged until learn(): kept for it
+            action = sample(self.actor.distribution(y), self.streams)
+        self._x, self._action, self._actor_pass = x, action, (y, cache)
         return action
 
     def learn(self, reward: Tensor, next_obs: Tensor, terminated: Tensor | None = None,
@@ -369,19 +394,20 @@ class StreamACLearner(Learner):
             r = r / torch.sqrt(self.return_stats.var + 1e-8)
             self.returns = self.returns.masked_fill(done, 0.0)
         with torch.no_grad():
-            v = self.critic(x).squeeze(-1).to(torch.float64)
-            v_next = self.critic(x_next).squeeze(-1).to(torch.float64)
-        delta = r + self.gamma * v_next * (~term) - v
-        self.last_delta = delta
-        critic_grads = per_env_grads(self._critic_objective, x, action, method="outer")
-        self._actor_objective.coef = (self.entropy_coef * torch.sign(delta)).to(x.dtype) if self.entropy_coef else None
-        actor_grads = per_env_grads(self._actor_objective, x, action, method="outer")
-        self._actor_objective.coef = None
+            values, critic_cache = self.critic.forward_cached(torch.cat([x, x_next]))
+            v, v_next = values.squeeze(-1).to(torch.float64).split(N)
+            delta = r + self.gamma * v_next * (~term) - v
+            self.last_delta = delta
+            ones = torch.ones_like(values[:N])
+            critic_grads = self.critic.row_grads(_rows(critic_cache, N), ones)
+            coef = (self.entropy_coef * torch.sign(delta)).to(x.dtype) if self.entropy_coef else None
+            y, actor_cache = self._actor_pass
+            actor_grads = self.actor.mlp.row_grads(actor_cache, self.actor.output_grad(y, action, coef))
         d = delta.to(x.dtype)
-        self.critic_opt.step(delta=d, grads=list(critic_grads.values()), reset=done)
-        self.actor_opt.step(delta=d, grads=list(actor_grads.values()), reset=done)
+        self.critic_opt.step(delta=d, grads=critic_grads, reset=done)
+        self.actor_opt.step(delta=d, grads=actor_grads, reset=done)
         self.fresh = done
-        self._x = self._action = None
+        self._x = self._action = self._actor_pass = None
 
     # ---- the interface ---------------------------------------------------------------------------
     def action_probs(self, obs: Tensor) -> Tensor:
@@ -417,7 +443,7 @@ class StreamACLearner(Learner):
         self.critic_opt.reset_traces()
         self.returns = torch.zeros_like(self.returns)
         self.fresh = torch.ones_like(self.fresh)
-        self._x = self._action = None
+        self._x = self._action = self._actor_pass = None
 
     def parameters_per_trial(self) -> dict[str, Tensor]:
         return {f"{who}.{name}": p.detach().unsqueeze(0) for who, net in (("actor", self.actor), ("critic", self.critic))
@@ -456,7 +482,7 @@ class StreamACLearner(Learner):
         self.obs_stats, self.return_stats = obs_stats, return_stats
         self.returns = state["returns"].to(self.device, copy=True)
         self.fresh = state["fresh"].to(self.device, copy=True)
-        self._x = self._action = None
+        self._x = self._action = self._actor_pass = None
 
 
 def _kappa(value: float | None, name: str, scale: int) -> float | None:
@@ -467,6 +493,11 @@ def _kappa(value: float | None, name: str, scale: int) -> float | None:
     if value == 0:
         raise ValueError(f"Invalid {name} value: 0.0 (expected None (no bound) or a finite number > 0)")
     return value / scale
+
+
+def _rows(cache: list[Any], n: int) -> list[Any]:
+    """The first ``n`` rows of a :meth:`StreamMLP.forward_cached` cache."""
+    return [tuple(t[:n] if t is not None else None for t in c) if isinstance(c, tuple) else c[:n] for c in cache]
 
 
 def _flags(flags: Tensor | None, n: int, device: torch.device, name: str) -> Tensor:
@@ -500,8 +531,8 @@ class StreamACConfig:
     layer_norm: bool = setting(True, "a layer norm without affine after each hidden layer")
     sparsity: float = setting(0.9, "sparse initialization: fraction of each unit's input weights zero at start "
                               "(0: dense)", number_range(0, 1, high_open=True))
-    combine: str = setting("mean", "how the environments' updates combine: mean (each bounded on its own) or sum",
-                           choices=COMBINE)
+    combine: str = setting("sum", "how the environments' updates combine, each bounded on its own: their sum (as N "
+                           "single-environment steps from the same weights) or their mean", choices=COMBINE)
 
 
 def _hidden(config: Any) -> tuple[int, ...]:

@@ -10,7 +10,6 @@ import pytest
 import torch
 from torch.distributions import Categorical
 
-from torchsga.func import per_env_grads
 from torchsga.learners import StreamACLearner
 from torchsga.learners.stream_ac import RunningMeanVar, sparse_init_
 from torchsga.policies import AgentLinear
@@ -230,26 +229,36 @@ def test_sparse_initialization_zeroes_that_fraction_of_each_units_inputs_and_the
     assert frac(dense.critic) == 0.0 and 0.85 < frac(sparse.critic) < 0.91
 
 
-def test_layer_norm_normalizes_each_hidden_layer_without_parameters_and_per_env_grads_stay_exact():
-    with_ln = StreamACLearner(3, 4, num_actions=2, hidden_sizes=(8, 8), layer_norm=True, init_seed=0, dtype=F64,
-                              sparsity=0.0)
-    without = StreamACLearner(3, 4, num_actions=2, hidden_sizes=(8, 8), layer_norm=False, init_seed=0, dtype=F64,
-                              sparsity=0.0)
-    lns = [m for m in with_ln.critic.modules() if isinstance(m, torch.nn.LayerNorm)]
-    assert len(lns) == 2 and not any(isinstance(m, torch.nn.LayerNorm) for m in without.critic.modules())
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_layer_norm_normalizes_each_hidden_layer_and_the_hand_written_row_grads_equal_autograd(kind):
+    """The per-environment gradients of ln pi + c_n H (the actor) and of v (the critic), taken by
+    hand through the layer norms and leaky ReLUs, equal one autograd pass per row."""
+    space = dict(num_actions=3) if kind == "discrete" else dict(action_dim=2)
+    with_ln = StreamACLearner(3, 4, hidden_sizes=(8, 8), layer_norm=True, init_seed=0, dtype=F64, sparsity=0.5,
+                              **space)
+    without = StreamACLearner(3, 4, hidden_sizes=(8, 8), layer_norm=False, init_seed=0, dtype=F64, **space)
+    x = torch.randn(5, 3, dtype=F64, generator=torch.Generator().manual_seed(0))
+    layer0 = _layers(with_ln.critic)[0]
+    _, cache = with_ln.critic.forward_cached(x)
+    h = cache[0][1]  # the first hidden layer after its norm, before the activation
+    assert torch.allclose(h, torch.nn.functional.layer_norm(x @ layer0.weight + layer0.bias, (8,)), atol=1e-12)
+    _, cache_off = without.critic.forward_cached(x)
+    assert torch.equal(cache_off[0][1], x @ _layers(without.critic)[0].weight + _layers(without.critic)[0].bias)
     assert sum(p.numel() for p in with_ln.critic.parameters()) == sum(p.numel() for p in without.critic.parameters())
-    x = torch.randn(5, 3, dtype=F64)
-    h = with_ln.critic.net[1](with_ln.critic.net[0](x))
-    assert torch.allclose(h.mean(-1), torch.zeros(5, dtype=F64), atol=1e-12)
-    assert torch.allclose(h.var(-1, unbiased=False), torch.ones(5, dtype=F64), atol=1e-4)
-    # the per-environment gradients through the layer norms equal one backward pass per row
     action = with_ln.actor(x).sample()
-    got = per_env_grads(with_ln.actor, x, action, method="outer")
-    for n in range(5):
-        with_ln.actor.zero_grad()
-        with_ln.actor(x[n:n + 1]).log_prob(action[n:n + 1]).sum().backward()
-        for name, p in with_ln.actor.named_parameters():
-            assert torch.allclose(got[name][n], p.grad, atol=1e-12), name
+    coef = torch.tensor([0.3, -0.3, 0.0, 0.3, -0.3], dtype=F64)
+    for net, out_grad, fn in (
+        (with_ln.actor.mlp, lambda y: with_ln.actor.output_grad(y, action, coef),
+         lambda n: (lambda d: d.log_prob(action[n:n + 1]) + coef[n] * d.entropy())(with_ln.actor(x[n:n + 1]))),
+        (with_ln.critic, lambda y: torch.ones_like(y), lambda n: with_ln.critic(x[n:n + 1])),
+    ):
+        y, cache = net.forward_cached(x)
+        got = net.row_grads(cache, out_grad(y))
+        for n in range(5):
+            params = list(net.parameters())
+            want = torch.autograd.grad(fn(n).sum(), params)
+            for i, (g, w) in enumerate(zip(got, want)):
+                assert torch.allclose(g[n], w, atol=1e-12), (kind, i, n)
 
 
 def _drive(learner, start, steps, seed):
@@ -304,3 +313,34 @@ def test_bad_arguments_are_refused_with_the_name_and_value():
     learner = StreamACLearner(3, 2, num_actions=2)
     with pytest.raises(RuntimeError, match=r"learn\(\) called before act\(\)"):
         learner.learn(torch.zeros(2), torch.zeros(2, 3))
+
+
+def _random_lengths(episodes, seed):
+    """Episode lengths of a uniformly random policy on CartPole-v1 (the reference the learner must beat)."""
+    gym = pytest.importorskip("gymnasium")
+    env, rng, out = gym.make("CartPole-v1"), np.random.default_rng(seed), []
+    for e in range(episodes):
+        env.reset(seed=seed * 10_000 + e)
+        n, done = 0, False
+        while not done:
+            _, _, term, trunc, _ = env.step(int(rng.integers(2)))
+            n, done = n + 1, term or trunc
+        out.append(n)
+    return np.array(out, dtype=float)
+
+
+@pytest.mark.slow
+def test_a_short_cartpole_run_beats_a_random_policy_by_a_margin_derived_from_the_samples(tmp_path):
+    """5,000 env steps with the defaults (smaller networks, for time): the mean length of the last
+    (up to 100) episodes exceeds a random policy's by more than 4 standard errors of the difference."""
+    pytest.importorskip("gymnasium")
+    from torchsga.experiment import Config, run
+
+    cfg = Config.for_env("CartPole-v1", learner="stream_ac", steps=5_000, progress=False, logdir=str(tmp_path),
+                         threads=1, **{"stream_ac.hidden_sizes": "32,32"})
+    result = run(cfg, log=False)
+    learned = result.final_per_trial.double().numpy()
+    rand = _random_lengths(200, seed=1)
+    se = math.sqrt(learned.var(ddof=1) / len(learned) + rand.var(ddof=1) / len(rand))
+    assert len(learned) >= 20 and 15 < rand.mean() < 30
+    assert learned.mean() - rand.mean() > 4 * se, (learned.mean(), rand.mean(), se)
