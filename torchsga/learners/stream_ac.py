@@ -281,7 +281,8 @@ class StreamACLearner(Learner):
         num_actions: the number of discrete actions (a categorical actor), or ``None`` with
             ``action_dim`` (a Gaussian actor with softplus standard deviations).
         action_dim: the length of a continuous action.
-        hidden_sizes: the hidden layers of both networks (``()``: linear in the observation).
+        hidden_sizes: the hidden layers of both networks (``()``: linear in the observation; the
+            paper's are ``(128, 128)``, slower to learn CartPole here: docs/guides/stream_ac.md).
         actor_lr, critic_lr: :math:`\alpha_\theta`, :math:`\alpha_w`.
         gamma, lambda_: the discount and the trace parameter.
         kappa_actor, kappa_critic: ObGD's :math:`\kappa` (``None``: no bound).
@@ -306,7 +307,7 @@ class StreamACLearner(Learner):
         return self._num_envs
 
     def __init__(self, obs_dim: int, num_envs: int, *, num_actions: int | None = None, action_dim: int | None = None,
-                 hidden_sizes: tuple[int, ...] = (128, 128), actor_lr: float = 1.0, critic_lr: float = 1.0,
+                 hidden_sizes: tuple[int, ...] = (32, 32), actor_lr: float = 1.0, critic_lr: float = 1.0,
                  gamma: float = 0.99, lambda_: float = 0.8, kappa_actor: float | None = 3.0,
                  kappa_critic: float | None = 2.0, adaptive: bool = False, entropy_coef: float = 0.01,
                  obs_norm: bool = True, reward_scale: bool = True, layer_norm: bool = True, sparsity: float = 0.9,
@@ -518,7 +519,8 @@ class StreamACConfig:
     critic_lr: float = setting(1.0, "the critic's step size (ObGD's 1.0 with its bound)", number_range(0, None))
     gamma: float = setting(0.99, "discount of the TD error, the traces and the reward scaling", number_range(0, 1))
     lambda_: float = setting(0.8, "trace parameter lambda (traces decay by gamma * lambda)", number_range(0, 1))
-    hidden_sizes: str = setting("128,128", "hidden layer sizes of the actor and of the critic, comma-separated")
+    hidden_sizes: str = setting("32,32", "hidden layer sizes of the actor and of the critic, comma-separated (the "
+                                "paper's networks: 128,128)")
     kappa_actor: float = setting(3.0, "ObGD's overshooting bound kappa of the actor (0: no bound)",
                                  number_range(0, None))
     kappa_critic: float = setting(2.0, "ObGD's overshooting bound kappa of the critic (0: no bound)",

@@ -331,13 +331,13 @@ def _random_lengths(episodes, seed):
 
 @pytest.mark.slow
 def test_a_short_cartpole_run_beats_a_random_policy_by_a_margin_derived_from_the_samples(tmp_path):
-    """5,000 env steps with the defaults (smaller networks, for time): the mean length of the last
+    """5,000 env steps with the defaults: the mean length of the last
     (up to 100) episodes exceeds a random policy's by more than 4 standard errors of the difference."""
     pytest.importorskip("gymnasium")
     from torchsga.experiment import Config, run
 
     cfg = Config.for_env("CartPole-v1", learner="stream_ac", steps=5_000, progress=False, logdir=str(tmp_path),
-                         threads=1, **{"stream_ac.hidden_sizes": "32,32"})
+                         threads=1)
     result = run(cfg, log=False)
     learned = result.final_per_trial.double().numpy()
     rand = _random_lengths(200, seed=1)
