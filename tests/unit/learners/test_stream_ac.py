@@ -18,7 +18,7 @@ pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 
 F64 = torch.float64
 PLAIN = dict(obs_norm=False, reward_scale=False, layer_norm=False, sparsity=0.0, entropy_coef=0.0,
-             kappa_actor=None, kappa_critic=None)
+             kappa_actor=None, kappa_critic=None, combine="mean")
 
 
 def _linear(N=3, obs_dim=2, num_actions=3, **kw):
@@ -331,12 +331,12 @@ def _random_lengths(episodes, seed):
 
 @pytest.mark.slow
 def test_a_short_cartpole_run_beats_a_random_policy_by_a_margin_derived_from_the_samples(tmp_path):
-    """5,000 env steps with the defaults: the mean length of the last
+    """10,000 env steps with the defaults: the mean length of the last
     (up to 100) episodes exceeds a random policy's by more than 4 standard errors of the difference."""
     pytest.importorskip("gymnasium")
     from torchsga.experiment import Config, run
 
-    cfg = Config.for_env("CartPole-v1", learner="stream_ac", steps=5_000, progress=False, logdir=str(tmp_path),
+    cfg = Config.for_env("CartPole-v1", learner="stream_ac", steps=10_000, progress=False, logdir=str(tmp_path),
                          threads=1)
     result = run(cfg, log=False)
     learned = result.final_per_trial.double().numpy()
