@@ -344,3 +344,17 @@ def test_a_short_cartpole_run_beats_a_random_policy_by_a_margin_derived_from_the
     se = math.sqrt(learned.var(ddof=1) / len(learned) + rand.var(ddof=1) / len(rand))
     assert len(learned) >= 20 and 15 < rand.mean() < 30
     assert learned.mean() - rand.mean() > 4 * se, (learned.mean(), rand.mean(), se)
+
+
+def test_the_registration_estimates_the_traces_memory_and_refuses_sga_only_shared_settings():
+    from torchsga.experiment import Config, ConfigError
+    from torchsga.learners import learner_spec
+
+    spec = learner_spec("stream_ac")
+    assert spec.modes == ("shared",) and spec.step_size == "stream_ac.critic_lr"
+    cfg = Config.from_flat(env="CartPole-v1", learner="stream_ac", **{"stream_ac.hidden_sizes": "8,5"})
+    built = StreamACLearner(4, 1, num_actions=2, hidden_sizes=(8, 5))
+    weights = sum(p.numel() for net in (built.actor, built.critic) for p in net.parameters())
+    assert spec.memory(cfg, 4, 2, None) == 4 * weights  # one float32 trace per weight and environment
+    with pytest.raises(ConfigError, match=r"Invalid shared.entropy_coef value: 0.1 \(learner stream_ac"):
+        Config.from_flat(env="CartPole-v1", learner="stream_ac", entropy_coef=0.1).validate()
