@@ -17,8 +17,7 @@ from torchsga.learners.base import Learner, check_draws, check_obs, episode_ends
 from torchsga.learners.registry import BuildContext, number_range, register_learner, setting
 from torchsga.learners.sga import SGALearner, _per_trial_norm
 from torchsga.optim import TDLambda
-from torchsga.policies import BernoulliPolicy, CategoricalPolicy, GaussianPolicy, sample
-from torchsga.policies._layers import AgentLinear
+from torchsga.policies import AgentLinear, BernoulliPolicy, CategoricalPolicy, GaussianPolicy, sample
 
 __all__ = ["ACLearner"]
 
@@ -53,17 +52,17 @@ class ACLearner(Learner):
     moves. A truncated episode bootstraps from its final observation (``next_obs`` of
     :meth:`learn`, as the runner passes it); a terminated one does not.
 
-    ================  ===========================  ===============================================
-    symbol            shape                        meaning
-    ================  ===========================  ===============================================
-    ``critic.weight`` ``[K, obs_dim, 1]``          :math:`u`, zero at the start
-    ``obs``           ``[K, obs_dim]``             :math:`x_t`, one row per agent
-    ``delta``         ``[K]``                      :math:`\delta_t` of the last :meth:`learn`
-    ================  ===========================  ===============================================
+    =================  ======================  ====================================================
+    symbol             shape                   meaning
+    =================  ======================  ====================================================
+    ``critic.weight``  ``[K, obs_dim, 1]``     :math:`u`, zero at the start
+    ``obs``            ``[K, obs_dim]``        :math:`x_t`, one row per agent
+    ``delta``          ``[K]``                 :math:`\delta_t` of the last :meth:`learn`
+    =================  ======================  ====================================================
 
     Args:
         policy: the actor, an ``nn.Module`` returning a distribution, with ``n_agents == n_trials``.
-        critic: an :class:`~torchsga.policies._layers.AgentLinear` ``(obs_dim, 1, n_trials,
+        critic: an :class:`~torchsga.policies.AgentLinear` ``(obs_dim, 1, n_trials,
             bias=False)``: :math:`v(x) = x \cdot u` per agent.
         n_trials: ``K``.
         actor_lr, critic_lr: the step sizes, each a number or a ``[K]`` tensor.
@@ -77,8 +76,8 @@ class ACLearner(Learner):
     """
 
     def __init__(self, policy: nn.Module, critic: AgentLinear, n_trials: int, *, actor_lr: PerAgent = 0.1,
-                 critic_lr: PerAgent = 0.1, gamma: PerAgent = 0.9, actor_lambda: PerAgent = 0.0,
-                 critic_lambda: PerAgent = 0.5, kappa: PerAgent | None = None, seed: int | None = None,
+                 critic_lr: PerAgent = 0.1, gamma: PerAgent = 0.95, actor_lambda: PerAgent = 1.0,
+                 critic_lambda: PerAgent = 0.9, kappa: PerAgent | None = None, seed: int | None = None,
                  draws: DrawSource | None = None, first_index: int = 0, streams: TrialStreams | None = None) -> None:
         n_trials = check_positive_int(n_trials, "n_trials")
         if getattr(policy, "n_agents", None) != n_trials:
@@ -138,7 +137,7 @@ class ACLearner(Learner):
             raise RuntimeError("ACLearner.learn() called without act(): the TD error needs the observation acted on")
         obs, self._obs = self._obs, None
         check_obs(next_obs, self.n_trials, self.obs_dim, "ACLearner")
-        v, v_next = self.values(obs), self.values(next_obs)
+        v, v_next = self.critic(torch.stack((obs, next_obs), 1)).squeeze(-1).unbind(1)  # one product for both
         if terminated is not None:
             v_next = torch.where(terminated.to(v.device), torch.zeros_like(v_next), v_next)
         reward = torch.as_tensor(reward, dtype=v.dtype, device=v.device)
@@ -209,10 +208,10 @@ class ACConfig:
     actor_lr: float = setting(0.1, "the actor's step size alpha_a (times the TD error and the actor's trace)",
                               number_range(0, None))
     critic_lr: float = setting(0.1, "the linear critic's step size alpha_c", number_range(0, None))
-    gamma: float = setting(0.9, "discount gamma of the TD error (and of both traces' decay)", number_range(0, 1))
-    actor_lambda: float = setting(0.5, "the actor's trace parameter lambda: its trace decays by gamma * lambda",
-                             number_range(0, 1))
-    critic_lambda: float = setting(0.5, "the critic's TD(lambda) trace parameter", number_range(0, 1))
+    gamma: float = setting(0.95, "discount gamma of the TD error (and of both traces' decay)", number_range(0, 1))
+    actor_lambda: float = setting(1.0, "the actor's trace parameter lambda: its trace decays by gamma * lambda",
+                                  number_range(0, 1))
+    critic_lambda: float = setting(0.9, "the critic's TD(lambda) trace parameter", number_range(0, 1))
     kappa: float = setting(0.0, "ObGD's overshooting bound kappa for both step sizes (0: off)",
                            number_range(0, None))
     init_scale: float = setting(0.05, "initial actor weights uniform in +-init_scale", number_range(0, None))

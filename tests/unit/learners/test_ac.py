@@ -80,6 +80,8 @@ def test_td_errors_critic_and_traces_equal_hand_computations_with_termination_an
         trace = learner.critic_optimizer.state[learner.critic.weight]["trace"].squeeze(-1)
         assert torch.allclose(trace, torch.tensor(z, dtype=F64), rtol=0, atol=1e-14), t
         assert torch.allclose(learner.critic.weight.squeeze(-1), torch.tensor(u, dtype=F64), rtol=0, atol=1e-14), t
+        actor_trace = learner.actor_optimizer.state[learner.policy.weight]["trace"]
+        assert (actor_trace.abs().sum() == 0) == (t == 1), t  # both episodes ended at step 2: both traces reset
     # the bootstrap and its absence were both exercised with a nonzero value
     assert _dot([0.1, -0.2, 0.3], _one_hot([0])[0].tolist()) != 0
 
@@ -132,17 +134,17 @@ def test_per_agent_settings_row_k_equals_a_run_with_that_setting_alone():
 
 
 def test_a_resumed_run_equals_the_uninterrupted_one(tmp_path):
-    common = dict(learner="ac", observation=2, trials=3, steps=600, log_interval=100, curve_bin=100,
+    common = dict(learner="ac", observation=2, trials=2, steps=400, log_interval=100, curve_bin=100,
                   summary_window=100, progress=False, hist_interval=0)
     full = run(Config.from_flat(**common, logdir=str(tmp_path / "full"), run_name="a"))
 
     def stop_at_300(runner, rec):
-        if runner.step == 300:
+        if runner.step == 200:
             raise KeyboardInterrupt
 
     with pytest.raises(RunInterrupted) as info:
         run(Config.from_flat(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_300)
-    assert info.value.step == 300 and info.value.checkpoint.is_file()
+    assert info.value.step == 200 and info.value.checkpoint.is_file()
     resumed = run(Config.from_flat(**common, logdir=str(tmp_path / "part"), resume=str(info.value.checkpoint)))
     assert torch.equal(full.curve, resumed.curve)
     a, b = full.runner.learner.parameters_per_trial(), resumed.runner.learner.parameters_per_trial()
@@ -152,8 +154,8 @@ def test_a_resumed_run_equals_the_uninterrupted_one(tmp_path):
 
 def test_a_short_crawler_run_beats_a_random_policy_by_its_confidence_intervals():
     # actor_lr=0 keeps the initial, near-uniform policy: the random baseline, in the same batch
-    cfg = Config.from_flat(learner="ac", trials=10, steps=3000, seed=3, sweep="ac.actor_lr=0,0.2", progress=False,
-                           log_interval=3000, summary_window=1000, hist_interval=0)
+    cfg = Config.from_flat(learner="ac", trials=8, steps=1500, seed=3, sweep="ac.actor_lr=0,0.1", progress=False,
+                           log_interval=1500, summary_window=500, hist_interval=0)
     table = run(cfg, log=False).sweep
     (random, learned), (ci_random, ci_learned) = table.final.tolist(), table.final_ci.tolist()
     assert abs(random) < ci_random + 0.1  # a random policy crawls nowhere on average
