@@ -52,6 +52,14 @@ class ACLearner(Learner):
     moves. A truncated episode bootstraps from its final observation (``next_obs`` of
     :meth:`learn`, as the runner passes it); a terminated one does not.
 
+    With ``actor_lambda=1`` (the default) the actor's trace decays by :math:`\gamma`, as SGA's
+    does, and the sum of its updates telescopes: :math:`\sum_t \delta_t z^\theta_t = \sum_s e_s
+    (G_s - v(x_s))` over an episode, with :math:`G_s` the discounted return from :math:`s` (up to
+    the critic's change within it), so the critic enters only as a baseline and an imperfect one
+    biases nothing (Kimura and Kobayashi's analysis). With ``actor_lambda=0`` the actor follows the
+    one-step TD error: lower variance, but biased wherever the linear critic is wrong (on the
+    crawler's continuous input it stood still in every run of the actor-critic guide).
+
     =================  ======================  ====================================================
     symbol             shape                   meaning
     =================  ======================  ====================================================
@@ -91,10 +99,12 @@ class ACLearner(Learner):
                              f"got {critic!r}")
         self.policy, self.critic, self.n_trials = policy, critic, n_trials
         self.obs_dim = critic.in_features
+        # a critic that diverges makes the TD error NaN and then the weights: the run loop's check of the
+        # weights reports it, naming them (no per-step check of the TD error on the host)
         self.actor_optimizer = TDLambda(policy.parameters(), lr=actor_lr, gamma=gamma, lambda_=actor_lambda,
-                                       kappa=kappa)
+                                        kappa=kappa, allow_nonfinite=True)
         self.critic_optimizer = TDLambda(critic.parameters(), lr=critic_lr, gamma=gamma, lambda_=critic_lambda,
-                                         kappa=kappa)
+                                         kappa=kappa, allow_nonfinite=True)
         self.gamma = self.critic_optimizer.param_groups[0]["gamma"]  # checked: a number or a float64 [K] copy
         p0 = next(policy.parameters())
         self.streams = streams if streams is not None else make_streams(seed, n_trials, first_index, dtype=p0.dtype,
