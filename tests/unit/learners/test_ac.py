@@ -55,7 +55,8 @@ def _learner(bits):
 
 def test_td_errors_critic_and_traces_equal_hand_computations_with_termination_and_truncation():
     # three steps of two agents on one-hot inputs; step 2 ends agent 0's episode by termination
-    # (no bootstrap) and agent 1's by truncation (bootstrap from the final observation)
+    # (no bootstrap) and agent 1's by truncation (bootstrap from the final observation, cell 0, whose
+    # value is nonzero then: dropping the bootstrap on truncation fails this test)
     cells = [[0, 1], [1, 2], [2, 0], [0, 0]]  # x_t per agent; row 2's next for agent 1 is its final obs
     rewards = [[1.0, 0.5], [-1.0, 2.0], [0.25, 0.0]]
     terminated = [[False, False], [True, False], [False, False]]
@@ -82,8 +83,6 @@ def test_td_errors_critic_and_traces_equal_hand_computations_with_termination_an
         assert torch.allclose(learner.critic.weight.squeeze(-1), torch.tensor(u, dtype=F64), rtol=0, atol=1e-14), t
         actor_trace = learner.actor_optimizer.state[learner.policy.weight]["trace"]
         assert (actor_trace.abs().sum() == 0) == (t == 1), t  # both episodes ended at step 2: both traces reset
-    # the bootstrap and its absence were both exercised with a nonzero value
-    assert _dot([0.1, -0.2, 0.3], _one_hot([0])[0].tolist()) != 0
 
 
 def test_the_actors_update_is_x_i_times_y_j_minus_f_j_in_its_trace_times_delta():
