@@ -110,7 +110,7 @@ def test_an_unknown_study_is_refused_with_the_registered_names(capsys):
         main(["--experiment", "nonesuch"])
     assert e.value.code == 2
     err = capsys.readouterr().err
-    assert "Invalid experiment value: 'nonesuch' (expected one of paper, peers" in err
+    assert "Invalid experiment value: 'nonesuch' (expected one of export, paper, peers, tune, watch" in err
 
 
 def test_a_users_module_named_on_the_command_line_registers_its_study(tmp_path, monkeypatch, capsys):

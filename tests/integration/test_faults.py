@@ -224,6 +224,8 @@ def test_a_full_disk_at_the_checkpoint_write_keeps_the_previous_checkpoint(tmp_p
     real_save, calls = torch.save, []
 
     def save_then_fill_the_disk(obj, f, *a, **kw):
+        if not (isinstance(obj, dict) and obj.get("format") == checkpoint_module.FORMAT):
+            return real_save(obj, f, *a, **kw)  # the policy file written before each checkpoint
         calls.append(1)
         if len(calls) == 1:
             return real_save(obj, f, *a, **kw)
