@@ -36,9 +36,10 @@ def parse_args(description: str, seeds: list[int], figure: str, **extra: dict[st
     return a
 
 
-def train(env: str, seed: int, overrides: dict[str, Any]) -> tuple[RunResult, float]:
-    """One run with ``train.py --env ENV``'s defaults (and ``overrides``), no files; its wall time."""
-    cfg = Config.for_env(env, seed=seed, progress=False, **overrides)
+def train(env: str, seed: int, overrides: dict[str, Any], **settings: Any) -> tuple[RunResult, float]:
+    """One run with ``train.py --env ENV``'s defaults (and ``settings``, e.g. ``learner="stream_ac"``,
+    then ``overrides``), no files; its wall time."""
+    cfg = Config.for_env(env, seed=seed, progress=False, **{**settings, **overrides})
     t0 = time.perf_counter()
     result = run(cfg, log=False)
     return result, time.perf_counter() - t0

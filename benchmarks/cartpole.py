@@ -17,6 +17,17 @@ rather than torch's 1e-8: benchmarks/cartpole_collapse.py.
 
     python benchmarks/cartpole.py               # held-out seeds 2001-2020, about 20-30 minutes on one core
     python benchmarks/cartpole.py --tuning      # tuning seeds 1-20 (figure: docs/img/cartpole_tuning_seeds.png)
+
+``--learner stream_ac`` runs ``train.py --env CartPole-v1 --learner stream_ac``'s defaults instead
+(the preset's 32 environments, reward and target, with Stream AC(lambda)'s own settings; chosen on
+tuning seeds 1-3: docs/guides/stream_ac.md) on the same seeds, each run stopped at the end of the
+logging interval in which the 100-episode mean first reaches 475 (``log.stop_at_target``;
+``--stop-at-target`` does that for sga too). The steps to 475 are read from the episodes
+themselves, so stopping does not change them; a stopped run's "final mean" is its mean when it
+stopped. The figure goes to docs/img/cartpole_seeds_stream_ac.png (tuning seeds:
+cartpole_tuning_seeds_stream_ac.png), leaving sga's untouched.
+
+    python benchmarks/cartpole.py --learner stream_ac --threads 1
 """
 
 from __future__ import annotations
@@ -27,28 +38,41 @@ from torchsga.experiment.episodes import first_step_reaching, moving_mean
 
 TUNING = list(range(1, 21))
 HELD_OUT = list(range(2001, 2021))
+LEARNERS = ["sga", "stream_ac"]  # learners with a CartPole-v1 shared-mode run through train.py's defaults
 
 
 def main() -> None:
     a = parse_args(__doc__.splitlines()[0], HELD_OUT, "cartpole_seeds.png",
-                   **{"--tuning": dict(action="store_true", help="run the tuning seeds 1-20 instead")})
+                   **{"--tuning": dict(action="store_true", help="run the tuning seeds 1-20 instead"),
+                      "--learner": dict(choices=LEARNERS, default="sga",
+                                        help="the learner whose train.py defaults are run (default: sga)"),
+                      "--stop-at-target": dict(action="store_true",
+                                               help="stop each run once the 100-episode mean reaches 475 "
+                                                    "(always on with --learner stream_ac)")})
+    suffix = "" if a.learner == "sga" else f"_{a.learner}"
+    if a.out == str(ROOT / "docs" / "img" / "cartpole_seeds.png"):
+        a.out = str(ROOT / "docs" / "img" / f"cartpole{'_tuning' if a.tuning else ''}_seeds{suffix}.png")
     if a.tuning:
         a.seeds = TUNING
-        if a.out == str(ROOT / "docs" / "img" / "cartpole_seeds.png"):
-            a.out = str(ROOT / "docs" / "img" / "cartpole_tuning_seeds.png")
+    stop = a.stop_at_target or a.learner != "sga"
+    settings = {"learner": a.learner, "log.stop_at_target": stop}
     which = "tuning" if a.seeds == TUNING else "held-out" if a.seeds == HELD_OUT else "given"
     curves, hits, finals = {}, {}, []
-    print(f"{which} seeds: {a.seeds}")
-    print(f"{'seed':>5} {'env steps to 475':>17} {'final mean of 100':>18} {'episodes':>9} {'wall (s)':>9}", flush=True)
+    print(f"learner {a.learner}, {which} seeds: {a.seeds}" + (", each run stopped once it reaches 475" if stop else ""))
+    print(f"{'seed':>5} {'env steps to 475':>17} {'final mean of 100':>18} {'env steps run':>14} {'episodes':>9} "
+          f"{'wall (s)':>9}", flush=True)
     for seed in a.seeds:
-        result, wall = train("CartPole-v1", seed, a.overrides)
+        result, wall = train("CartPole-v1", seed, a.overrides, **settings)
         eps = result.runner.episodes.episodes
         hit = first_step_reaching(eps, 475.0, column="length")
+        done = result.runner.steps_done
+        if stop and result.stopped_by == "StopOnTarget" and (hit is None or hit > done):
+            raise RuntimeError(f"seed {seed}: stopped at step {done} but its episodes reach 475 at {hit}")
         hits[seed] = hit
         finals.append(result.final_mean)
         curves[seed] = [t.numpy() for t in moving_mean(eps, "length")]
-        print(f"{seed:>5} {hit if hit is not None else 'not reached':>17} {result.final_mean:>18.1f} {len(eps):>9,} "
-              f"{wall:>9.1f}", flush=True)
+        print(f"{seed:>5} {hit if hit is not None else 'not reached':>17} {result.final_mean:>18.1f} {done:>14,} "
+              f"{len(eps):>9,} {wall:>9.1f}", flush=True)
     reached = sum(h is not None and h <= 300_000 for h in hits.values())
     print(f"\n{reached} of {len(a.seeds)} {which} seeds reached a mean of 475 over 100 episodes within 300,000 env steps")
     if len(a.seeds) > 1:  # the peers report's statistics: IQM and mean with 95% bootstrap intervals (SciPy)
@@ -75,7 +99,8 @@ def main() -> None:
             ax.plot([hit], [475], marker="o", ms=3, color=line.get_color())
     ax.axhline(475, color="0.4", ls=":", lw=1)
     ax.set_xlim(0, max(300_000, max(float(x[-1]) for x, _ in curves.values() if len(x))))
-    save(fig, ax, a.out, f"CartPole-v1, train.py defaults, {which} seeds {a.seeds[0]}-{a.seeds[-1]}: "
+    name = "train.py defaults" if a.learner == "sga" else f"train.py --learner {a.learner} defaults"
+    save(fig, ax, a.out, f"CartPole-v1, {name}, {which} seeds {a.seeds[0]}-{a.seeds[-1]}: "
                          f"{reached} of {len(a.seeds)} reach 475\n(dots: where the mean of 100 episodes first reaches 475)")
 
 
