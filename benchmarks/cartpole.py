@@ -99,8 +99,8 @@ def main() -> None:
             ax.plot([hit], [475], marker="o", ms=3, color=line.get_color())
     ax.axhline(475, color="0.4", ls=":", lw=1)
     ax.set_xlim(0, max(300_000, max(float(x[-1]) for x, _ in curves.values() if len(x))))
-    name = "train.py defaults" if a.learner == "sga" else f"train.py --learner {a.learner} defaults"
-    save(fig, ax, a.out, f"CartPole-v1, {name}, {which} seeds {a.seeds[0]}-{a.seeds[-1]}: "
+    name = "train.py defaults, " if a.learner == "sga" else f"train.py --learner {a.learner} defaults,\n"  # fits the width
+    save(fig, ax, a.out, f"CartPole-v1, {name}{which} seeds {a.seeds[0]}-{a.seeds[-1]}: "
                          f"{reached} of {len(a.seeds)} reach 475\n(dots: where the mean of 100 episodes first reaches 475)")
 
 
