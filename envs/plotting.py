@@ -314,12 +314,12 @@ def animate_gait(params: CrawlerParams, thetas: Any, body_xs: Any, path: str | o
     atomically; returns the path. Needs matplotlib and Pillow (matplotlib's own dependency)."""
     from PIL import Image
 
+    path = Path(path)
+    if path.suffix.lower() != ".gif":  # checked before the frames are drawn
+        raise ValueError(f"Invalid path value: {str(path)!r} (expected a .gif file)")
     fps = check_float(fps, "fps", min=0.1, max=100.0, expected="frames per second in [0.1, 100]")
     frames = [Image.fromarray(f).quantize(colors=32, method=Image.Quantize.FASTOCTREE)
               for f in gait_frames(params, thetas, body_xs, title=title, dpi=dpi)]
-    path = Path(path)
-    if path.suffix.lower() != ".gif":
-        raise ValueError(f"Invalid path value: {str(path)!r} (expected a .gif file)")
     duration = int(round(1000 / fps))
     return write_with(path, lambda fh: frames[0].save(fh, format="GIF", save_all=True, append_images=frames[1:],
                                                       duration=duration, loop=0, optimize=True))

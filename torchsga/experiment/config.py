@@ -474,6 +474,10 @@ class Config:
         problem = spec.check(self) if spec.check is not None else None
         if problem:
             raise ConfigError(problem)
+        if self.eval.every and self.run.sweep:  # refused here, before a run folder is claimed
+            raise ConfigError(f"Invalid eval_every value: {self.eval.every!r} with sweep {self.run.sweep!r} (an "
+                              "evaluation of a sweep is not supported: leave --eval-every at 0, or evaluate the "
+                              "settings as runs of their own)")
         for setting, why in _inapplicable(self):
             value = getattr(getattr(self, setting.section), setting.field.name)
             if value != setting.field.default:

@@ -37,15 +37,15 @@ from torch import Tensor
 from torch.distributions import Bernoulli, Categorical, Distribution, Independent
 
 from torchsga._atomic import atomic_open
-from torchsga._primitives import TrialStreams, categorical_sample
+from torchsga._primitives import TrialStreams
 from torchsga.experiment.callbacks.base import Callback
 from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.factory import make_env
 from torchsga.policies import sample
 from torchsga.stats import mean_ci
 
-__all__ = ["Evaluate", "EvalResult", "evaluation_seeds", "learner_actor", "play_episodes", "policy_actor",
-           "EVAL_CSV_COLUMNS"]
+__all__ = ["Evaluate", "EvalResult", "choose_action", "evaluation_seeds", "learner_actor", "learner_policy",
+           "play_episodes", "policy_actor", "EVAL_CSV_COLUMNS"]
 
 #: the spawn key that sets the evaluation's seeds apart from the training's (numpy.random.SeedSequence)
 EVAL_STREAM = 0x65766131
@@ -76,32 +76,36 @@ def _mode(dist: Distribution) -> Tensor:
     return dist.mean
 
 
+def choose_action(dist: Distribution, deterministic: bool, source: Any) -> Tensor:
+    """The one rule by which an evaluation and a watch act on ``dist``: its most probable action
+    (``deterministic``; :func:`_mode`) or a draw from ``source`` (a torch.Generator or a draw
+    source) by :func:`torchsga.policies.sample`."""
+    return _mode(dist) if deterministic else sample(dist, source)
+
+
 def policy_actor(policy: Any, deterministic: bool, source: Any) -> Actor:
-    """Actions of a policy module (``policy(obs)`` returns a distribution): its most probable action
-    (``deterministic``) or a draw from ``source`` (a torch.Generator or a draw source) by
-    :func:`torchsga.policies.sample`."""
+    """Actions of a policy module (``policy(obs)`` returns a distribution) by :func:`choose_action`."""
     def act(obs: Tensor) -> Tensor:
         with torch.no_grad():
-            dist = policy(obs)
-            return _mode(dist) if deterministic else sample(dist, source)
+            return choose_action(policy(obs), deterministic, source)
     return act
+
+
+def learner_policy(learner: Any) -> Any:
+    """The policy module ``learner`` acts with now (``learner.policy_module()``); a learner that has
+    none is refused with a ConfigError naming it."""
+    try:
+        return learner.policy_module()
+    except (NotImplementedError, AttributeError):
+        raise ConfigError(f"Invalid eval_every value: learner {type(learner).__name__} gives no policy module to "
+                          "evaluate (it does not define Learner.policy_module): leave --eval-every at 0") from None
 
 
 def learner_actor(learner: Any, env: Any, deterministic: bool, source: Any) -> Actor:
-    """Actions of a learner as it is now, without changing it: for discrete actions from its
-    ``action_probs(obs)`` (the argmax, or an inverse-CDF draw from ``source``); for continuous
-    actions from its ``policy`` (the mean, or a draw)."""
-    if env.num_actions is None:
-        policy = getattr(learner, "policy", None)
-        if policy is None:
-            raise ConfigError(f"Invalid eval setting: learner {type(learner).__name__} has no policy module to act "
-                              "with on continuous actions (expected a .policy returning a distribution)")
-        return policy_actor(policy, deterministic, source)
-
-    def act(obs: Tensor) -> Tensor:
-        probs = learner.action_probs(obs)
-        return probs.argmax(-1) if deterministic else categorical_sample(probs, source)
-    return act
+    """Actions of a learner as it is now, without changing it: :func:`policy_actor` of its
+    :meth:`~torchsga.learners.base.Learner.policy_module` (a detached copy, taken now), the policy a
+    run saves as ``policy.pt`` and a watch plays. ``env``: unused, kept for callers that pass it."""
+    return policy_actor(learner_policy(learner), deterministic, source)
 
 
 @dataclass
@@ -210,6 +214,9 @@ class Evaluate(Callback):
         return runner.vector_steps(self.every)
 
     def on_training_start(self, runner: Any) -> None:
+        # every check of whether this run can be evaluated is here, before the first step (a config's
+        # eval.every with a sweep is refused earlier still, by Config.validate, before the run folder
+        # is claimed); on_step only evaluates
         config: Config = self.loop.config
         if config.run.sweep:
             raise ConfigError("Invalid eval_every value: an evaluation of a sweep is not supported (leave "
@@ -217,6 +224,7 @@ class Evaluate(Callback):
         if getattr(runner, "group", None) is not None:
             raise ConfigError("Invalid eval_every value: evaluation runs in one process (leave --eval-every at 0 "
                               "under torchrun)")
+        learner_policy(runner.learner)  # the learner gives the policy module evaluation acts with
         if runner.mode == "trials":
             layout = runner.layout
             if layout is None or len(layout.indices) != runner.learner.num_envs:

@@ -4,9 +4,12 @@ The policy comes from the run folder's policy file (:func:`torchsga.policies.art
 trials mode: trial ``--trial K``, default 0), the environment from the run's own settings (one copy of
 it, :func:`~torchsga.experiment.factory.make_env`). It plays ``--episodes`` episodes (an episode is cut
 after ``--eval-steps`` steps: a continuing task's episodes are windows of that many steps), sampling
-its actions or, with ``--deterministic``, taking the most probable one, from seeds of the run's
-evaluation stream (:func:`~torchsga.experiment.callbacks.evaluate.evaluation_seeds` at the policy's
-step), and prints each episode's return and length. It also writes into the run folder:
+its actions or, with ``--deterministic``, taking the most probable one, exactly as the run's
+evaluation acts (:func:`~torchsga.experiment.callbacks.evaluate.policy_actor`), from the seeds of the
+evaluation at the policy's step (:func:`~torchsga.experiment.callbacks.evaluate.evaluation_seeds`)
+and the trial's own action stream: in trials mode the first episode is the one that evaluation
+played on trial K. It prints each episode's return and length. ``--env`` is taken only to confirm a
+run's ``module:id`` env (another env is refused). It also writes into the run folder:
 
 - the crawler: ``gait_trial<K>.gif``, the first ``--frames`` steps of the first episode drawn with the
   env's own pictures (:func:`torchsga.envs.plotting.animate_gait`);
@@ -66,6 +69,9 @@ def _run_config(info: dict[str, Any], env_id: str | None) -> Config:
         raise ConfigError(f"Policy file {info['path']} holds no run settings (meta.config): it was not written by a "
                           "run, so there is no environment to play it in")
     saved_env = flat.get("env.id")
+    if env_id is not None and env_id != saved_env:
+        raise ConfigError(f"Invalid env value: {env_id!r} (policy file {info['path']} was trained on env "
+                          f"{saved_env!r}: watch plays it there; --env only confirms a module:id env)")
     if isinstance(saved_env, str) and ":" in saved_env and env_id != saved_env:
         raise ConfigError(f"Policy file {info['path']} is of env {saved_env!r}, which imports the module "
                           f"{saved_env.partition(':')[0]!r}; torchsga does not import a module named inside a file: if "
@@ -186,7 +192,11 @@ def watch(run: str | os.PathLike[str], *, episodes: int = 3, trial: int | None =
             states.append((crawler.theta[0].double().numpy().copy(), float(crawler.body_x[0])))
 
     try:
-        streams = TrialStreams(action_seed, 1, dtype=env.dtype)
+        # the stream of the trial's own index (trials mode; shared mode: copy 0's), as the evaluation draws
+        # its actions, and the evaluation's rule of acting (policy_actor): the first episode is the one the
+        # evaluation at the policy's step played on that trial (shared mode: on its copy 0)
+        index = config.run.first_trial if mode == "trials" else 0
+        streams = TrialStreams(action_seed, indices=[index], dtype=env.dtype)
         act = policy_actor(policy, deterministic, streams)
         result = play_episodes(env, act, episodes, horizon, seed=env_seed, on_step=keep if crawler is not None else None)
     finally:
