@@ -15,7 +15,7 @@ from torchsga._primitives import DrawSource, TrialStreams
 from torchsga.checks import check_positive_int
 from torchsga.learners.base import Learner, check_draws, check_obs, episode_ends, make_streams
 from torchsga.learners.registry import BuildContext, number_range, register_learner, setting
-from torchsga.learners.sga import SGALearner, _per_trial_norm
+from torchsga.learners.sga import SGALearner, _per_trial_norm, detached_copy
 from torchsga.optim import TDLambda
 from torchsga.policies import AgentLinear, BernoulliPolicy, CategoricalPolicy, GaussianPolicy, sample
 
@@ -184,6 +184,11 @@ class ACLearner(Learner):
         out = {f"actor.{name}": p.detach() for name, p in self.policy.named_parameters()}
         out.update({f"critic.{name}": p.detach() for name, p in self.critic.named_parameters()})
         return out
+
+    def policy_module(self) -> nn.Module:
+        """A copy of the actor :attr:`policy` (``n_agents=K``), without gradients; the critic is not
+        part of the policy."""
+        return detached_copy(self.policy)
 
     def state_dict(self) -> dict[str, Any]:
         return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(),

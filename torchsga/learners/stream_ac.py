@@ -10,20 +10,20 @@ through :class:`torchsga.optim.TDLambda`.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import Tensor, nn
-from torch.distributions import Categorical, Independent, Normal
+from torch.distributions import Categorical, Independent
 from torch.nn import functional as F
 
 from torchsga.checks import check_bool, check_choice, check_float, check_int_list, check_positive_int
 from torchsga.learners.base import Learner, check_obs, make_streams
 from torchsga.learners.registry import BuildContext, number_range, register_learner, setting
 from torchsga.optim import TDLambda
-from torchsga.policies import AgentLinear, sample
+from torchsga.policies import sample
+from torchsga.policies.stream import StreamMLP, StreamPolicy, sparse_init_, standardize, stream_distribution
 
 __all__ = ["StreamACLearner", "StreamACConfig", "RunningMeanVar", "StreamMLP", "sparse_init_"]
 
@@ -74,7 +74,7 @@ class RunningMeanVar:
 
     def normalize(self, x: Tensor, eps: float = 1e-8) -> Tensor:
         """``(x - mean) / sqrt(var + eps)``, in ``x``'s dtype."""
-        return ((x.to(torch.float64) - self.mean) / torch.sqrt(self.var + eps)).to(x.dtype)
+        return standardize(x, self.mean, self.var, eps)
 
     def state_dict(self) -> dict[str, Any]:
         return {"count": self.count, "mean": self.mean.clone(), "m2": self.m2.clone()}
@@ -101,97 +101,6 @@ class RunningMeanVar:
         self.m2 = state["m2"].to(self.m2.device, copy=True)
 
 
-def sparse_init_(layer: AgentLinear, sparsity: float, generator: torch.Generator) -> None:
-    r"""Elsayed et al.'s sparse initialization of ``layer`` in place: weights uniform in
-    :math:`\pm 1/\sqrt{\text{in}}`, then for each output unit ``ceil(sparsity * in)`` of its inputs,
-    chosen at random, set to zero; the bias zero.
-
-    Unlike theirs, every unit keeps at least one input: on a small input (CartPole's 4 features)
-    theirs zeroes the first layer whole at 90%.
-    """
-    sparsity = check_float(sparsity, "sparsity", min=0.0, max=1.0, expected="a number in [0, 1)")
-    if sparsity >= 1.0:
-        raise ValueError(f"Invalid sparsity value: {sparsity!r} (expected a number in [0, 1))")
-    w = layer.weight  # [in, out]
-    fan_in = w.shape[0]
-    zeros = min(math.ceil(sparsity * fan_in), fan_in - 1)
-    with torch.no_grad():
-        bound = 1.0 / math.sqrt(fan_in)
-        w.uniform_(-bound, bound, generator=generator)
-        if zeros:
-            keys = torch.rand(w.shape, generator=generator, dtype=torch.float64, device=w.device)
-            ranks = keys.argsort(0).argsort(0)  # each column: a random permutation of 0..in-1
-            w.masked_fill_(ranks < zeros, 0.0)
-        if layer.bias is not None:
-            layer.bias.zero_()
-
-
-class StreamMLP(nn.Module):
-    r"""``Linear -> [LayerNorm] -> LeakyReLU`` per hidden layer, then a linear output layer, with
-    the gradient of each row's output taken by hand.
-
-    The layer norms have no learnable affine (as in the stream-x networks). :meth:`row_grads`
-    gives, for a batch of ``N`` rows and the gradient :math:`g_n` of some per-row function at the
-    output, each row's gradient with respect to every parameter (``[N, *p.shape]``): one forward
-    and one backward pass of the batch, without autograd, as :func:`torchsga.func.per_env_grads`'
-    closed form does for torchsga's policies (tests check it against one autograd pass per row).
-    """
-
-    #: the layer norms' epsilon and the leaky ReLU's negative slope (torch's defaults)
-    LN_EPS, SLOPE = 1e-5, 0.01
-
-    def __init__(self, in_features: int, hidden: tuple[int, ...], out_features: int, *, layer_norm: bool = True,
-                 sparsity: float = 0.0, generator: torch.Generator, device: Any = None, dtype: Any = None) -> None:
-        super().__init__()
-        dims = [in_features, *hidden, out_features]
-        self.layers = nn.ModuleList(AgentLinear(a, b, generator=generator, device=device, dtype=dtype)
-                                    for a, b in zip(dims, dims[1:]))
-        self.layer_norm = layer_norm
-        if sparsity > 0:
-            for layer in self.layers:
-                sparse_init_(layer, sparsity, generator)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.forward_cached(x)[0]
-
-    def forward_cached(self, x: Tensor) -> tuple[Tensor, list[Any]]:
-        """The output for ``x`` ``[N, in]`` and what :meth:`row_grads` needs of the pass."""
-        cache = []
-        h = x
-        for layer in self.layers[:-1]:
-            pre = torch.addmm(layer.bias, h, layer.weight)
-            rstd = None
-            if self.layer_norm:
-                centred = pre - pre.mean(-1, keepdim=True)
-                rstd = torch.rsqrt((centred * centred).mean(-1, keepdim=True) + self.LN_EPS)
-                pre = centred * rstd
-            cache.append((h, pre, rstd))
-            h = F.leaky_relu(pre, self.SLOPE)
-        last = self.layers[-1]
-        cache.append(h)
-        return torch.addmm(last.bias, h, last.weight), cache
-
-    @torch.no_grad()
-    def row_grads(self, cache: list[Any], g: Tensor) -> list[Tensor]:
-        r"""Per row ``n``, the gradient of :math:`\sum_j g_{nj} y_{nj}` (``g``: ``[N, out]``, the
-        per-row function's gradient at the output ``y``) with respect to every parameter, in
-        :meth:`parameters` order, each ``[N, *p.shape]``."""
-        out: list[Tensor] = []
-        h = cache[-1]
-        last = self.layers[-1]
-        out += [g, h.unsqueeze(-1) * g.unsqueeze(-2)]  # bias, weight (reversed below)
-        g = g @ last.weight.T
-        for i in range(len(self.layers) - 2, -1, -1):
-            h_in, normed, rstd = cache[i]
-            g = torch.where(normed > 0, g, g * self.SLOPE)
-            if rstd is not None:  # the layer norm's backward, per row
-                g = rstd * (g - g.mean(-1, keepdim=True) - normed * (g * normed).mean(-1, keepdim=True))
-            out += [g, h_in.unsqueeze(-1) * g.unsqueeze(-2)]
-            if i > 0:
-                g = g @ self.layers[i].weight.T
-        return out[::-1]  # weight, bias of layer 0, then layer 1, ...
-
-
 class _Actor(nn.Module):
     """The policy: a :class:`StreamMLP` whose output is a categorical's logits (``num_actions``) or a
     Gaussian's mean and, through softplus, standard deviation (``action_dim`` of each)."""
@@ -207,10 +116,7 @@ class _Actor(nn.Module):
 
     def distribution(self, y: Tensor) -> Categorical | Independent:
         """The policy at the network's output ``y``."""
-        if not self.continuous:
-            return Categorical(logits=y, validate_args=False)
-        mean, pre_std = y.chunk(2, -1)
-        return Independent(Normal(mean, F.softplus(pre_std), validate_args=False), 1, validate_args=False)
+        return stream_distribution(y, self.continuous)
 
     @torch.no_grad()
     def output_grad(self, y: Tensor, action: Tensor, coef: Tensor | None) -> Tensor:
@@ -449,6 +355,23 @@ class StreamACLearner(Learner):
     def parameters_per_trial(self) -> dict[str, Tensor]:
         return {f"{who}.{name}": p.detach().unsqueeze(0) for who, net in (("actor", self.actor), ("critic", self.critic))
                 for name, p in net.named_parameters()}
+
+    def policy_module(self) -> StreamPolicy:
+        """The actor as a :class:`~torchsga.policies.stream.StreamPolicy`: a copy of its network
+        behind the observation normalization with the running statistics of now, frozen (where
+        ``obs_norm``); ``policy(obs)`` is the distribution :meth:`act` would sample at raw ``obs``
+        if the statistics did not move."""
+        mlp = self.actor.mlp
+        policy = StreamPolicy(self.obs_dim, tuple(layer.out_features for layer in mlp.layers[:-1]),
+                              num_actions=self.num_actions, action_dim=self.action_dim, layer_norm=mlp.layer_norm,
+                              obs_norm=self.obs_norm, generator=torch.Generator(device=self.device),
+                              device=self.device, dtype=self.dtype)
+        with torch.no_grad():
+            policy.mlp.load_state_dict(mlp.state_dict())
+            if self.obs_norm:
+                policy.obs_mean.copy_(self.obs_stats.mean)
+                policy.obs_var.copy_(self.obs_stats.var)
+        return policy
 
     def state_dict(self) -> dict[str, Any]:
         return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),

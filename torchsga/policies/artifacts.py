@@ -59,7 +59,7 @@ MAX_DEPTH = 16
 KINDS = {"size": f"an int in [1, {MAX_SIZE}]", "agents": f"None or an int in [1, {MAX_SIZE}]",
          "sizes": f"a tuple of ints in [1, {MAX_SIZE}] (may be empty)", "scale": "a finite number >= 0",
          "number": "a finite number", "bool": "True or False", "activation": f"one of {', '.join(ACTIVATIONS)}",
-         "dtype": f"one of {', '.join(DTYPES)}"}
+         "dtype": f"one of {', '.join(DTYPES)}", "optional_size": f"None or an int in [1, {MAX_SIZE}]"}
 
 _REGISTRY: dict[str, tuple[type[nn.Module], dict[str, str]]] = {}
 
@@ -72,7 +72,9 @@ def register_policy(cls: type[nn.Module], settings: dict[str, str]) -> type[nn.M
     """Make instances of ``cls`` saveable: ``settings`` maps each constructor argument that a file
     stores to its kind (a key of :data:`KINDS`). ``cls`` must have ``export_settings()`` returning
     those arguments, and ``cls(**settings)`` must rebuild the module (with ``device=`` and ``dtype=``
-    keywords). A policy file names the class by ``cls.__name__``; returns ``cls``."""
+    keywords). A policy file names the class by ``cls.__name__``; returns ``cls``. Optionally,
+    ``cls.check_state_dict(state_dict)`` returns what is wrong with a file's tensors beyond their
+    keys, shapes, dtypes and finiteness (e.g. a negative variance), or ``None``."""
     if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
         raise TypeError(f"Invalid cls value: {cls!r} (expected an nn.Module subclass)")
     if not callable(getattr(cls, "export_settings", None)):
@@ -107,7 +109,7 @@ def _check_setting(cls_name: str, key: str, kind: str, value: Any) -> Any:
 
     if kind == "size":
         return size(value)
-    if kind == "agents":
+    if kind in ("agents", "optional_size"):
         return None if value is None else size(value)
     if kind == "sizes":
         if not isinstance(value, (tuple, list)) or len(value) > 64:
@@ -214,6 +216,11 @@ def policy_from_state(cls_name: str, settings: dict[str, Any], state_dict: Any, 
                                   f"{ref.dtype} of shape {tuple(ref.shape)}, as the settings give)")
         if not _is_finite(t):
             raise PolicyFileError(f"Invalid state_dict.{key}: it holds a non-finite value (NaN or infinity)")
+    # a class may check more of its tensors (a variance >= 0) with check_state_dict(state_dict) -> message or None
+    check = getattr(cls, "check_state_dict", None)
+    problem = check(state_dict) if callable(check) else None
+    if problem:
+        raise PolicyFileError(f"Invalid state_dict for {cls_name}: {problem}")
     # the initial draws are overwritten at once; a generator of our own leaves the global RNG alone
     policy = cls(**args, device=device, generator=torch.Generator(device=device))
     with torch.no_grad():

@@ -8,6 +8,8 @@ policy                      outputs                              shape (one agen
 ``CategoricalPolicy``       ``logits`` (normalized: log-probs)   ``[B, num_actions]`` / ``[K, B, num_actions]``
 ``BernoulliPolicy``         ``logits`` of each bit               ``[B, n_outputs]`` / ``[K, B, n_outputs]``
 ``GaussianPolicy``          ``mean``, ``log_std``                ``[B, action_dim]`` each / ``[K, B, ...]``
+``StreamPolicy``            ``logits`` (normalized), or          ``[B, num_actions]``, or
+                            ``mean``, ``log_std``                ``[B, action_dim]`` each
 ==========================  ===================================  ==========================================
 
 with the batch axis ``B`` dynamic (the example's size is not baked in): exactly what the
@@ -39,15 +41,23 @@ class DistributionParameters(nn.Module):
 
     def __init__(self, policy: nn.Module) -> None:
         super().__init__()
-        if not isinstance(policy, (BernoulliPolicy, CategoricalPolicy, GaussianPolicy)):
+        # another policy class says what its distribution holds: distribution_parameters(obs) and
+        # distribution_parameter_names (e.g. torchsga.policies.stream.StreamPolicy)
+        self.own = callable(getattr(policy, "distribution_parameters", None)) and hasattr(
+            policy, "distribution_parameter_names")
+        if not (self.own or isinstance(policy, (BernoulliPolicy, CategoricalPolicy, GaussianPolicy))):
             raise TypeError(f"Invalid policy: a {type(policy).__name__} (expected a BernoulliPolicy, CategoricalPolicy "
-                            "or GaussianPolicy: their parameters are known)")
+                            "or GaussianPolicy, whose parameters are known, or a policy with distribution_parameters("
+                            "obs) and distribution_parameter_names, such as StreamPolicy)")
         self.policy = policy
         self.gaussian = isinstance(policy, GaussianPolicy)
-        self.output_names = ("mean", "log_std") if self.gaussian else ("logits",)
+        self.output_names = (tuple(policy.distribution_parameter_names) if self.own
+                             else ("mean", "log_std") if self.gaussian else ("logits",))
 
     def forward(self, obs: Tensor) -> tuple[Tensor, ...]:
         p = self.policy
+        if self.own:
+            return tuple(p.distribution_parameters(obs))
         if isinstance(p, BernoulliPolicy):
             return (p.logits(obs),)
         z = p.net(obs)

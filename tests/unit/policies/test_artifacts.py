@@ -3,6 +3,7 @@ with, trial slicing, and the refusals of a tampered or crafted file."""
 
 import pytest
 import torch
+from torch.distributions import Bernoulli, Independent
 
 from torchsga import BernoulliPolicy, CategoricalPolicy, GaussianPolicy, load_policy, policy_info, save_policy
 from torchsga.experiment import Config, run
@@ -186,3 +187,64 @@ def test_a_jsj_weight_that_underflowed_to_zero_gives_finite_logits():
     assert bool(torch.isfinite(policy.net[0].weight).all())
     probs = policy(torch.eye(4)[torch.tensor([0, 2])]).probs
     assert torch.allclose(probs, learner.weights[torch.arange(2), torch.tensor([0, 2])], atol=1e-6, rtol=0)
+
+
+# ---- the actor-critic learners --------------------------------------------------------------------------------
+
+def test_an_ac_crawler_run_in_trials_mode_writes_its_actor(tmp_path):
+    K = 3
+    result, folder = _run(tmp_path, "ac", trials=K, learner="ac")
+    learner = result.runner.learner
+    loaded, info = load_policy(folder), policy_info(folder)
+    assert type(loaded) is BernoulliPolicy and loaded.n_agents == K
+    assert (info["learner"], info["mode"], info["trials"]) == ("ac", "trials", K)
+    obs = _obs(result, K)
+    # the learner's own actor on its (padded) batch of rows, cut to the K reported trials
+    padded = torch.cat([obs, obs[:1].expand(learner.n_trials - K, -1)])
+    logits = learner.policy(padded).base_dist.logits.detach()[:K]
+    bits = _same_actions(loaded, lambda o: Independent(Bernoulli(logits=logits), 1), obs)
+    assert bits.shape == (K, 2)
+    copy = learner.policy_module()  # a copy: the learner's weights are not its
+    assert all(a.data_ptr() != b.data_ptr() for a, b in zip(copy.parameters(), learner.policy.parameters()))
+    assert all(p.grad is None for p in copy.parameters())
+    assert torch.equal(load_policy(folder, trial=1)(obs[1]).base_dist.logits, loaded(obs).base_dist.logits[1])
+
+
+@pytest.mark.parametrize("env", ["CartPole-v1", "Pendulum-v1"])
+def test_a_stream_ac_run_writes_its_actor_with_the_frozen_observation_normalization(tmp_path, env):
+    pytest.importorskip("gymnasium")
+    from torchsga.policies.stream import StreamPolicy
+
+    result, folder = _run(tmp_path, "s", env=env, learner="stream_ac", num_envs=2, steps=64, log_interval=32,
+                          curve_bin=32, summary_window=32, **{"stream_ac.hidden_sizes": "8,6"})
+    learner = result.runner.learner
+    loaded, info = load_policy(folder), policy_info(folder)
+    assert type(loaded) is StreamPolicy and info["learner"] == "stream_ac" and info["mode"] == "shared"
+    assert loaded.export_settings()["hidden_sizes"] == (8, 6) and loaded.continuous == (env == "Pendulum-v1")
+    # the statistics are the learner's, not the constructor's zeros and ones
+    assert torch.equal(loaded.obs_mean, learner.obs_stats.mean) and torch.equal(loaded.obs_var, learner.obs_stats.var)
+    assert not torch.equal(loaded.obs_mean, torch.zeros_like(loaded.obs_mean))
+    obs = (_obs(result, 5) * 3 + 1).to(learner.dtype)  # raw observations, away from the statistics' mean
+    expected = learner.actor(learner._normalized(obs))  # the distribution the learner samples from
+    draws = _same_actions(loaded, lambda o: expected, obs)
+    assert draws.shape == ((5, 1) if env == "Pendulum-v1" else (5,))
+
+    def first(dist):  # the logits, or the Gaussian's mean
+        return dist.logits if env == "CartPole-v1" else dist.base_dist.loc
+
+    assert not torch.equal(first(learner.actor(obs)), first(loaded(obs)))  # the normalization is in the policy
+
+
+def test_a_stream_policy_file_with_a_negative_variance_is_refused(tmp_path):
+    from torchsga.policies.stream import StreamPolicy
+
+    path = save_policy(StreamPolicy(3, (4,), num_actions=2), tmp_path / "policy.pt")
+    _tamper(path, lambda d: d["state_dict"]["obs_var"].fill_(-1.0))
+    with pytest.raises(PolicyFileError, match=r"Invalid state_dict for StreamPolicy: obs_var is negative"):
+        load_policy(path)
+    _tamper(path, lambda d: d["settings"].update(action_dim=2))
+    with pytest.raises(PolicyFileError, match=r"Invalid settings value for StreamPolicy: Invalid num_actions/action_dim"):
+        load_policy(path)
+    _tamper(path, lambda d: d["settings"].update(num_actions=None, action_dim=0))
+    with pytest.raises(PolicyFileError, match=r"Invalid settings.action_dim value for StreamPolicy: 0 \(expected None"):
+        load_policy(path)
