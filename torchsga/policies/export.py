@@ -23,7 +23,9 @@ from __future__ import annotations
 import logging
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -111,11 +113,29 @@ def export_onnx(policy: nn.Module, path: str | os.PathLike[str], example_obs: Te
         with torch.no_grad(), warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=FutureWarning, message=".*LeafSpec")
             program = torch.onnx.export(graph, (example_obs,), dynamo=True, input_names=["obs"],
-                                        output_names=list(graph.output_names), dynamic_shapes={"obs": dims},
-                                        verbose=False)
+                                        dynamic_shapes={"obs": dims}, verbose=False)
     finally:
         registration.setLevel(level)
+    _name_outputs(program.model.graph, graph.output_names)
     return write_bytes(path, program.model_proto.SerializeToString())
+
+
+def _name_outputs(graph: Any, names: Sequence[str]) -> None:
+    """Give the ONNX ``graph``'s outputs ``names``. The exporter names inner values after their ops
+    (a layer norm's ``mean``): one that holds an output's name is renamed first, as torch's own
+    ``output_names`` would leave two values of that name (an invalid model)."""
+    outputs = {id(v) for v in graph.outputs}
+    values = [*graph.inputs, *graph.initializers.values(), *(v for node in graph.all_nodes() for v in node.outputs)]
+    taken = {v.name for v in values} | set(names)
+    for v in values:
+        if v.name in names and id(v) not in outputs:
+            i = 1
+            while f"{v.name}_{i}" in taken:
+                i += 1
+            v.name = f"{v.name}_{i}"
+            taken.add(v.name)
+    for v, name in zip(graph.outputs, names):
+        v.name = name
 
 
 def check_onnx(policy: nn.Module, path: str | os.PathLike[str], obs: Tensor) -> float:

@@ -8,6 +8,7 @@ import torch
 
 from torchsga import BernoulliPolicy, CategoricalPolicy, GaussianPolicy
 from torchsga.policies.export import DistributionParameters, check_onnx, export_onnx, export_torchscript
+from torchsga.policies.stream import StreamPolicy
 
 #: float32: the exported graph may order a sum differently from torch's kernels
 ATOL = 1e-5
@@ -21,7 +22,18 @@ def _policies():
         "bernoulli_agents": (BernoulliPolicy(16, 2, n_agents=3, init_scale=1.0, generator=g), (3, 16)),
         "gaussian": (GaussianPolicy(3, 2, (5,), init_log_std=-0.3, generator=g, init_scale=1.0), (3,)),
         "gaussian_agents": (GaussianPolicy(3, 2, (), n_agents=2, init_log_std=0.2, generator=g), (2, 3)),
+        "stream_categorical": (_stream(StreamPolicy(4, (8, 6), num_actions=3, generator=g)), (4,)),
+        "stream_gaussian": (_stream(StreamPolicy(3, (5,), action_dim=2, generator=g)), (3,)),
     }
+
+
+def _stream(policy):
+    """A stream-x policy whose frozen observation statistics are not the identity's."""
+    d = policy.in_features
+    with torch.no_grad():
+        policy.obs_mean.copy_(torch.linspace(-1, 1, d, dtype=torch.float64))
+        policy.obs_var.copy_(torch.linspace(0.5, 4, d, dtype=torch.float64))
+    return policy
 
 
 def _obs(shape, batch, seed):
@@ -35,7 +47,7 @@ def test_the_graph_outputs_are_the_distributions_parameters(name):
     obs = _obs(shape, 6, 1)
     out, dist = DistributionParameters(policy)(obs), policy(obs)
     base = getattr(dist, "base_dist", dist)
-    if isinstance(policy, GaussianPolicy):
+    if isinstance(base, torch.distributions.Normal):
         assert torch.equal(out[0], base.loc) and torch.allclose(out[1], base.scale.log(), atol=1e-7, rtol=0)
     else:
         assert torch.allclose(out[0], base.logits, atol=1e-6, rtol=0)  # log_softmax vs logits - logsumexp
@@ -72,7 +84,7 @@ def test_onnx_without_the_extra_names_it(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow  # torch.onnx.export through torch.export: about 2-5 s a policy
-@pytest.mark.parametrize("name", ["categorical_agents", "gaussian"])
+@pytest.mark.parametrize("name", ["categorical_agents", "gaussian", "stream_gaussian"])  # layer norm: an inner "mean"
 def test_onnx_equals_torch_on_another_batch_size(tmp_path, name):
     pytest.importorskip("onnxruntime")
     pytest.importorskip("onnxscript")
