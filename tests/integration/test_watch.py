@@ -3,7 +3,9 @@ a Gymnasium task's episodes as MP4s, and the refusals."""
 
 from __future__ import annotations
 
+import csv
 import re
+import shutil
 
 import pytest
 import torch
@@ -13,6 +15,8 @@ from torchsga.envs import Crawler
 from torchsga.envs.crawler import scripted_gait
 from torchsga.envs.plotting import animate_gait, record_trajectory
 from torchsga.experiment import Config, run
+from torchsga.experiment.callbacks import Evaluate
+from torchsga.studies.watch.study import watch
 
 pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 
@@ -23,7 +27,7 @@ EPISODE = re.compile(r"^episode (\d+): return (-?[0-9.e+-]+), length (\d+)", fla
 def crawler_run(tmp_path_factory):
     folder = tmp_path_factory.mktemp("watch_runs")
     run(Config.from_flat(trials=3, steps=200, logdir=str(folder), run_name="crawler", progress=False, hist_interval=0,
-                         threads=1))
+                         threads=1, eval_every=200, eval_episodes=1, eval_steps=12))
     return folder / "crawler"
 
 
@@ -47,6 +51,40 @@ def test_watch_on_a_crawler_run_prints_its_episodes_and_draws_the_episode_it_pla
         assert gif.format == "GIF" and gif.n_frames == 13  # the start and 12 steps
     assert _watch(capsys, "--run", str(crawler_run), "--trial", "2", "--episodes", "2", "--eval-steps", "12",
                   "--frames", "12", "--deterministic") == out  # the seeds are the run's: the same episodes again
+
+
+@pytest.mark.slow  # shares the module's crawler run
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_watch_plays_the_episode_the_runs_evaluation_played_on_each_trial(crawler_run, tmp_path, deterministic):
+    """The run evaluated its final policy at step 200 (one episode of 12 steps per trial): watching
+    each trial's policy.pt plays that trial's episode again, so the mean over trials is eval.csv's."""
+    crawler_run = shutil.copytree(crawler_run, tmp_path / "crawler")  # watch writes its GIFs there
+    with open(crawler_run / "eval.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["step"] for r in rows] == ["200"]
+    if deterministic:  # the run evaluated sampling: replay the step-200 evaluation greedily to compare
+        cfg = Config.from_flat(trials=3, steps=200, progress=False, hist_interval=0, threads=1)
+        ev = Evaluate(every=200, episodes=1, steps=12, deterministic=True)
+        run(cfg, log=False, callbacks=[ev])
+        expected = ev.records[0]["mean_return"]
+    else:
+        expected = float(rows[0]["mean_return"])
+    returns = [float(watch(crawler_run, episodes=1, trial=k, horizon=12, deterministic=deterministic,
+                           frames=1, log=lambda line: None)["result"].returns[0, 0]) for k in range(3)]
+    assert sum(returns) / 3 == pytest.approx(expected, rel=1e-6, abs=1e-9)
+
+
+def test_animate_gait_checks_the_path_before_drawing_a_frame(tmp_path, monkeypatch):
+    import torchsga.envs.plotting as plotting
+
+    def no_drawing(*args, **kwargs):
+        raise AssertionError("a frame was drawn")
+
+    monkeypatch.setattr(plotting, "gait_frames", no_drawing)
+    thetas, xs = torch.zeros(3, 2, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"Invalid path value: .*gait\.mp4.*expected a \.gif file"):
+        animate_gait(Crawler(1).params, thetas, xs, tmp_path / "gait.mp4")
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_animate_gait_writes_a_gif_of_every_state(tmp_path):
@@ -76,6 +114,8 @@ def test_watch_refuses_what_it_cannot_do(crawler_run, capsys):
         (["--run", str(crawler_run), "--video"], r"Invalid video value: True \(videos are of Gymnasium tasks"),
         (["--run", str(crawler_run), "--lr", "0.1"], r"takes the run's own settings: --lr would not be used"),
         (["--run", str(crawler_run.parent / "missing")], r"Policy file not found"),
+        (["--run", str(crawler_run), "--env", "aliased-cycle"],
+         r"Invalid env value: 'aliased-cycle' \(policy file .* was trained on env 'crawler'"),
     ]:
         with pytest.raises(SystemExit) as e:
             main(["--experiment", "watch", *args])

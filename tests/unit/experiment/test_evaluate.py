@@ -5,6 +5,7 @@ evaluations, greedy actions, bad settings."""
 from __future__ import annotations
 
 import csv
+import math
 
 import pytest
 import torch
@@ -12,7 +13,8 @@ import torch
 from torchsga._primitives import TrialStreams
 from torchsga.experiment import Config, ConfigError, run
 from torchsga.experiment.callbacks import Evaluate
-from torchsga.experiment.callbacks.evaluate import EVAL_CSV_COLUMNS, learner_actor, play_episodes, policy_actor
+from torchsga.experiment.callbacks.evaluate import (EVAL_CSV_COLUMNS, choose_action, learner_actor, learner_policy,
+                                                    play_episodes, policy_actor)
 from torchsga.envs import Crawler
 from torchsga.policies import BernoulliPolicy
 
@@ -90,13 +92,14 @@ def test_eval_csv_and_scalars_at_the_multiples_and_a_resumed_run_evaluates_at_th
 
 
 class _Probs:
-    """A learner stub: fixed action probabilities per row."""
+    """A learner stub: a policy module of fixed action probabilities per row."""
 
     def __init__(self, probs):
         self.probs = probs
 
-    def action_probs(self, obs):
-        return self.probs
+    def policy_module(self):
+        probs = self.probs
+        return lambda obs: torch.distributions.Categorical(probs=probs)
 
 
 def test_deterministic_acts_greedily_and_sampling_follows_the_probabilities():
@@ -135,3 +138,35 @@ def test_bad_evaluation_settings_are_refused_naming_them():
     with pytest.raises(ConfigError, match=r"Invalid eval_every value: 0"):
         run(Config.from_flat(**CRAWLER), log=False, callbacks=[Evaluate()])  # eval.every is 0 and none given
     assert Config.from_flat(deterministic=True).eval.deterministic is True  # the short flag's name
+
+
+def test_a_continuous_action_learner_without_a_policy_attribute_is_evaluated_through_its_policy_module():
+    """stream_ac keeps its Gaussian actor as .actor (no .policy): evaluation acts through policy_module()."""
+    pytest.importorskip("gymnasium")
+    ev = Evaluate(every=32, episodes=1, steps=5)
+    result = run(Config.for_env("Pendulum-v1", learner="stream_ac", steps=64, progress=False, threads=1), log=False,
+                 callbacks=[ev])
+    assert [r["step"] for r in ev.records] == [32, 64] and result.runner.steps_done == 64
+    assert all(r["mean_length"] == 5.0 and math.isfinite(r["mean_return"]) for r in ev.records)
+
+
+def test_whether_a_run_can_be_evaluated_is_checked_before_it_steps():
+    class _NoPolicy:
+        def policy_module(self):
+            raise NotImplementedError
+
+    with pytest.raises(ConfigError, match=r"Invalid eval_every value: learner _NoPolicy gives no policy module"):
+        learner_policy(_NoPolicy())
+    with pytest.raises(ConfigError, match=r"Invalid eval_every value: 100 with sweep 'sga.lr=0.01,0.03'"):
+        Config.from_flat(eval_every=100, sweep="sga.lr=0.01,0.03").validate()
+
+
+def test_the_greedy_action_is_one_rule_for_learners_and_policy_modules():
+    """A tie is broken the same way by an evaluation (learner_actor) and a watch (policy_actor)."""
+    probs = torch.tensor([[0.4, 0.4, 0.2], [0.1, 0.45, 0.45]])
+    learner = _Probs(probs)
+    a = learner_actor(learner, None, True, None)(torch.zeros(2, 1))
+    b = policy_actor(learner.policy_module(), True, None)(torch.zeros(2, 1))
+    assert a.tolist() == b.tolist() == [0, 1]
+    drawn = learner_actor(learner, None, False, TrialStreams(3, 2))(None)
+    assert torch.equal(drawn, choose_action(torch.distributions.Categorical(probs=probs), False, TrialStreams(3, 2)))
