@@ -193,8 +193,8 @@ def watch(run: str | os.PathLike[str], *, episodes: int = 3, trial: int | None =
 
     try:
         # the stream of the trial's own index (trials mode; shared mode: copy 0's), as the evaluation draws
-        # its actions, and the evaluation's rule of acting (policy_actor): the first episode is the one the
-        # evaluation at the policy's step played on that trial (shared mode: on its copy 0)
+        # its actions, and the evaluation's rule of acting (policy_actor): in trials mode the first episode
+        # is the one the evaluation at the policy's step played on that trial
         index = config.run.first_trial if mode == "trials" else 0
         streams = TrialStreams(action_seed, indices=[index], dtype=env.dtype)
         act = policy_actor(policy, deterministic, streams)
