@@ -24,6 +24,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchsga import load_policy, policy_info
 from torchsga.experiment import Config, run
 from torchsga.experiment.checkpoint import CheckpointError
 from torchsga.experiment.distributed import block
@@ -45,6 +46,11 @@ JOBS = [  # one start of 2 processes runs them all, in this order (rank 1 ends i
     {"name": "fused", "settings": {**TRIALS, "fast": True}},
     {"name": "sweep", "settings": {**TRIALS, "trials": 5, "fast": True, "sweep": "lr=0.2,0.8 gamma=0.8,0.95"}},
     {"name": "shared", "settings": SHARED, "check_policy": True},
+    # policy.pt: rank 0 writes the whole run's policy (trials mode: gathered from every rank)
+    {"name": "policy_sweep", "settings": {**TRIALS, "trials": 5, "fast": False, "sweep": "lr=0.2,0.8", "logdir": "runs",
+                                          "run_name": "policy_sweep"}, "log": True},
+    {"name": "policy_shared", "settings": {**SHARED, "steps": 400, "logdir": "runs", "run_name": "policy_shared"},
+     "log": True},
     {"name": "halt", "settings": {**DIE, "run_name": "h"}, "log": True, "stop_at": 300},
     {"name": "die", "settings": DIE, "log": True, "die_at": 300},
 ]
@@ -191,3 +197,19 @@ def test_a_dying_rank_stops_the_other_and_the_checkpoint_resumes(two_ranks: tupl
     assert len(resumed["history"]["values"]) == len(one.history)
     lines = (tmp / "runs" / "r" / "curve.csv").read_text().splitlines()
     assert len(lines) == 1 + one.curve.shape[0]
+
+
+@pytest.mark.parametrize("name", ["policy_sweep", "policy_shared"])
+def test_rank_0_writes_the_whole_runs_policy_file(two_ranks: tuple, name: str, tmp_path: Path) -> None:
+    """Trials mode: every rank's trials gathered, a sweep's rows setting-major, bit for bit the one
+    process's; shared mode: rank 0's policy, the one process's to rounding (as the run itself)."""
+    settings = next(j["settings"] for j in JOBS if j["name"] == name)
+    run(Config.from_flat(**{**settings, "logdir": str(tmp_path)}), log=True)
+    two, one = load_policy(two_ranks[0] / "runs" / name), load_policy(tmp_path / name)
+    assert two.n_agents == (10 if name == "policy_sweep" else None)  # 2 settings x 5 trials
+    pairs = list(zip(two.state_dict().values(), one.state_dict().values()))
+    if name == "policy_sweep":
+        assert all(torch.equal(a, b) for a, b in pairs)
+        assert policy_info(two_ranks[0] / "runs" / name)["trials"] == 5
+    else:
+        assert all(torch.allclose(a, b, atol=1e-10, rtol=0) for a, b in pairs)
