@@ -246,7 +246,12 @@ def _build(config: Any, env: Any, ctx: BuildContext) -> ACLearner:
 
 def _memory(config: Any, obs_dim: int, num_actions: int | None, action_dim: int | None) -> int:
     """Per trial: each actor weight's value, gradient and trace, each critic weight's value and trace."""
-    outputs = max(1, num_actions.bit_length() - 1) if num_actions is not None else action_dim
+    if num_actions is None:
+        outputs = action_dim  # the Gaussian's mean (its log standard deviations are a few numbers more)
+    elif num_actions >= 2 and num_actions & (num_actions - 1) == 0:
+        outputs = num_actions.bit_length() - 1  # the paper's Bernoulli units, log2(A) of them
+    else:
+        outputs = num_actions  # a categorical policy's logits
     itemsize = 8 if config.run.dtype == "float64" else 4
     return (3 * obs_dim * outputs + 2 * obs_dim) * itemsize
 

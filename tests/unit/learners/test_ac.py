@@ -9,6 +9,7 @@ import torch
 from torchsga import envs
 from torchsga.experiment import Config, RunInterrupted, run
 from torchsga.learners import ACLearner
+from torchsga.learners.registry import learner_spec
 
 F64 = torch.float64
 
@@ -160,3 +161,11 @@ def test_a_short_crawler_run_beats_a_random_policy_by_its_confidence_intervals()
     assert abs(random) < ci_random + 0.1  # a random policy crawls nowhere on average
     assert learned - ci_learned > random + ci_random, (learned, ci_learned, random, ci_random)
     assert math.isfinite(learned)
+
+
+def test_the_memory_estimate_counts_a_categorical_policys_logits():
+    memory = learner_spec("ac").memory
+    config = Config.from_flat(learner="ac")
+    four, three = memory(config, 10, 4, None), memory(config, 10, 3, None)
+    assert four == (3 * 10 * 2 + 2 * 10) * 4  # 4 actions: the paper's 2 Bernoulli units
+    assert three == (3 * 10 * 3 + 2 * 10) * 4  # 3 actions: a categorical policy's 3 logits
