@@ -597,7 +597,7 @@ def _figure17(path: Path, runner: Runner, thetas: list, xs: list, steps: int, tr
 
 
 def _gait(path: Path, runner: Runner, steps: int, frames: int = 80) -> Path:
-    """The first ``frames`` steps of trial 0 acting on after its run, its policy frozen, as a GIF."""
+    """The first ``frames`` steps of trial 0 acting after its run with its policy frozen, as a GIF."""
     _, _, thetas, xs = _frozen_rollout(runner, frames, record=0)
     return animate_gait(runner.env.params, thetas, xs, path, title=f"SGA, 16 cells, trial 0 after {steps:,} steps")
 
@@ -680,7 +680,7 @@ def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunC
             lines.append("")
     if "gait" in files:
         lines += [f"![the learned gait of SGA at 16 cells, trial 0]({files['gait'].name})", "",
-                  "The learned gait: trial 0 of the SGA run at 16 cells, acting on after its run with its policy "
+                  "The learned gait: trial 0 of the SGA run at 16 cells, acting after its run with its policy "
                   "frozen (torchsga.envs.plotting.animate_gait).", ""]
     lines.append(f"Curves as CSV: [{files['curves'].name}]({files['curves'].name}).")
     return write_markdown(path, lines)
