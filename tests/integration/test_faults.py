@@ -20,6 +20,7 @@ import torch
 from torchsga.experiment import Config, RunInterrupted, load_checkpoint, run
 from torchsga.cli import main
 from torchsga.experiment.rundir import LOCK_NAME, RunFolderError
+from torchsga.policies.artifacts import policy_info
 
 pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 
@@ -240,7 +241,29 @@ def test_a_full_disk_at_the_checkpoint_write_keeps_the_previous_checkpoint(tmp_p
     monkeypatch.undo()
     folder = tmp_path / "r"
     assert load_checkpoint(folder / "checkpoint.pt")["steps_done"] == 100  # the one before the full disk
+    assert policy_info(folder / "policy.pt")["step"] == 100  # the policy of the intact checkpoint
     assert not list(folder.glob(".*tmp")) and not (folder / LOCK_NAME).exists()
+
+
+def test_a_failed_policy_write_warns_and_keeps_the_checkpoint_and_the_previous_policy(tmp_path, monkeypatch):
+    import torchsga.policies.artifacts as artifacts
+
+    real_save, calls = torch.save, []
+
+    def fill_the_disk_at_the_second_policy(obj, f, *a, **kw):
+        if isinstance(obj, dict) and obj.get("format") == artifacts.FORMAT:
+            calls.append(1)
+            if len(calls) == 2:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_save(obj, f, *a, **kw)
+
+    monkeypatch.setattr(artifacts.torch, "save", fill_the_disk_at_the_second_policy)
+    with pytest.warns(UserWarning, match=r"policy\.pt not written at step 200 .*No space left on device"):
+        run(_tiny(tmp_path, run_name="r", checkpoint_interval=100))
+    monkeypatch.undo()
+    folder = tmp_path / "r"
+    assert load_checkpoint(folder / "checkpoint.pt")["steps_done"] == 300  # the run went on and ended
+    assert len(calls) >= 3 and policy_info(folder / "policy.pt")["step"] == 300  # written again at the end
 
 
 def test_a_folder_left_without_a_checkpoint_says_so_and_the_suggested_command_works(tmp_path, capsys):

@@ -600,12 +600,19 @@ RESUMABLE = frozenset({"run.steps", "log.logdir", "log.run_name", "log.log_inter
 
 
 # ---- sweep specs (torchsga.experiment.sweep runs them) ---------------------------------------------
-def sweepable(learner: str) -> tuple[str, ...]:
-    """The settings a sweep may vary for ``learner``: those its registration names, which it takes per agent."""
+def sweepable(learner: str, mode: str = "trials") -> tuple[str, ...]:
+    """The settings a sweep may vary for ``learner``: in trials mode (one batched run) those its
+    registration names, which it takes per agent; in shared mode (one run per setting) also every
+    number setting (a float field) of the learner's own sections that apply in that mode."""
     try:
-        return learner_spec(learner).sweepable
+        per_agent = learner_spec(learner).sweepable
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    if mode != "shared":
+        return per_agent
+    own = [name for name, s in settings_table().items()
+           if s.learner == learner and (s.modes is None or mode in s.modes) and float in _types_of(s)]
+    return tuple(dict.fromkeys([*per_agent, *own]))
 
 _RANGE = re.compile(r"^(log|lin):([^:]+):([^:]+):([^:]+)$")
 
@@ -620,12 +627,13 @@ def _number(text: str, item: str) -> float:
     return x
 
 
-def parse_sweep(spec: str, learner: str = "sga") -> dict[str, list[float]]:
+def parse_sweep(spec: str, learner: str = "sga", mode: str = "trials") -> dict[str, list[float]]:
     """``"sga.lr=0.1,0.2 gamma=log:0.5:0.99:3"`` -> ``{"sga.lr": [0.1, 0.2], "sga.gamma": [...]}``
-    (dotted names, in the order given); a ConfigError naming the item for anything else."""
+    (dotted names, in the order given; the names :func:`sweepable` allows in ``mode``); a
+    ConfigError naming the item for anything else."""
     if not isinstance(spec, str) or not spec.strip():
         raise ConfigError(f"Invalid sweep value: {spec!r} (expected items such as 'sga.lr=0.1,0.2 sga.gamma=0.8,0.9')")
-    allowed = sweepable(learner)
+    allowed = sweepable(learner, mode)
     out: dict[str, list[float]] = {}
     for item in spec.split():
         name, eq, values = item.partition("=")
@@ -633,8 +641,9 @@ def parse_sweep(spec: str, learner: str = "sga") -> dict[str, list[float]]:
         if not eq or not name or not values:
             raise ConfigError(f"Invalid sweep item: {item!r} (expected name=v1,v2,... or name=log:low:high:n)")
         if name not in allowed:
-            raise ConfigError(f"Invalid sweep item: {item!r} ({name} is not swept per agent for learner {learner}; "
-                              f"expected one of {', '.join(allowed)})")
+            what = (f"not a number setting of learner {learner}'s sections in shared mode" if mode == "shared" else
+                    f"not swept per agent for learner {learner}")
+            raise ConfigError(f"Invalid sweep item: {item!r} ({name} is {what}; expected one of {', '.join(allowed)})")
         if name in out:
             raise ConfigError(f"Invalid sweep item: {item!r} ({name} is swept twice)")
         m = _RANGE.match(values)
@@ -671,7 +680,7 @@ def check_sweep(config: Config) -> int:
     parses, every swept value passes its field's checks (one check per value, not per setting: the
     swept hyperparameters have no checks across fields), and the config with the grid's first
     setting is valid (a ConfigError naming the value otherwise)."""
-    grid = parse_sweep(config.run.sweep, config.run.learner)
+    grid = parse_sweep(config.run.sweep, config.run.learner, config.mode)
     for name, values in grid.items():
         for value in values:
             try:

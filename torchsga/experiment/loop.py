@@ -298,6 +298,7 @@ class Loop:
         self.saved_at = time.perf_counter()  # when the last checkpoint was written (or the loop started)
         self._checkpoint_due = False
         self._before_checkpoint: list[Callable[[], None]] = []
+        self._after_checkpoint: list[Callable[[], None]] = []
 
     def request_checkpoint(self) -> None:
         """Save a checkpoint after the current chunk of steps (unless the run ends there, which saves one)."""
@@ -313,6 +314,11 @@ class Loop:
         files are on disk up to the checkpoint's step before the checkpoint is)."""
         self._before_checkpoint.append(fn)
 
+    def after_checkpoint(self, fn: Callable[[], None]) -> None:
+        """Call ``fn`` after each checkpoint has been saved (not if writing it failed), on every rank;
+        ``fn`` takes no part in a collective (gather what it needs in a :meth:`before_checkpoint` hook)."""
+        self._after_checkpoint.append(fn)
+
     def save_checkpoint(self) -> None:
         """Write the run's checkpoint now (nothing without a run folder). On torchrun every rank
         calls it at the same step; rank 0 writes."""
@@ -326,6 +332,8 @@ class Loop:
             save_checkpoint(self.checkpoint_path,
                             {"config": self.config.to_dict(), "history": self.history.state_dict(), **state})
         self.saved_at = time.perf_counter()
+        for fn in self._after_checkpoint:
+            fn()
 
     def last_checkpoint(self) -> Path | None:
         """The checkpoint file if one has been written, else None."""

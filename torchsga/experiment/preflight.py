@@ -237,7 +237,7 @@ def sweep_size(config: Config) -> int:
     """The number of settings of ``config.run.sweep`` (1 without a sweep), counted without listing them."""
     if not config.run.sweep:
         return 1
-    return math.prod(len(v) for v in parse_sweep(config.run.sweep, config.run.learner).values())
+    return math.prod(len(v) for v in parse_sweep(config.run.sweep, config.run.learner, config.mode).values())
 
 
 def learner_bytes(config: Config, obs_dim: int, num_actions: int | None, action_dim: int | None) -> int:

@@ -47,7 +47,7 @@ from torchsga.experiment.loop import (
 )
 from torchsga.experiment.preflight import check_run
 from torchsga.experiment.rundir import RunLock, claim_run_dir
-from torchsga.experiment.sweep import SweepResult, setting_folder, sweep_settings, write_shared_sweep_csv
+from torchsga.experiment.sweep import SweepResult, setting_folders, sweep_settings, write_shared_sweep_csv
 from torchsga.fast import NotApplicable, fused_engine
 from torchsga.learners.registry import learner_spec
 
@@ -433,13 +433,14 @@ def run_sweep(config: Config, *, log: bool = True, progress: bool | None = None,
     configs = [config.replace(sweep="", **setting) for setting in settings]  # every check before any work
     for c in configs:
         check_run(c, log=log)
+    names = setting_folders(settings)  # no two settings share a run folder, checked before any run
     if not log:
         results = [run(c, log=False, progress=progress, callbacks=callbacks) for c in configs]
         return SweepResult(config, settings, results)
     folder, lock = claim_run_dir(config)
     try:
-        results = [run(c.replace(**{"log.logdir": str(folder), "log.run_name": setting_folder(setting)}),
-                       progress=progress, callbacks=callbacks) for c, setting in zip(configs, settings)]
+        results = [run(c.replace(**{"log.logdir": str(folder), "log.run_name": name}),
+                       progress=progress, callbacks=callbacks) for c, name in zip(configs, names)]
         result = SweepResult(config, settings, results, folder)
         result.files["sweep_csv"] = write_shared_sweep_csv(folder / "sweep.csv", result)
     finally:

@@ -39,18 +39,19 @@ import torch
 from torch import Tensor
 
 from torchsga._atomic import atomic_open, save_figure
-from torchsga.experiment.config import Config, check_sweep, parse_sweep, sweep_label, sweepable
+from torchsga.experiment.config import Config, ConfigError, check_sweep, parse_sweep, sweep_label, sweepable
 from torchsga.plots.figures import agg_figure, finish_axes
 from torchsga.stats import t_quantile
 
 __all__ = ["sweepable", "parse_sweep", "check_sweep", "sweep_settings", "SweepTable", "sweep_table",
-           "write_sweep_csv", "plot_sensitivity", "SweepResult", "setting_folder", "write_shared_sweep_csv"]
+           "write_sweep_csv", "plot_sensitivity", "SweepResult", "setting_folder", "setting_folders",
+           "write_shared_sweep_csv"]
 
 
 def sweep_settings(config: Config) -> list[dict[str, float]]:
     """The grid of ``config.run.sweep``: one dict of flat name -> value per setting, in the order of
     the rows (checked by :func:`check_sweep` when the config was built)."""
-    grid = parse_sweep(config.run.sweep, config.run.learner)
+    grid = parse_sweep(config.run.sweep, config.run.learner, config.mode)
     names = list(grid)
     return [dict(zip(names, values)) for values in itertools.product(*grid.values())]
 
@@ -130,7 +131,7 @@ def write_sweep_csv(path: Path, table: SweepTable) -> Path:
             head += [f"{key}_mean", f"{key}_ci95_low", f"{key}_ci95_high"]
         w.writerow(head)
         for s, setting in enumerate(table.settings):
-            row: list[Any] = [s, *(f"{v:g}" for v in setting.values()), table.trials]
+            row: list[Any] = [s, *(_exact(v) for v in setting.values()), table.trials]
             for key in ("final", "auc", "early"):
                 m, h = float(getattr(table, key)[s]), float(getattr(table, f"{key}_ci")[s])
                 row += [f"{m:.6g}", f"{m - h:.6g}", f"{m + h:.6g}"]
@@ -195,9 +196,30 @@ def plot_sensitivity(table: SweepTable, path: Path, *, reference: dict[str, floa
 
 
 # ---- shared mode: one run per setting ------------------------------------------------------------------
+def _exact(value: float) -> str:
+    """``value`` written so that it reads back as the same float: ``{:g}`` where that is exact
+    (``0.01``, ``1``, ``1e-05``), else the shortest text that is (``repr``: ``0.1234561``)."""
+    short = f"{value:g}"
+    return short if float(short) == value else repr(float(value))
+
+
 def setting_folder(setting: dict[str, float]) -> str:
-    """The run folder's name of one setting of a shared-mode sweep: ``sga.lr=0.01__sga.gamma=0.9``."""
-    return "__".join(f"{k}={v:g}" for k, v in setting.items())
+    """The run folder's name of one setting of a shared-mode sweep: ``sga.lr=0.01__sga.gamma=0.9``
+    (each value exact: two settings never share a name)."""
+    return "__".join(f"{k}={_exact(v)}" for k, v in setting.items())
+
+
+def setting_folders(settings: list[dict[str, float]]) -> list[str]:
+    """The run folders' names of a shared-mode sweep's settings (:func:`setting_folder`), checked
+    to differ before any setting runs (a ConfigError naming the one that repeats)."""
+    names = [setting_folder(s) for s in settings]
+    seen: set[str] = set()
+    for name in names:
+        if name in seen:
+            raise ConfigError(f"Invalid sweep value: two settings would share the run folder {name!r} (expected "
+                              "settings that differ)")
+        seen.add(name)
+    return names
 
 
 @dataclass
@@ -240,7 +262,7 @@ class SweepResult:
         for s, (setting, r) in enumerate(zip(self.settings, self.results)):
             mark = " *" if s == self.best else ""
             folder = r.run_dir.name if r.run_dir is not None else "-"
-            lines.append("| " + " | ".join([*(f"{v:g}" for v in setting.values()), f"{r.final_mean:.3f}{mark}",
+            lines.append("| " + " | ".join([*(_exact(v) for v in setting.values()), f"{r.final_mean:.3f}{mark}",
                                             f"+- {r.final_ci:.3f}", f"{r.runner.steps_done:,}", folder]) + " |")
         return lines
 
@@ -263,6 +285,6 @@ def write_shared_sweep_csv(path: Path, result: SweepResult) -> Path:
                     "run_dir"])
         for s, (setting, r) in enumerate(zip(result.settings, result.results)):
             m, h = r.final_mean, r.final_ci
-            w.writerow([s, *(f"{v:g}" for v in setting.values()), f"{m:.6g}", f"{m - h:.6g}", f"{m + h:.6g}",
+            w.writerow([s, *(_exact(v) for v in setting.values()), f"{m:.6g}", f"{m - h:.6g}", f"{m + h:.6g}",
                         r.runner.steps_done, r.run_dir.name if r.run_dir is not None else ""])
     return Path(path)

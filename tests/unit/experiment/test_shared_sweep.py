@@ -50,3 +50,30 @@ def test_run_refuses_a_shared_sweep_naming_run_sweep_and_train_py_runs_it(tmp_pa
     out = capsys.readouterr().out
     assert "| 0.01 |" in out and "| 0.02 |" in out and "sga sweep on CartPole-v1 in shared mode, 2 settings" in out
     assert sorted(p.name for p in (tmp_path / "g").iterdir()) == ["sga.lr=0.01", "sga.lr=0.02", "sweep.csv"]
+
+
+def test_settings_that_agree_to_six_digits_get_folders_of_their_own_and_exact_csv_values(tmp_path) -> None:
+    from torchsga.experiment.sweep import setting_folders
+
+    config = Config.for_env("CartPole-v1", sweep="sga.lr=0.1234561,0.1234562", logdir=str(tmp_path), run_name="g",
+                            **TINY)
+    result = run_sweep(config)
+    assert [r.run_dir.name for r in result.results] == ["sga.lr=0.1234561", "sga.lr=0.1234562"]
+    with open(result.files["sweep_csv"], newline="") as fh:
+        assert [float(row["sga.lr"]) for row in csv.DictReader(fh)] == [0.1234561, 0.1234562]  # read back exact
+    with pytest.raises(ConfigError, match=r"two settings would share the run folder 'sga\.lr=0\.5'"):
+        setting_folders([{"sga.lr": 0.5}, {"sga.lr": 0.5}])
+
+
+def test_a_shared_mode_sweep_takes_any_number_setting_of_the_learners_sections() -> None:
+    from torchsga.experiment.sweep import sweep_settings
+
+    config = Config.for_env("CartPole-v1", learner="stream_ac", sweep="stream_ac.lambda_=0.5,0.8", **TINY)
+    assert config.mode == "shared" and sweep_settings(config) == [{"stream_ac.lambda_": 0.5},
+                                                                  {"stream_ac.lambda_": 0.8}]
+    with pytest.raises(ConfigError, match=r"Invalid sweep setting stream_ac\.lambda_=1\.5"):  # still checked
+        Config.for_env("CartPole-v1", learner="stream_ac", sweep="stream_ac.lambda_=0.5,1.5", **TINY)
+    with pytest.raises(ConfigError, match=r"log\.log_interval is not a number setting of learner stream_ac's"):
+        Config.for_env("CartPole-v1", learner="stream_ac", sweep="log.log_interval=10,20", **TINY)
+    with pytest.raises(ConfigError, match=r"sga\.init_scale is not swept per agent for learner sga"):  # trials mode
+        Config.from_flat(env="aliased-cycle", sweep="sga.init_scale=0.01,0.02")

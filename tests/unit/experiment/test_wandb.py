@@ -230,3 +230,22 @@ def test_only_the_primary_process_tracks():
     tracker = WandbTracker()
     tracker.on_training_start(types.SimpleNamespace(primary=False))  # a rank other than 0: wandb not even imported
     assert tracker.run is None
+
+
+class SetsAVariable(Callback):
+    """A user's callback that sets one variable and changes another during the run."""
+
+    def on_interval(self, runner, record):
+        if record["step"] == 200:
+            os.environ["TORCHSGA_TEST_SET_MID_RUN"] = "mine"
+            os.environ["TORCHSGA_TEST_CHANGED_MID_RUN"] = "after"
+
+
+def test_the_tracker_undoes_only_what_wandb_set_in_the_environment(monkeypatch):
+    fake_wandb(monkeypatch)
+    monkeypatch.delenv("TORCHSGA_TEST_SET_MID_RUN", raising=False)  # restored after the test
+    monkeypatch.setenv("TORCHSGA_TEST_CHANGED_MID_RUN", "before")
+    run(Config.from_flat(**SMALL, track=True), log=False, callbacks=[SetsAVariable()])
+    assert "WANDB_FAKE_SERVICE" not in os.environ  # wandb.init's own variable is gone
+    assert os.environ.get("TORCHSGA_TEST_SET_MID_RUN") == "mine"  # the user's are kept
+    assert os.environ.get("TORCHSGA_TEST_CHANGED_MID_RUN") == "after"

@@ -221,3 +221,20 @@ def test_same_seed_same_study(tmp_path) -> None:
     tune(Config.from_flat(**CRAWLER), ["lr=log:0.1:1"], storage=storage, **kw)
     resumed = tune(Config.from_flat(**CRAWLER), ["lr=log:0.1:1"], storage=storage, **{**kw, "trials": 4}).study.trials
     assert [t.params for t in resumed] == [t.params for t in fresh]
+
+
+def test_a_parameter_name_in_the_storage_that_was_not_searched_is_refused_naming_it(tmp_path) -> None:
+    base = Config.from_flat(**CRAWLER)
+    storage = optuna.storages.InMemoryStorage()
+    kw = dict(trials=1, seeds=1, sampler="random", pruner="none", storage=storage, out=tmp_path, log=False,
+              echo=lambda _: None)
+    first = tune(base, ["lr=log:0.1:1"], **kw)
+    (name,) = first.study.best_trial.params
+    # the storage is a database anyone may have written: a best trial with a name that was not searched
+    first.study.add_trial(optuna.trial.create_trial(
+        params={"no.such_setting": 0.5}, distributions={"no.such_setting": optuna.distributions.FloatDistribution(0, 1)},
+        value=first.study.best_value + 1e6))
+    with pytest.raises(ConfigError, match=rf"'no\.such_setting' \(expected one of the searched settings: "
+                                          rf"{name}\)"):
+        tune(base, ["lr=log:0.1:1"], **kw)
+    assert not (tmp_path / "best.toml").exists() or "no.such_setting" not in (tmp_path / "best.toml").read_text()

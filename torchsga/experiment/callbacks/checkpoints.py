@@ -23,11 +23,12 @@ class Checkpoints(Callback):
     KeyboardInterrupt stopped it (not after a second signal, nor after an error: the last
     checkpoint written while the run was good is kept).
 
-    Just before each checkpoint is written, the learner's policy
-    (:meth:`~torchsga.learners.Learner.policy_module`, of the reported trials) is written as
-    ``policy.pt`` in the run folder (:func:`torchsga.policies.artifacts.save_policy`, with
+    Just after each checkpoint is written, the learner's policy
+    (:meth:`~torchsga.learners.Learner.policy_module`, of the reported trials, taken just before
+    the checkpoint) is written as ``policy.pt`` in the run folder (:func:`torchsga.policies.artifacts.save_policy`, with
     :func:`policy_meta`), so a run folder's ``policy.pt`` is the policy of its ``checkpoint.pt``'s
-    step. On torchrun every rank takes part and rank 0 writes the file: in shared mode rank 0's
+    step (if writing the checkpoint fails, no policy file is written; if writing the policy file
+    fails, a warning says so and the previous ``policy.pt`` is kept). On torchrun every rank takes part and rank 0 writes the file: in shared mode rank 0's
     policy (the same on every rank); in trials mode every rank's block of trials, gathered to rank
     0 in the run's trial order. A learner without a policy module writes none (a warning says so)."""
 
@@ -35,9 +36,15 @@ class Checkpoints(Callback):
 
     def on_training_start(self, runner: Any) -> None:
         self._policy_ok = True
-        self.loop.before_checkpoint(lambda: self._write_policy(runner))
+        self._pending: tuple[nn.Module, dict[str, Any]] | None = None
+        # the policy is taken before the checkpoint (on torchrun a gather every rank joins, like the
+        # checkpoint's own) and written only once the checkpoint is on disk, so that policy.pt is
+        # never newer than checkpoint.pt
+        self.loop.before_checkpoint(lambda: self._take_policy(runner))
+        self.loop.after_checkpoint(lambda: self._write_policy(runner))
 
-    def _write_policy(self, runner: Any) -> None:
+    def _take_policy(self, runner: Any) -> None:
+        self._pending = None
         if not self._policy_ok or self.loop.run_dir is None:
             return
         try:
@@ -47,10 +54,18 @@ class Checkpoints(Callback):
             warnings.warn(f"torchsga: no {POLICY_FILE} for this run ({e})", stacklevel=2)
             return
         if runner.primary and policy is not None:
-            try:
-                save_policy(policy, self.loop.run_dir / POLICY_FILE, meta=policy_meta(self.loop.config, runner))
-            except ValueError as e:  # non-finite weights: the run's own checks say more; the last file stays
-                warnings.warn(f"torchsga: {POLICY_FILE} not written at step {runner.steps_done:,} ({e})", stacklevel=2)
+            self._pending = (policy, policy_meta(self.loop.config, runner))
+
+    def _write_policy(self, runner: Any) -> None:
+        pending, self._pending = self._pending, None
+        if pending is None or self.loop.run_dir is None:
+            return
+        policy, meta = pending
+        try:
+            save_policy(policy, self.loop.run_dir / POLICY_FILE, meta=meta)
+        except (ValueError, OSError) as e:  # non-finite weights or a full disk: the checkpoint is written
+            # and the last policy file stays (it is written atomically)
+            warnings.warn(f"torchsga: {POLICY_FILE} not written at step {meta['step']:,} ({e})", stacklevel=2)
 
     def step_interval(self, runner: Any) -> int:
         every = self.loop.config.log.checkpoint_interval

@@ -19,10 +19,12 @@ it found it: no W&B run open after the training ends (a run the caller had opene
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
 import signal
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -102,7 +104,8 @@ class WandbTracker(Callback):
         self.project, self.entity, self.init_kwargs = project, entity, init_kwargs
         self.run: Any = None
         self._owned = False  # whether this tracker opened the run (and so finishes it)
-        self._environ: dict[str, str] | None = None
+        # the variables W&B set: each one's value before (None: unset) and the value W&B gave it
+        self._set_by_wandb: dict[str, tuple[str | None, str | None]] = {}
 
     def on_training_start(self, runner: Any) -> None:
         if not runner.primary:
@@ -125,9 +128,10 @@ class WandbTracker(Callback):
             if earlier is not None:  # a resumed run goes on in the W&B run of its first part
                 kwargs.update(id=earlier, resume="allow")
         kwargs.update(self.init_kwargs)
-        self._environ = dict(os.environ)
+        self._set_by_wandb = {}
         try:
-            self.run, self._owned = wandb.init(**kwargs), True
+            with self._noting_environ():
+                self.run, self._owned = wandb.init(**kwargs), True
         except wandb.errors.Error as e:  # not logged in, no network, a bad project or entity
             self._restore_environ()
             raise WandbError(f"--track: W&B could not start a run ({type(e).__name__}: {e}); log in with 'wandb "
@@ -151,7 +155,8 @@ class WandbTracker(Callback):
             run, self.run = self.run, None
             if self._owned:
                 try:
-                    run.finish(exit_code=self._exit_code(result))
+                    with self._noting_environ():
+                        run.finish(exit_code=self._exit_code(result))
                 finally:
                     self._restore_environ()
 
@@ -186,13 +191,28 @@ class WandbTracker(Callback):
             return 0
         return 128 + (self.loop.signum or signal.SIGINT) if self.loop.interrupted else 1
 
+    @contextlib.contextmanager
+    def _noting_environ(self) -> Iterator[None]:
+        """Note the environment variables that the W&B call inside sets or removes (and nothing
+        else: a variable the user or a callback sets during the run is theirs)."""
+        before = dict(os.environ)
+        try:
+            yield
+        finally:
+            after = dict(os.environ)
+            for key in before.keys() | after.keys():
+                if before.get(key) != after.get(key):
+                    first = self._set_by_wandb.get(key, (before.get(key), None))[0]
+                    self._set_by_wandb[key] = (first, after.get(key))
+
     def _restore_environ(self) -> None:
-        """The environment variables as they were before ``wandb.init`` (which sets some of its own)."""
-        before, self._environ = self._environ, None
-        if before is None:
-            return
-        for key in [k for k in os.environ if k not in before]:
-            del os.environ[key]
-        for key, value in before.items():
-            if os.environ.get(key) != value:
-                os.environ[key] = value
+        """Undo what W&B did to the environment variables (``wandb.init`` sets some of its own):
+        each one W&B set goes back to its value before, unless something else changed it since."""
+        changed, self._set_by_wandb = self._set_by_wandb, {}
+        for key, (before, set_to) in changed.items():
+            if os.environ.get(key) != set_to:
+                continue  # changed again since W&B set it: not W&B's to undo
+            if before is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = before

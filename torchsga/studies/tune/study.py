@@ -307,15 +307,20 @@ def tune(config: Config, search: Sequence[str], *, trials: int = 20, seeds: int 
             raise
         study.tell(trial, value)
         echo(f"trial {trial.number}: {_params(trial.params)}: {value:.4g}")
-    return TuneResult(study, _write_results(study, config, out, echo), ran)
+    return TuneResult(study, _write_results(study, config, out, echo, [d.name for d in space]), ran)
 
 
 def _params(params: dict[str, Any]) -> str:
     return " ".join(f"{k}={_shown(v)}" for k, v in params.items())
 
 
-def _setting_value(name: str, value: Any) -> Any:
-    """An Optuna parameter as the setting's value (an integer setting's float, if any, made int)."""
+def _setting_value(name: str, value: Any, searched: Sequence[str]) -> Any:
+    """An Optuna parameter as the setting's value (an integer setting's float, if any, made int).
+    ``name`` comes from the study's storage (a database anyone may have written): it must be one of
+    the ``searched`` settings."""
+    if name not in searched:
+        raise ConfigError(f"Invalid parameter name in the study's storage: {name!r} (expected one of the searched "
+                          f"settings: {', '.join(searched)})")
     default = settings_table()[name].field.default
     return int(value) if isinstance(default, int) and not isinstance(default, bool) and float(value).is_integer() \
         else value
@@ -348,8 +353,9 @@ def toml_text(config: Config, header: Sequence[str] = ()) -> str:
     return "\n".join(lines).lstrip("\n") + "\n"
 
 
-def _write_results(study: Any, config: Config, out: Path, echo: Any) -> dict[str, Path]:
-    """``best.toml`` and ``trials.csv``, written by one process at a time (the out folder's lock)."""
+def _write_results(study: Any, config: Config, out: Path, echo: Any, searched: Sequence[str]) -> dict[str, Path]:
+    """``best.toml`` and ``trials.csv``, written by one process at a time (the out folder's lock);
+    ``searched``: the names of the searched settings (the only parameter names a trial may hold)."""
     lock = RunLock(out)
     for _ in range(200):
         try:
@@ -369,7 +375,7 @@ def _write_results(study: Any, config: Config, out: Path, echo: Any) -> dict[str
         complete = [t for t in trials if t.value is not None and t.state.name == "COMPLETE"]
         if complete:
             best = max(complete, key=lambda t: t.value)  # the first of equals, as study.best_trial
-            settings = {k: _setting_value(k, v) for k, v in best.params.items()}
+            settings = {k: _setting_value(k, v, searched) for k, v in best.params.items()}
             text = toml_text(config.replace(**settings), [
                 f"the best trial ({best.number}) of the Optuna study {study.study_name}: {best.value:.6g}, the mean "
                 f"final figure of {best.user_attrs.get('seeds', '?')} seeds",
