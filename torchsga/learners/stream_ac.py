@@ -369,8 +369,8 @@ class StreamACLearner(Learner):
         with torch.no_grad():
             policy.mlp.load_state_dict(mlp.state_dict())
             if self.obs_norm:
-                policy.obs_mean.copy_(self.obs_stats.mean)
-                policy.obs_var.copy_(self.obs_stats.var)
+                policy.normalizer.mean.copy_(self.obs_stats.mean)
+                policy.normalizer.var.copy_(self.obs_stats.var)
         return policy
 
     def state_dict(self) -> dict[str, Any]:

@@ -12,8 +12,10 @@ gives back.
 symbol           shape                                        meaning
 ===============  ===========================================  ======================================
 ``obs``          ``[*B, in_features]``                        raw observation(s), as the env gives them
-``obs_mean``     ``[in_features]`` (float64)                  the running mean when the policy was taken
-``obs_var``      ``[in_features]`` (float64)                  the running (sample) variance then
+``mean``         ``[in_features]`` (float64)                  ``normalizer.mean``: the running mean when
+                                                             the policy was taken
+``var``          ``[in_features]`` (float64)                  ``normalizer.var``: the running (sample)
+                                                             variance then
 ``action``       ``[*B]`` / ``[*B, action_dim]``              an index (categorical) / real-valued (Gaussian)
 ===============  ===========================================  ======================================
 """
@@ -33,7 +35,7 @@ from torchsga.checks import check_bool, check_float, check_positive_int
 from torchsga.policies._layers import AgentLinear
 from torchsga.policies.artifacts import register_policy
 
-__all__ = ["StreamMLP", "StreamPolicy", "sparse_init_", "standardize", "stream_distribution"]
+__all__ = ["StreamMLP", "StreamPolicy", "FrozenStandardize", "sparse_init_", "standardize", "stream_distribution"]
 
 #: the epsilon under the square root of the observation normalization (as in the stream-x code)
 NORM_EPS = 1e-8
@@ -148,6 +150,20 @@ class StreamMLP(nn.Module):
 
 
 
+class FrozenStandardize(nn.Module):
+    """:func:`standardize` by fixed statistics: the buffers ``mean`` and ``var`` ``[features]``
+    (float64; zeros and ones at construction)."""
+
+    def __init__(self, features: int, *, device: torch.device | str | None = None) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(check_positive_int(features, "features"), dtype=torch.float64,
+                                                 device=device))
+        self.register_buffer("var", torch.ones(features, dtype=torch.float64, device=device))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return standardize(x, self.mean, self.var)
+
+
 class StreamPolicy(nn.Module):
     r"""A stream-x actor as a standalone policy: raw observations, normalized by frozen statistics
     (where ``obs_norm``), into a :class:`StreamMLP`, whose output gives the distribution
@@ -161,8 +177,10 @@ class StreamPolicy(nn.Module):
         num_actions: the number of discrete actions, or ``None`` with ``action_dim``.
         action_dim: the length of a continuous action, or ``None`` with ``num_actions``.
         layer_norm: a layer norm without affine after each hidden layer.
-        obs_norm: whether observations are normalized; the buffers ``obs_mean`` and ``obs_var``
-            (float64, zeros and ones at construction) hold the statistics.
+        obs_norm: whether observations are normalized, by :attr:`normalizer` (a
+            :class:`FrozenStandardize`, ``None`` without ``obs_norm``), whose buffers ``mean`` and
+            ``var`` (float64) hold the statistics; they come after the network's weights in the
+            ``state_dict``, whose first entry is thus of the network's dtype.
         generator: draws the initial weights (a policy is usually loaded, overwriting them); a
             fresh ``torch.Generator`` (never the global RNG) when ``None``.
         device, dtype: of the network (the statistics are float64).
@@ -190,9 +208,7 @@ class StreamPolicy(nn.Module):
         out = 2 * self.action_dim if self.continuous else self.num_actions
         self.mlp = StreamMLP(self.in_features, hidden, out, layer_norm=check_bool(layer_norm, "layer_norm"),
                              generator=generator, device=device, dtype=dtype)
-        if self.obs_norm:
-            self.register_buffer("obs_mean", torch.zeros(self.in_features, dtype=torch.float64, device=device))
-            self.register_buffer("obs_var", torch.ones(self.in_features, dtype=torch.float64, device=device))
+        self.normalizer = FrozenStandardize(self.in_features, device=device) if self.obs_norm else None
         self._settings = {"in_features": self.in_features, "hidden_sizes": hidden, "num_actions": self.num_actions,
                           "action_dim": self.action_dim, "layer_norm": self.mlp.layer_norm, "obs_norm": self.obs_norm}
 
@@ -204,9 +220,9 @@ class StreamPolicy(nn.Module):
     def check_state_dict(state_dict: dict[str, Tensor]) -> str | None:
         """What is wrong with a loaded ``state_dict`` beyond its keys, shapes and finiteness (a
         negative variance), or ``None``."""
-        var = state_dict.get("obs_var")
+        var = state_dict.get("normalizer.var")
         if var is not None and bool((var < 0).any()):
-            return "obs_var is negative somewhere (expected variances >= 0)"
+            return "normalizer.var is negative somewhere (expected variances >= 0)"
         return None
 
     def output(self, obs: Tensor) -> Tensor:
@@ -216,7 +232,7 @@ class StreamPolicy(nn.Module):
             raise ValueError(f"Invalid obs shape {tuple(obs.shape)}: expected [*B, {self.in_features}] (the last "
                              f"dimension in_features={self.in_features})")
         x = obs.to(self.mlp.layers[0].weight.dtype)
-        x = standardize(x, self.obs_mean, self.obs_var) if self.obs_norm else x
+        x = self.normalizer(x) if self.normalizer is not None else x
         if x.ndim == 2:
             return self.mlp(x)
         return self.mlp(x.reshape(-1, self.in_features)).reshape(*x.shape[:-1], -1)

@@ -222,8 +222,8 @@ def test_a_stream_ac_run_writes_its_actor_with_the_frozen_observation_normalizat
     assert type(loaded) is StreamPolicy and info["learner"] == "stream_ac" and info["mode"] == "shared"
     assert loaded.export_settings()["hidden_sizes"] == (8, 6) and loaded.continuous == (env == "Pendulum-v1")
     # the statistics are the learner's, not the constructor's zeros and ones
-    assert torch.equal(loaded.obs_mean, learner.obs_stats.mean) and torch.equal(loaded.obs_var, learner.obs_stats.var)
-    assert not torch.equal(loaded.obs_mean, torch.zeros_like(loaded.obs_mean))
+    assert torch.equal(loaded.normalizer.mean, learner.obs_stats.mean) and torch.equal(loaded.normalizer.var, learner.obs_stats.var)
+    assert not torch.equal(loaded.normalizer.mean, torch.zeros_like(loaded.normalizer.mean))
     obs = (_obs(result, 5) * 3 + 1).to(learner.dtype)  # raw observations, away from the statistics' mean
     expected = learner.actor(learner._normalized(obs))  # the distribution the learner samples from
     draws = _same_actions(loaded, lambda o: expected, obs)
@@ -239,8 +239,8 @@ def test_a_stream_policy_file_with_a_negative_variance_is_refused(tmp_path):
     from torchsga.policies.stream import StreamPolicy
 
     path = save_policy(StreamPolicy(3, (4,), num_actions=2), tmp_path / "policy.pt")
-    _tamper(path, lambda d: d["state_dict"]["obs_var"].fill_(-1.0))
-    with pytest.raises(PolicyFileError, match=r"Invalid state_dict for StreamPolicy: obs_var is negative"):
+    _tamper(path, lambda d: d["state_dict"]["normalizer.var"].fill_(-1.0))
+    with pytest.raises(PolicyFileError, match=r"Invalid state_dict for StreamPolicy: normalizer.var is negative"):
         load_policy(path)
     _tamper(path, lambda d: d["settings"].update(action_dim=2))
     with pytest.raises(PolicyFileError, match=r"Invalid settings value for StreamPolicy: Invalid num_actions/action_dim"):

@@ -31,8 +31,8 @@ def _stream(policy):
     """A stream-x policy whose frozen observation statistics are not the identity's."""
     d = policy.in_features
     with torch.no_grad():
-        policy.obs_mean.copy_(torch.linspace(-1, 1, d, dtype=torch.float64))
-        policy.obs_var.copy_(torch.linspace(0.5, 4, d, dtype=torch.float64))
+        policy.normalizer.mean.copy_(torch.linspace(-1, 1, d, dtype=torch.float64))
+        policy.normalizer.var.copy_(torch.linspace(0.5, 4, d, dtype=torch.float64))
     return policy
 
 
