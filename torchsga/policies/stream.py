@@ -8,16 +8,14 @@ network with the observation normalization it was trained behind, its statistics
 run of ``stream_ac`` writes as ``policy.pt`` and :func:`~torchsga.policies.artifacts.load_policy`
 gives back.
 
-===============  ===========================================  ======================================
-symbol           shape                                        meaning
-===============  ===========================================  ======================================
-``obs``          ``[*B, in_features]``                        raw observation(s), as the env gives them
-``mean``         ``[in_features]`` (float64)                  ``normalizer.mean``: the running mean when
-                                                             the policy was taken
-``var``          ``[in_features]`` (float64)                  ``normalizer.var``: the running (sample)
-                                                             variance then
-``action``       ``[*B]`` / ``[*B, action_dim]``              an index (categorical) / real-valued (Gaussian)
-===============  ===========================================  ======================================
+=====================  ===============================  ===========================================
+symbol                 shape                            meaning
+=====================  ===============================  ===========================================
+``obs``                ``[*B, in_features]``            raw observation(s), as the env gives them
+``normalizer.mean``    ``[in_features]`` (float64)      the running mean when the policy was taken
+``normalizer.var``     ``[in_features]`` (float64)      the running (sample) variance then
+``action``             ``[*B]`` / ``[*B, action_dim]``  an index (categorical) / real (Gaussian)
+=====================  ===============================  ===========================================
 """
 
 from __future__ import annotations
