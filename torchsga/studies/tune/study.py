@@ -157,10 +157,12 @@ class TuneResult:
         except ValueError:
             return f"study {self.study.study_name}: {len(states)} trials ({done}), none complete"
         params = _params(best.params)
-        ci = best.user_attrs.get("ci95", math.nan)
+        ci, seeds = best.user_attrs.get("ci95", math.nan), best.user_attrs.get("seeds")
+        # one seed has no interval: its figure alone
+        figure = (f"{best.value:.3f} (one seed)" if seeds == 1 or not math.isfinite(ci)
+                  else f"{best.value:.3f} +- {ci:.3f} (mean of {seeds} seeds, 95% CI)")
         return (f"study {self.study.study_name}: {len(states)} trials ({done}; {self.ran} run by this process): best "
-                f"trial {best.number}: {params}: {best.value:.3f} +- {ci:.3f} (mean of {best.user_attrs.get('seeds')} "
-                f"seeds, 95% CI) | {', '.join(str(p) for p in self.files.values())}")
+                f"trial {best.number}: {params}: {figure} | {', '.join(str(p) for p in self.files.values())}")
 
 
 def _sampler(optuna: Any, name: str, seed: int) -> Any:
