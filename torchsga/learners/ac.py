@@ -15,7 +15,7 @@ from torchsga._primitives import DrawSource, TrialStreams
 from torchsga.checks import check_positive_int
 from torchsga.learners.base import Learner, check_draws, check_obs, episode_ends, make_streams
 from torchsga.learners.registry import BuildContext, number_range, register_learner, setting
-from torchsga.learners.sga import SGALearner, _per_trial_norm
+from torchsga.learners.sga import SGALearner, _per_trial_norm, detached_copy
 from torchsga.optim import TDLambda
 from torchsga.policies import AgentLinear, BernoulliPolicy, CategoricalPolicy, GaussianPolicy, sample
 
@@ -185,6 +185,11 @@ class ACLearner(Learner):
         out.update({f"critic.{name}": p.detach() for name, p in self.critic.named_parameters()})
         return out
 
+    def policy_module(self) -> nn.Module:
+        """A copy of the actor :attr:`policy` (``n_agents=K``), without gradients; the critic is not
+        part of the policy."""
+        return detached_copy(self.policy)
+
     def state_dict(self) -> dict[str, Any]:
         return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(),
                 "actor_optimizer": self.actor_optimizer.state_dict(),
@@ -246,7 +251,12 @@ def _build(config: Any, env: Any, ctx: BuildContext) -> ACLearner:
 
 def _memory(config: Any, obs_dim: int, num_actions: int | None, action_dim: int | None) -> int:
     """Per trial: each actor weight's value, gradient and trace, each critic weight's value and trace."""
-    outputs = max(1, num_actions.bit_length() - 1) if num_actions is not None else action_dim
+    if num_actions is None:
+        outputs = action_dim  # the Gaussian's mean (its log standard deviations are a few numbers more)
+    elif num_actions >= 2 and num_actions & (num_actions - 1) == 0:
+        outputs = num_actions.bit_length() - 1  # the paper's Bernoulli units, log2(A) of them
+    else:
+        outputs = num_actions  # a categorical policy's logits
     itemsize = 8 if config.run.dtype == "float64" else 4
     return (3 * obs_dim * outputs + 2 * obs_dim) * itemsize
 

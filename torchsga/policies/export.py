@@ -8,6 +8,8 @@ policy                      outputs                              shape (one agen
 ``CategoricalPolicy``       ``logits`` (normalized: log-probs)   ``[B, num_actions]`` / ``[K, B, num_actions]``
 ``BernoulliPolicy``         ``logits`` of each bit               ``[B, n_outputs]`` / ``[K, B, n_outputs]``
 ``GaussianPolicy``          ``mean``, ``log_std``                ``[B, action_dim]`` each / ``[K, B, ...]``
+``StreamPolicy``            ``logits`` (normalized), or          ``[B, num_actions]``, or
+                            ``mean``, ``log_std``                ``[B, action_dim]`` each
 ==========================  ===================================  ==========================================
 
 with the batch axis ``B`` dynamic (the example's size is not baked in): exactly what the
@@ -21,7 +23,9 @@ from __future__ import annotations
 import logging
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -39,15 +43,23 @@ class DistributionParameters(nn.Module):
 
     def __init__(self, policy: nn.Module) -> None:
         super().__init__()
-        if not isinstance(policy, (BernoulliPolicy, CategoricalPolicy, GaussianPolicy)):
+        # another policy class says what its distribution holds: distribution_parameters(obs) and
+        # distribution_parameter_names (e.g. torchsga.policies.stream.StreamPolicy)
+        self.own = callable(getattr(policy, "distribution_parameters", None)) and hasattr(
+            policy, "distribution_parameter_names")
+        if not (self.own or isinstance(policy, (BernoulliPolicy, CategoricalPolicy, GaussianPolicy))):
             raise TypeError(f"Invalid policy: a {type(policy).__name__} (expected a BernoulliPolicy, CategoricalPolicy "
-                            "or GaussianPolicy: their parameters are known)")
+                            "or GaussianPolicy, whose parameters are known, or a policy with distribution_parameters("
+                            "obs) and distribution_parameter_names, such as StreamPolicy)")
         self.policy = policy
         self.gaussian = isinstance(policy, GaussianPolicy)
-        self.output_names = ("mean", "log_std") if self.gaussian else ("logits",)
+        self.output_names = (tuple(policy.distribution_parameter_names) if self.own
+                             else ("mean", "log_std") if self.gaussian else ("logits",))
 
     def forward(self, obs: Tensor) -> tuple[Tensor, ...]:
         p = self.policy
+        if self.own:
+            return tuple(p.distribution_parameters(obs))
         if isinstance(p, BernoulliPolicy):
             return (p.logits(obs),)
         z = p.net(obs)
@@ -101,11 +113,29 @@ def export_onnx(policy: nn.Module, path: str | os.PathLike[str], example_obs: Te
         with torch.no_grad(), warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=FutureWarning, message=".*LeafSpec")
             program = torch.onnx.export(graph, (example_obs,), dynamo=True, input_names=["obs"],
-                                        output_names=list(graph.output_names), dynamic_shapes={"obs": dims},
-                                        verbose=False)
+                                        dynamic_shapes={"obs": dims}, verbose=False)
     finally:
         registration.setLevel(level)
+    _name_outputs(program.model.graph, graph.output_names)
     return write_bytes(path, program.model_proto.SerializeToString())
+
+
+def _name_outputs(graph: Any, names: Sequence[str]) -> None:
+    """Give the ONNX ``graph``'s outputs ``names``. The exporter names inner values after their ops
+    (a layer norm's ``mean``): one that holds an output's name is renamed first, as torch's own
+    ``output_names`` would leave two values of that name (an invalid model)."""
+    outputs = {id(v) for v in graph.outputs}
+    values = [*graph.inputs, *graph.initializers.values(), *(v for node in graph.all_nodes() for v in node.outputs)]
+    taken = {v.name for v in values} | set(names)
+    for v in values:
+        if v.name in names and id(v) not in outputs:
+            i = 1
+            while f"{v.name}_{i}" in taken:
+                i += 1
+            v.name = f"{v.name}_{i}"
+            taken.add(v.name)
+    for v, name in zip(graph.outputs, names):
+        v.name = name
 
 
 def check_onnx(policy: nn.Module, path: str | os.PathLike[str], obs: Tensor) -> float:
