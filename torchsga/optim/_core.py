@@ -243,3 +243,22 @@ def ascend_all_(params: list[Tensor], directions: list[Tensor], lr: PerAgent, *,
     else:
         for p, d in zip(params, directions):
             add_scaled_(p, d, lr)
+
+
+def zero_traces_(traces: list[Tensor], mask: Any, lead: str = "[K]") -> None:
+    """Zero every trace (``mask`` None), or those rows of each trace (its first dimension: agents or
+    environments) where the 1-d bool ``mask`` is True, after checking ``mask`` against every trace."""
+    if mask is None:
+        for trace in traces:
+            trace.zero_()
+        return
+    if not isinstance(mask, Tensor) or mask.dtype != torch.bool or mask.ndim != 1:
+        got = f"a {mask.dtype} tensor of shape {tuple(mask.shape)}" if isinstance(mask, Tensor) else repr(mask)
+        raise TypeError(f"Invalid mask: expected None or a 1-d bool tensor of shape {lead}, got {got}")
+    for trace in traces:
+        if trace.ndim == 0 or trace.shape[0] != mask.shape[0]:
+            raise ValueError(f"Invalid mask of shape {tuple(mask.shape)}: a trace has shape {tuple(trace.shape)}, "
+                             f"whose first dimension is not {mask.shape[0]}")
+    for trace in traces:
+        trace.masked_fill_(agent_view(mask.to(trace.device), trace), 0)
+

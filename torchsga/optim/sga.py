@@ -13,8 +13,8 @@ from torch.optim.optimizer import _default_to_fused_or_foreach
 
 from torchsga._per_agent import PerAgent, check_agent_dim, check_per_agent, finite
 from torchsga.checks import InvalidTypeError, check_bool, is_real
-from torchsga.optim._core import (_SCRATCH_FROM, advantage, agent_view, ascend_along_, decay_and_fold_,
-                                  direction_factor, operand, running_advantage)
+from torchsga.optim._core import (_SCRATCH_FROM, advantage, ascend_along_, decay_and_fold_,
+                                  direction_factor, operand, running_advantage, zero_traces_)
 
 __all__ = ["SGAOptimizer", "sga", "NonFiniteRewardError", "NonFiniteWeightsError"]
 
@@ -437,23 +437,7 @@ class SGAOptimizer(Optimizer):
         """
         if _is_numpy_array(mask) and mask.dtype.kind == "b":
             mask = torch.tensor(mask)  # a copy on the host; moved to each trace's device below
-        if mask is not None:
-            if not isinstance(mask, Tensor) or mask.dtype != torch.bool or mask.ndim != 1:
-                got = f"a {mask.dtype} tensor of shape {tuple(mask.shape)}" if isinstance(mask, Tensor) else repr(mask)
-                raise TypeError(f"Invalid mask: expected None or a 1-d bool tensor of shape [K], got {got}")
-        traces = [s["trace"] for s in self.state.values() if "trace" in s]
-        if mask is None:
-            for trace in traces:
-                trace.zero_()
-            return
-        for trace in traces:
-            if trace.ndim == 0 or trace.shape[0] != mask.shape[0]:
-                raise ValueError(
-                    f"Invalid mask of shape {tuple(mask.shape)}: a trace has shape {tuple(trace.shape)}, "
-                    "whose first dimension is not the agent dimension K"
-                )
-        for trace in traces:
-            trace.masked_fill_(agent_view(mask.to(trace.device), trace), 0)
+        zero_traces_([s["trace"] for s in self.state.values() if "trace" in s], mask)
 
 
 def sga(

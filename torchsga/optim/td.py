@@ -13,7 +13,7 @@ from torch.optim import Optimizer
 
 from torchsga._per_agent import PerAgent, check_agent_dim, check_per_agent, finite, per_agent
 from torchsga.checks import check_bool, check_int, is_real
-from torchsga.optim._core import agent_view
+from torchsga.optim._core import agent_view, zero_traces_
 from torchsga.optim.sga import _check_params_iterable, _setting_key
 
 __all__ = ["TDLambda", "td_lambda"]
@@ -340,20 +340,7 @@ class TDLambda(Optimizer):
     def reset_traces(self, mask: Tensor | None = None) -> None:
         """Zero every trace, or those of the agents (environments) where the bool ``[K]`` (``[N]``)
         ``mask`` is True. The second moments of ``adaptive`` are kept."""
-        traces = [s["trace"] for s in self.state.values() if "trace" in s]
-        if mask is None:
-            for t in traces:
-                t.zero_()
-            return
-        if not isinstance(mask, Tensor) or mask.dtype != torch.bool or mask.ndim != 1:
-            got = f"a {mask.dtype} tensor of shape {tuple(mask.shape)}" if isinstance(mask, Tensor) else repr(mask)
-            raise TypeError(f"Invalid mask value: {got} (expected None or a 1-d bool tensor [K] or [N])")
-        for t in traces:
-            if t.ndim == 0 or t.shape[0] != mask.shape[0]:
-                raise ValueError(f"Invalid mask value: shape {tuple(mask.shape)} for a trace of shape "
-                                 f"{tuple(t.shape)}, whose first dimension is not {mask.shape[0]}")
-        for t in traces:
-            t.masked_fill_(agent_view(mask.to(t.device), t), 0)
+        zero_traces_([s["trace"] for s in self.state.values() if "trace" in s], mask, "[K] or [N]")
 
 
 def td_lambda(
