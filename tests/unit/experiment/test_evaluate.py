@@ -103,11 +103,10 @@ class _Probs:
 
 
 def test_deterministic_acts_greedily_and_sampling_follows_the_probabilities():
-    env = Crawler(2, seed=0)
     probs = torch.tensor([[0.1, 0.2, 0.6, 0.1], [0.7, 0.1, 0.1, 0.1]])
-    greedy = learner_actor(_Probs(probs), env, True, None)
+    greedy = learner_actor(_Probs(probs), True, None)
     assert greedy(torch.zeros(2, 16)).tolist() == [2, 0]
-    sampled = learner_actor(_Probs(probs.expand(2, 4)), env, False, TrialStreams(0, 2))
+    sampled = learner_actor(_Probs(probs.expand(2, 4)), False, TrialStreams(0, 2))
     draws = torch.stack([sampled(None) for _ in range(2_000)])
     share = (draws[:, 0] == 2).double().mean()
     assert abs(float(share) - 0.6) < 4 * (0.6 * 0.4 / 2_000) ** 0.5  # a 4-sigma band around 0.6
@@ -121,7 +120,7 @@ def test_deterministic_acts_greedily_and_sampling_follows_the_probabilities():
 
 def test_play_episodes_counts_episodes_per_row_and_cuts_them_at_the_horizon():
     env = Crawler(3, seed=0)
-    act = learner_actor(_Probs(torch.full((3, 4), 0.25)), env, False, TrialStreams(1, 3))
+    act = learner_actor(_Probs(torch.full((3, 4), 0.25)), False, TrialStreams(1, 3))
     result = play_episodes(env, act, 2, 7, seed=5, rows=2)
     assert result.returns.shape == (2, 2) and result.lengths.tolist() == [[7, 7], [7, 7]]
     assert bool(result.cut.all())
@@ -165,8 +164,8 @@ def test_the_greedy_action_is_one_rule_for_learners_and_policy_modules():
     """A tie is broken the same way by an evaluation (learner_actor) and a watch (policy_actor)."""
     probs = torch.tensor([[0.4, 0.4, 0.2], [0.1, 0.45, 0.45]])
     learner = _Probs(probs)
-    a = learner_actor(learner, None, True, None)(torch.zeros(2, 1))
+    a = learner_actor(learner, True, None)(torch.zeros(2, 1))
     b = policy_actor(learner.policy_module(), True, None)(torch.zeros(2, 1))
     assert a.tolist() == b.tolist() == [0, 1]
-    drawn = learner_actor(learner, None, False, TrialStreams(3, 2))(None)
+    drawn = learner_actor(learner, False, TrialStreams(3, 2))(None)
     assert torch.equal(drawn, choose_action(torch.distributions.Categorical(probs=probs), False, TrialStreams(3, 2)))

@@ -101,10 +101,10 @@ def learner_policy(learner: Any) -> Any:
                           "evaluate (it does not define Learner.policy_module): leave --eval-every at 0") from None
 
 
-def learner_actor(learner: Any, env: Any, deterministic: bool, source: Any) -> Actor:
+def learner_actor(learner: Any, deterministic: bool, source: Any) -> Actor:
     """Actions of a learner as it is now, without changing it: :func:`policy_actor` of its
     :meth:`~torchsga.learners.base.Learner.policy_module` (a detached copy, taken now), the policy a
-    run saves as ``policy.pt`` and a watch plays. ``env``: unused, kept for callers that pass it."""
+    run saves as ``policy.pt`` and a watch plays."""
     return policy_actor(learner_policy(learner), deterministic, source)
 
 
@@ -257,7 +257,7 @@ class Evaluate(Callback):
         streams = (TrialStreams(action_seed, indices=list(layout.indices), dtype=self.env.dtype, device=self.env.device)
                    if layout is not None else
                    TrialStreams(action_seed, self.env.num_envs, dtype=self.env.dtype, device=self.env.device))
-        act = learner_actor(runner.learner, self.env, self.deterministic, streams)
+        act = learner_actor(runner.learner, self.deterministic, streams)
         if runner.mode == "trials":
             result = play_episodes(self.env, act, self.episodes, self.steps, seed=env_seed, rows=runner.n)
         else:
