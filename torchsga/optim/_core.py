@@ -25,6 +25,7 @@ numbers ``lr[k]``, ``gamma[k]``, ``baseline[k]``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -261,4 +262,47 @@ def zero_traces_(traces: list[Tensor], mask: Any, lead: str = "[K]") -> None:
                              f"whose first dimension is not {mask.shape[0]}")
     for trace in traces:
         trace.masked_fill_(agent_view(mask.to(trace.device), trace), 0)
+
+
+def check_saved_groups(state_dict: Any, groups: list[dict[str, Any]], *, owner: str, article: str,
+                       required: tuple[str, ...], check_group: Callable[[int, dict[str, Any], dict[str, Any]], None],
+                       state_keys: frozenset[str], state_owner: str) -> dict[Any, tuple[int, ...]]:
+    """The checks of a trace optimizer's ``load_state_dict`` argument that every one of them makes,
+    before anything is loaded: an optimizer state (``state`` and ``param_groups``) with as many
+    groups as ``groups``, each holding the ``required`` settings, passing ``check_group(gi, saved,
+    mine)`` (its TypeError or ValueError reported as the group's) and listing as many parameters;
+    ``state`` a dict whose entries hold only ``state_keys``. ``owner`` names the optimizer class
+    (``article`` is "a" or "an"), ``state_owner`` the owner of ``state_keys`` in the messages. Returns
+    each saved parameter id's shape, that of the parameter it is loaded into."""
+    if not isinstance(state_dict, dict) or not {"state", "param_groups"} <= set(state_dict):
+        got = sorted(state_dict) if isinstance(state_dict, dict) else type(state_dict).__name__
+        raise ValueError(f"Invalid state_dict: expected an optimizer state with 'state' and 'param_groups', got {got}")
+    saved = state_dict["param_groups"]
+    if not isinstance(saved, list) or len(saved) != len(groups):
+        n = len(saved) if isinstance(saved, list) else type(saved).__name__
+        raise ValueError(f"Invalid state_dict: {n} parameter groups, this {owner} has {len(groups)}")
+    shapes = {}
+    for gi, (group, mine) in enumerate(zip(saved, groups)):
+        missing = [k for k in required if not isinstance(group, dict) or k not in group]
+        if missing:
+            keys = ", ".join(sorted(group)) if isinstance(group, dict) else type(group).__name__
+            raise ValueError(f"Invalid state_dict: parameter group {gi} has no {' or '.join(map(repr, missing))} "
+                             f"(its keys: {keys}): not the state of {article} {owner}")
+        try:
+            check_group(gi, group, mine)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"Invalid state_dict: parameter group {gi}: {e}") from None
+        ids = group.get("params", [])
+        if len(ids) != len(mine["params"]):
+            raise ValueError(f"Invalid state_dict: parameter group {gi} has {len(ids)} parameters, this {owner}'s "
+                             f"has {len(mine['params'])}")
+        shapes.update({pid: tuple(p.shape) for pid, p in zip(ids, mine["params"])})
+    if not isinstance(state_dict["state"], dict):
+        raise ValueError(f"Invalid state_dict: 'state' is a {type(state_dict['state']).__name__}, expected a dict")
+    for pid, state in state_dict["state"].items():
+        foreign = sorted(set(state) - state_keys) if isinstance(state, dict) else [type(state).__name__]
+        if foreign:
+            raise ValueError(f"Invalid state_dict: the state of parameter {pid} holds {', '.join(map(str, foreign))}, "
+                             f"not {state_owner}'s {', '.join(sorted(state_keys))}: the state of another optimizer")
+    return shapes
 

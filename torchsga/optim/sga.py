@@ -14,7 +14,8 @@ from torch.optim.optimizer import _default_to_fused_or_foreach
 from torchsga._per_agent import PerAgent, check_agent_dim, check_per_agent, finite
 from torchsga.checks import InvalidTypeError, check_bool, is_real
 from torchsga.optim._core import (_SCRATCH_FROM, advantage, ascend_along_, decay_and_fold_,
-                                  direction_factor, operand, running_advantage, zero_traces_)
+                                  check_saved_groups, direction_factor, operand, running_advantage,
+                                  zero_traces_)
 
 __all__ = ["SGAOptimizer", "sga", "NonFiniteRewardError", "NonFiniteWeightsError"]
 
@@ -603,45 +604,21 @@ def _check_unique(groups: list[dict[str, Any]], params: list[Any]) -> None:
 
 
 def _check_sga_state(state_dict: Any, groups: list[dict[str, Any]]) -> None:
-    if not isinstance(state_dict, dict) or not {"state", "param_groups"} <= set(state_dict):
-        got = sorted(state_dict) if isinstance(state_dict, dict) else type(state_dict).__name__
-        raise ValueError(f"Invalid state_dict: expected an optimizer state with 'state' and 'param_groups', got {got}")
-    saved = state_dict["param_groups"]
-    if not isinstance(saved, list) or len(saved) != len(groups):
-        n = len(saved) if isinstance(saved, list) else type(saved).__name__
-        raise ValueError(f"Invalid state_dict: {n} parameter groups, this SGAOptimizer has {len(groups)}")
-    shapes = {}
-    for gi, (group, mine) in enumerate(zip(saved, groups)):
-        missing = [k for k in ("lr", "gamma") if not isinstance(group, dict) or k not in group]
-        if missing:
-            keys = ", ".join(sorted(group)) if isinstance(group, dict) else type(group).__name__
-            raise ValueError(f"Invalid state_dict: parameter group {gi} has no {' or '.join(map(repr, missing))} "
-                             f"(its keys: {keys}): not the state of an SGAOptimizer")
-        try:
-            _check_hyperparameters(**{k: v for k, v in group.items() if k in _HYPERPARAMETERS})
-            for arg in ("lr", "gamma", "baseline"):  # [K] settings: K agents on every parameter's first dimension
-                value = group.get(arg)
-                for pi, p in enumerate(mine["params"] if isinstance(value, Tensor) else ()):
-                    check_agent_dim(arg, value.to(p.device), p, f"parameter {pi} of group {gi}")
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"Invalid state_dict: parameter group {gi}: {e}") from None
-        ids = group.get("params", [])
-        if len(ids) != len(mine["params"]):
-            raise ValueError(f"Invalid state_dict: parameter group {gi} has {len(ids)} parameters, this "
-                             f"SGAOptimizer's has {len(mine['params'])}")
-        shapes.update({pid: p.shape for pid, p in zip(ids, mine["params"])})
-    if not isinstance(state_dict["state"], dict):
-        raise ValueError(f"Invalid state_dict: 'state' is a {type(state_dict['state']).__name__}, expected a dict")
+    def check_group(gi: int, group: dict[str, Any], mine: dict[str, Any]) -> None:
+        _check_hyperparameters(**{k: v for k, v in group.items() if k in _HYPERPARAMETERS})
+        for arg in ("lr", "gamma", "baseline"):  # [K] settings: K agents on every parameter's first dimension
+            value = group.get(arg)
+            for pi, p in enumerate(mine["params"] if isinstance(value, Tensor) else ()):
+                check_agent_dim(arg, value.to(p.device), p, f"parameter {pi} of group {gi}")
+
+    shapes = check_saved_groups(state_dict, groups, owner="SGAOptimizer", article="an", required=("lr", "gamma"),
+                                check_group=check_group, state_keys=_STATE_KEYS, state_owner="SGA")
     for pid, state in state_dict["state"].items():
-        foreign = sorted(set(state) - _STATE_KEYS) if isinstance(state, dict) else [type(state).__name__]
-        if foreign:
-            raise ValueError(f"Invalid state_dict: the state of parameter {pid} holds {', '.join(map(str, foreign))}, "
-                             f"not SGA's {', '.join(sorted(_STATE_KEYS))}: the state of another optimizer")
         trace = state.get("trace")
-        if trace is not None and (not isinstance(trace, Tensor) or trace.shape != shapes.get(pid, trace.shape)):
+        if trace is not None and (not isinstance(trace, Tensor) or tuple(trace.shape) != shapes.get(pid, trace.shape)):
             got = tuple(trace.shape) if isinstance(trace, Tensor) else type(trace).__name__
             raise ValueError(f"Invalid state_dict: the trace of parameter {pid} has shape {got}, expected "
-                             f"{tuple(shapes[pid])} like the parameter")
+                             f"{shapes[pid]} like the parameter")
 
 
 def _check_hyperparameters(**kwargs: Any) -> dict[str, Any]:

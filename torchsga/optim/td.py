@@ -13,7 +13,7 @@ from torch.optim import Optimizer
 
 from torchsga._per_agent import PerAgent, check_agent_dim, check_per_agent, finite, per_agent
 from torchsga.checks import check_bool, check_int, is_real
-from torchsga.optim._core import agent_view, zero_traces_
+from torchsga.optim._core import agent_view, check_saved_groups, zero_traces_
 from torchsga.optim.sga import _check_params_iterable, _setting_key
 
 __all__ = ["TDLambda", "td_lambda"]
@@ -609,43 +609,19 @@ def _check_valid(valid: Any, num_envs: int | None) -> Tensor | None:
 
 
 def _check_td_state(state_dict: Any, groups: list[dict[str, Any]], num_envs: int | None) -> None:
-    if not isinstance(state_dict, dict) or not {"state", "param_groups"} <= set(state_dict):
-        got = sorted(state_dict) if isinstance(state_dict, dict) else type(state_dict).__name__
-        raise ValueError(f"Invalid state_dict: expected an optimizer state with 'state' and 'param_groups', got {got}")
-    saved = state_dict["param_groups"]
-    if not isinstance(saved, list) or len(saved) != len(groups):
-        n = len(saved) if isinstance(saved, list) else type(saved).__name__
-        raise ValueError(f"Invalid state_dict: {n} parameter groups, this TDLambda has {len(groups)}")
-    shapes = {}
-    for gi, (group, mine) in enumerate(zip(saved, groups)):
-        missing = [k for k in ("lr", "gamma", "lambda_") if not isinstance(group, dict) or k not in group]
-        if missing:
-            keys = ", ".join(sorted(group)) if isinstance(group, dict) else type(group).__name__
-            raise ValueError(f"Invalid state_dict: parameter group {gi} has no {' or '.join(map(repr, missing))} "
-                             f"(its keys: {keys}): not the state of a TDLambda")
-        try:
-            checked = _check_hyperparameters(**{k: v for k, v in group.items() if k in _DEFAULTS})
-            if num_envs is not None:
-                _refuse_per_agent(checked)
-            for arg in _PER_AGENT:
-                value = checked.get(arg)
-                for pi, p in enumerate(mine["params"] if isinstance(value, Tensor) else ()):
-                    check_agent_dim(arg, value.to(p.device), p, f"parameter {pi} of group {gi}")
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"Invalid state_dict: parameter group {gi}: {e}") from None
-        ids = group.get("params", [])
-        if len(ids) != len(mine["params"]):
-            raise ValueError(f"Invalid state_dict: parameter group {gi} has {len(ids)} parameters, this TDLambda's "
-                             f"has {len(mine['params'])}")
-        shapes.update({pid: tuple(p.shape) for pid, p in zip(ids, mine["params"])})
-    if not isinstance(state_dict["state"], dict):
-        raise ValueError(f"Invalid state_dict: 'state' is a {type(state_dict['state']).__name__}, expected a dict")
+    def check_group(gi: int, group: dict[str, Any], mine: dict[str, Any]) -> None:
+        checked = _check_hyperparameters(**{k: v for k, v in group.items() if k in _DEFAULTS})
+        if num_envs is not None:
+            _refuse_per_agent(checked)
+        for arg in _PER_AGENT:
+            value = checked.get(arg)
+            for pi, p in enumerate(mine["params"] if isinstance(value, Tensor) else ()):
+                check_agent_dim(arg, value.to(p.device), p, f"parameter {pi} of group {gi}")
+
+    shapes = check_saved_groups(state_dict, groups, owner="TDLambda", article="a", required=("lr", "gamma", "lambda_"),
+                                check_group=check_group, state_keys=_STATE_KEYS, state_owner="TDLambda")
     lead = () if num_envs is None else (num_envs,)
     for pid, state in state_dict["state"].items():
-        foreign = sorted(set(state) - _STATE_KEYS) if isinstance(state, dict) else [type(state).__name__]
-        if foreign:
-            raise ValueError(f"Invalid state_dict: the state of parameter {pid} holds {', '.join(map(str, foreign))}, "
-                             f"not TDLambda's {', '.join(sorted(_STATE_KEYS))}: the state of another optimizer")
         if pid not in shapes:
             raise ValueError(f"Invalid state_dict: state for parameter {pid!r}, which no parameter group lists")
         expected = {"trace": (*lead, *shapes[pid]), "second_moment": shapes[pid]}
