@@ -8,14 +8,13 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
-from torch.nn import functional as F
 
 from torchsga._per_agent import PerAgent, per_agent
 from torchsga._primitives import DrawSource, TrialStreams
 from torchsga.checks import check_positive_int
 from torchsga.learners.base import Learner, check_draws, check_obs, episode_ends, make_streams
 from torchsga.learners.registry import BuildContext, number_range, register_learner, setting
-from torchsga.learners.sga import SGALearner, _per_trial_norm, detached_copy
+from torchsga.learners.sga import SGALearner, _per_trial_norm, detached_copy, policy_metrics
 from torchsga.optim import TDLambda
 from torchsga.policies import AgentLinear, BernoulliPolicy, CategoricalPolicy, GaussianPolicy, sample
 
@@ -167,17 +166,9 @@ class ACLearner(Learner):
         return SGALearner.action_probs(self, obs)  # type: ignore[arg-type]  (reads self.policy only)
 
     def metrics(self, obs: Tensor) -> dict[str, Tensor]:
+        out = policy_metrics(self.policy, self.actor_optimizer, obs, self.n_trials)
         with torch.no_grad():
-            if type(self.policy) is BernoulliPolicy:
-                z = self.policy.logits(obs)
-                entropy = F.binary_cross_entropy_with_logits(z, torch.sigmoid(z), reduction="none").sum(-1)
-            else:
-                entropy = self.policy(obs).entropy()
-            actor = list(self.policy.parameters())
-            traces = [self.actor_optimizer.state[p].get("trace", torch.zeros_like(p)) for p in actor]
-            return {"entropy": entropy, "weight_norm": _per_trial_norm(actor, self.n_trials),
-                    "trace_norm": _per_trial_norm(traces, self.n_trials),
-                    "critic_norm": _per_trial_norm(list(self.critic.parameters()), self.n_trials),
+            return {**out, "critic_norm": _per_trial_norm(list(self.critic.parameters()), self.n_trials),
                     "value": self.values(obs)}
 
     def parameters_per_trial(self) -> dict[str, Tensor]:

@@ -110,18 +110,7 @@ class SGALearner(Learner):
             return (bits * p + (1 - bits) * (1 - p)).prod(-1)
 
     def metrics(self, obs: Tensor) -> dict[str, Tensor]:
-        with torch.no_grad():
-            if type(self.policy) is BernoulliPolicy:  # the distribution's own formula, without building it
-                z = self.policy.logits(obs)
-                entropy = F.binary_cross_entropy_with_logits(z, torch.sigmoid(z), reduction="none").sum(-1)
-            else:
-                entropy = self.policy(obs).entropy()
-            out = {"entropy": entropy}
-            params = list(self.policy.parameters())
-            out["weight_norm"] = _per_trial_norm(params, self.n_trials)
-            traces = [self.optimizer.state[p].get("trace", torch.zeros_like(p)) for p in params]
-            out["trace_norm"] = _per_trial_norm(traces, self.n_trials)
-        return out
+        return policy_metrics(self.policy, self.optimizer, obs, self.n_trials)
 
     def parameters_per_trial(self) -> dict[str, Tensor]:
         return {name: p.detach() for name, p in self.policy.named_parameters()}
@@ -168,6 +157,22 @@ class SGALearner(Learner):
 
 def _per_trial_norm(tensors: list[Tensor], n_trials: int) -> Tensor:
     return torch.sqrt(sum(t.reshape(n_trials, -1).pow(2).sum(-1) for t in tensors))
+
+
+def policy_metrics(policy: nn.Module, optimizer: torch.optim.Optimizer, obs: Tensor, n_trials: int
+                   ) -> dict[str, Tensor]:
+    """Per trial, ``[K]`` each: the entropy of a K-agent ``policy`` at ``obs``, the norm of its weights
+    and that of the traces ``optimizer`` keeps for them (``state[p]["trace"]``; zero before the first step)."""
+    with torch.no_grad():
+        if type(policy) is BernoulliPolicy:  # the distribution's own formula, without building it
+            z = policy.logits(obs)
+            entropy = F.binary_cross_entropy_with_logits(z, torch.sigmoid(z), reduction="none").sum(-1)
+        else:
+            entropy = policy(obs).entropy()
+        params = list(policy.parameters())
+        traces = [optimizer.state[p].get("trace", torch.zeros_like(p)) for p in params]
+        return {"entropy": entropy, "weight_norm": _per_trial_norm(params, n_trials),
+                "trace_norm": _per_trial_norm(traces, n_trials)}
 
 
 # ---- registration: the learner "sga" in trials mode (torchsga.learners.registry) --------------------------------
