@@ -14,7 +14,7 @@ from torch.optim import Optimizer
 from torchsga._per_agent import PerAgent, check_agent_dim, check_per_agent, finite, per_agent
 from torchsga.checks import check_bool, check_int, is_real
 from torchsga.optim._core import agent_view, check_saved_groups, zero_traces_
-from torchsga.optim.sga import _check_params_iterable, _setting_key
+from torchsga.optim.sga import _check_params_iterable, _is_numpy_array, _setting_key
 
 __all__ = ["TDLambda", "td_lambda"]
 
@@ -540,7 +540,7 @@ def _refuse_per_agent(settings: Mapping[str, Any]) -> None:
 def _check_delta(delta: Any, *, check_finite: bool) -> Delta:
     """The TD error as a float or a floating 0-d / 1-d tensor (NumPy scalars as numbers, arrays as
     tensors); checked finite on the host unless ``check_finite`` is False."""
-    if type(delta).__module__ == "numpy" and not is_real(delta) and hasattr(delta, "__array__"):
+    if _is_numpy_array(delta):
         delta = torch.as_tensor(delta)
     if isinstance(delta, Tensor):
         if delta.ndim > 1:
