@@ -35,7 +35,8 @@ SOURCES = {ROOT / "torchsga": "torchsga", ROOT / "envs": "torchsga.envs"}
 # ``torchsga`` itself (the package's __init__) is matched by its exact name only, so a new module left
 # out of this table is reported, not silently given a layer.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("torchsga._primitives", "torchsga._per_agent", "torchsga.stats", "torchsga.checks", "torchsga._atomic"),
+    ("torchsga._primitives", "torchsga._per_agent", "torchsga.stats", "torchsga.checks", "torchsga._atomic",
+     "torchsga._native"),
     ("torchsga", "torchsga.optim", "torchsga.policies", "torchsga.func", "torchsga.envs", "torchsga.plots",
      "torchsga.logging"),
     ("torchsga.learners",),
@@ -51,6 +52,7 @@ SIDEWAYS = frozenset({
     ("torchsga._per_agent", "torchsga._primitives"),
     ("torchsga._per_agent", "torchsga.checks"),
     ("torchsga._primitives", "torchsga.checks"),
+    ("torchsga._native", "torchsga._atomic"),
     ("torchsga.func", "torchsga.policies"),
     ("torchsga.logging", "torchsga.plots"),
 })

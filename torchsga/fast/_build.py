@@ -20,34 +20,22 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
-import os
 import platform
-import shutil
 import subprocess
-import sys
-import sysconfig
-import tempfile
-from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 from pathlib import Path
 
-
-def _module_at(name: str, path: Path):  # noqa: ANN202
-    """The Python file ``path`` loaded as a module named ``name``, outside any package."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-# the one atomic writer: setup.py loads this file by its path in pip's build environment, which has no
-# torch (so no ``import torchsga``); this file then loads torchsga/_atomic.py by its path too
+# the machinery shared with the optimizer's fused step (compiler, keys, atomic placement, the cache):
+# setup.py loads this file by its path in pip's build environment, which has no torch (so no
+# ``import torchsga``); this file then loads torchsga/_native.py by its path too
 if __package__:
-    from torchsga import _atomic
+    import torchsga._native as _native
 else:
-    _atomic = _module_at("_torchsga_atomic", Path(__file__).resolve().parents[1] / "_atomic.py")
+    import importlib.util as _util
+
+    _spec = _util.spec_from_file_location("_torchsga_native", Path(__file__).resolve().parents[1] / "_native.py")
+    _native = _util.module_from_spec(_spec)
+    _spec.loader.exec_module(_native)
 
 __all__ = ["load", "cache_dir", "compile_library", "build_key", "installed_library", "place"]
 
@@ -67,22 +55,12 @@ VARIANTS = {"f32": ["-DREAL=float", "-DREAL_BITS=32"], "f64": ["-DREAL=double", 
 BUILDS = [("", [], {"f32": 4, "f64": 2}, True), ("one", [], {"f32": 1, "f64": 1}, True)]
 X86_BUILDS = [("avx2", ["-mavx2"], {"f32": 8, "f64": 4}, False),
               ("avx512", ["-mavx512f", "-mavx512dq", "-mavx512vl", "-mavx512bw"], {"f32": 16, "f64": 8}, False)]
-X86 = ("x86_64", "amd64", "i386", "i686", "x86")
-
-
-def cache_dir() -> Path:
-    root = os.environ.get("TORCHSGA_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "torchsga")
-    return Path(root)
-
-
-def _compiler() -> str | None:
-    for cand in (os.environ.get("CC"), sysconfig.get_config_var("CC"), "cc", "gcc", "clang"):
-        if cand:
-            exe = shutil.which(cand.split()[0])
-            if exe:
-                return exe
-    return None
+X86 = _native.X86
+cache_dir = _native.cache_dir
+_compiler = _native.compiler
+place = _native.place
+_open = _native.open_library
+_key_of = _native.key_of
 
 
 def _builds() -> list[tuple[str, list[str], bool]]:
@@ -104,10 +82,6 @@ def build_key() -> str:
     return hashlib.sha256(SOURCE.read_bytes() + repr((BASE_FLAGS, VARIANTS, BUILDS, X86_BUILDS)).encode()).hexdigest()[:16]
 
 
-def _run(cmd: list[str]) -> None:
-    subprocess.run(cmd, check=True, capture_output=True, text=True)
-
-
 def compile_library(out: Path, cc: str | None = None) -> None:
     """Compile the kernel library to ``out`` (written atomically: a concurrent process never sees a
     half-written file). Raises ``RuntimeError`` with the compiler's message when it fails."""
@@ -123,84 +97,16 @@ def compile_library(out: Path, cc: str | None = None) -> None:
 
 def _compile(cc: str, out: Path) -> None:
     key = [f'-DTORCHSGA_BUILD_KEY="{build_key()}"']
-    with tempfile.TemporaryDirectory() as tmp:
-        jobs = [(Path(tmp) / f"{name}.o", [cc, *BASE_FLAGS, *key, *defs, "-c", str(SOURCE), "-o",
-                                           str(Path(tmp) / f"{name}.o")], required)
-                for name, defs, required in _builds()]
-
-        def compile_one(job: tuple[Path, list[str], bool]) -> str | None:
-            obj, cmd, required = job
-            try:
-                _run(cmd)
-            except subprocess.CalledProcessError:
-                if required:
-                    raise
-                return None  # a compiler without that instruction set: the engine takes a narrower kernel
-            return str(obj)
-
-        with ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1)) as pool:
-            objs = [o for o in pool.map(compile_one, jobs) if o is not None]
-        tmp_out = Path(tmp) / out.name
-        _run([cc, "-shared", "-pthread", *objs, "-o", str(tmp_out), "-lm"])
-        place(tmp_out, out)
-
-
-def place(src: Path, out: Path) -> None:
-    """Copy ``src`` to ``out`` with torchsga's atomic writer (a temporary file beside it, fsynced,
-    then a rename): a process that has loaded the old ``out``, or reads it meanwhile, never sees a
-    half-written file; the temporary file is removed if the copy fails."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(src, "rb") as fh:
-        _atomic.write_with(out, lambda dst: shutil.copyfileobj(fh, dst))
-
-
-def _open(path: Path) -> ctypes.CDLL:
-    return ctypes.CDLL(str(path))
-
-
-def _key_of(lib: ctypes.CDLL) -> str | None:
-    try:
-        fn = lib.torchsga_build_key
-    except AttributeError:
-        return None
-    fn.restype = ctypes.c_char_p
-    return fn().decode()
-
-
-def _install_folders() -> list[Path]:
-    """Where ``pip install`` put the library: this package (``pip install -e .``, or an installed
-    copy), and the installed distribution's copy of it, which a script run from a source checkout
-    after ``pip install .`` does not import (the checkout comes first on ``sys.path``)."""
-    from importlib.metadata import distributions
-
-    folders = [Path(__file__).parent]
-    for dist in distributions(name="torchsga"):  # every one on sys.path (a checkout's egg-info among them)
-        folder = Path(str(dist.locate_file("torchsga/fast")))
-        if folder.is_dir() and all(folder.resolve() != f.resolve() for f in folders):
-            folders.append(folder)
-    return folders
+    _native.link_objects(cc, [(name, [*BASE_FLAGS, *key, *defs, str(SOURCE)], required)
+                              for name, defs, required in _builds()], Path(out))
 
 
 def installed_library(folder: Path | None = None) -> tuple[ctypes.CDLL | None, str]:
-    """The library ``pip install`` built into ``folder`` (default: :func:`_install_folders`), if it
-    was built from this source with these flags: ``(library, "")``, else ``(None, why not)``."""
-    folders = _install_folders() if folder is None else [Path(folder)]
-    found = sorted(p for f in folders for p in f.glob(LIBRARY + "*") if p.suffix in (".so", ".dylib", ".pyd"))
-    if not found:
-        return None, f"no {LIBRARY} library built at install time in {' or '.join(map(str, folders))}"
-    reasons = []
-    for path in found:
-        try:
-            lib = _open(path)
-        except OSError as e:
-            reasons.append(f"{path.name} does not load ({e})")
-            continue
-        key = _key_of(lib)
-        if key == build_key():
-            return lib, ""
-        reasons.append(f"{path.name} was built from another source or flags (key {key}, expected {build_key()})")
-    return None, "; ".join(reasons)
+    """The library ``pip install`` built into ``folder`` (default: this package, and the installed
+    distribution's copy of it), if it was built from this source with these flags: ``(library, "")``,
+    else ``(None, why not)``."""
+    folders = _native.install_folders(Path(__file__).parent, "torchsga/fast") if folder is None else [Path(folder)]
+    return _native.installed_library(LIBRARY, build_key(), folders)
 
 
 @lru_cache(maxsize=1)
@@ -209,26 +115,9 @@ def load() -> ctypes.CDLL | None:
     compiled into :func:`cache_dir` (now, or by an earlier process), else ``None`` (the reason in
     :data:`load_error`). :data:`origin` says which: ``"installed"``, ``"cache"`` or ``"compiled"``."""
     global load_error, origin
-    lib, why = installed_library()
-    if lib is not None:
-        load_error, origin = None, "installed"
-        return lib
-    cc = _compiler()
-    if cc is None:
-        load_error = f"no C compiler found (set CC), and {why}"
-        return None
-    key = hashlib.sha256(repr((build_key(), cc, platform.machine(), sys.platform)).encode()).hexdigest()[:16]
-    path = cache_dir() / f"sga_crawler-{key}.so"
-    try:
-        origin = "cache"
-        if not path.exists():
-            compile_library(path, cc)
-            origin = "compiled"
-        lib = _open(path)
-    except (RuntimeError, OSError) as e:
-        load_error = str(e)[:600]
-        return None
-    load_error = None
+    lib, load_error, origin = _native.load_library(
+        installed_library, _compiler, lambda path, cc: compile_library(path, cc),
+        lambda cc: cache_dir() / f"sga_crawler-{_native.cache_key(build_key(), cc)}.so")
     return lib
 
 

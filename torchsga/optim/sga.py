@@ -13,6 +13,7 @@ from torch.optim.optimizer import _default_to_fused_or_foreach
 
 from torchsga._per_agent import PerAgent, check_agent_dim, check_per_agent, finite
 from torchsga.checks import InvalidTypeError, check_bool, is_real
+import torchsga.optim._fused as _fused
 from torchsga.optim._core import (_SCRATCH_FROM, advantage, ascend_along_, decay_and_fold_,
                                   check_saved_groups, direction_factor, operand, running_advantage,
                                   zero_traces_)
@@ -103,6 +104,18 @@ class SGAOptimizer(Optimizer):
             device, :func:`torch.optim.optimizer._default_to_fused_or_foreach`), else the
             per-tensor loop; ``True`` / ``False`` choose. Both give the same bits (each op is
             exact per element; tests/unit/optim/test_foreach.py compares them).
+        fused: the fused CPU step, as torch's ``Adam(fused=)``: one C call per group and one pass
+            per element (decay, subnormal flush, fold, ascent) where the per-tensor loop makes
+            five, with the same bits (tests/unit/optim/test_fused.py compares them over many
+            steps). ``None`` (default) takes it where it applies and ``foreach`` is ``None``: a
+            group of dense contiguous float32 or float64 CPU parameters (one dtype), number ``lr``
+            and ``gamma``, a number or ``"running"`` baseline, a number or 0-d CPU reward,
+            ``check_weights`` off, not under ``torch.compile`` or functorch, and a C library built
+            at install (or at first use) on a CPU with AVX2 and FMA whose torch kernels round as
+            it does (checked once on a probe); elsewhere the torch path runs. ``True`` raises a
+            ``ValueError`` naming what does not fit (at construction where that is known then,
+            else at the step, before anything changes); ``False`` never fuses. The fused step
+            runs on one thread.
 
     Rewards (the keyword-only ``reward`` of :meth:`step`):
         * a Python number or 0-d tensor: one agent, or one reward shared by all parameters;
@@ -173,13 +186,14 @@ class SGAOptimizer(Optimizer):
         check_weights: bool = False,
         flush_subnormals: bool = True,
         foreach: bool | None = None,
+        fused: bool | None = None,
     ) -> None:
         checked = _check_hyperparameters(lr=lr, gamma=gamma, baseline=baseline, allow_nonfinite=allow_nonfinite,
                                          check_weights=check_weights, flush_subnormals=flush_subnormals,
-                                         foreach=foreach)
+                                         foreach=foreach, fused=fused)
         lr, gamma, baseline = checked["lr"], checked["gamma"], checked["baseline"]
         allow_nonfinite, check_weights = checked["allow_nonfinite"], checked["check_weights"]
-        flush_subnormals, foreach = checked["flush_subnormals"], checked["foreach"]
+        flush_subnormals, foreach, fused = checked["flush_subnormals"], checked["foreach"], checked["fused"]
         _check_params_iterable(params, "params")
         params = list(params)
         if len(params) == 0:
@@ -188,14 +202,15 @@ class SGAOptimizer(Optimizer):
             if isinstance(group, dict):
                 group.update(_check_hyperparameters(**{k: v for k, v in group.items() if k in _HYPERPARAMETERS}))
         defaults = dict(lr=lr, gamma=gamma, baseline=baseline, allow_nonfinite=allow_nonfinite,
-                        check_weights=check_weights, flush_subnormals=flush_subnormals, foreach=foreach)
+                        check_weights=check_weights, flush_subnormals=flush_subnormals, foreach=foreach, fused=fused)
         self._init_runtime()
         super().__init__(params, defaults)
 
     def _init_runtime(self) -> None:
         """What the optimizer keeps between steps that is not state: the groups' checked settings
         (cache keys) and the flags of refused steps (a pending error, see :meth:`check_nonfinite`)."""
-        self._checked: dict[int, tuple[Any, Any, bool]] = {}  # group index -> (settings key, reward key, foreach)
+        # group index -> (settings key, reward key, foreach, constants, the fused plan or None)
+        self._checked: dict[int, tuple[Any, Any, bool, Any, Any]] = {}
         self._ok: dict[tuple[str, torch.device], Tensor] = {}  # ("reward" | "weights", device) -> 0-d bool
         self._unread = 0  # steps whose flags were updated on the device and not read since
         self._scratch: dict[Any, Tensor] = {}  # (device, dtype) -> a flat buffer the directions are formed in
@@ -209,6 +224,7 @@ class SGAOptimizer(Optimizer):
             group.setdefault("check_weights", False)
             group.setdefault("flush_subnormals", True)
             group.setdefault("foreach", None)
+            group.setdefault("fused", None)
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
         if isinstance(param_group, dict):
@@ -231,6 +247,16 @@ class SGAOptimizer(Optimizer):
                     tensor = p[1] if isinstance(p, tuple) and len(p) == 2 else p
                     if isinstance(tensor, Tensor):
                         check_agent_dim(arg, value, tensor, f"parameter {pi} of group {gi}")
+            merged = {k: param_group.get(k, self.defaults.get(k)) for k in _HYPERPARAMETERS}
+            if merged["fused"] is True:
+                _check_hyperparameters(fused=True, foreach=merged["foreach"])
+                tensors = [p[1] if isinstance(p, tuple) and len(p) == 2 else p for p in params]
+                why = _fused.refusal([t for t in tensors if isinstance(t, Tensor)], lr=merged["lr"],
+                                     gamma=merged["gamma"], baseline=merged["baseline"],
+                                     check_weights=merged["check_weights"], name=f"group {gi}")
+                if why is not None:
+                    raise ValueError(f"Invalid fused value: True, but {why}; pass fused=None to take the fused step "
+                                     "only where it applies")
         super().add_param_group(param_group)
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -334,26 +360,39 @@ class SGAOptimizer(Optimizer):
         plans = []
         state = self.state
         for gi, group in enumerate(self.param_groups):
-            foreach, constants = self._check_group(gi, group, reward, compiling)
+            foreach, constants, fused = self._check_group(gi, group, reward, compiling)
             params = group["params"]
             grads = [p.grad for p in params]
             for pi, g in enumerate(grads):
                 if g is not None and g.is_sparse:
                     raise RuntimeError(f"SGAOptimizer does not support sparse gradients (parameter {pi} of group {gi})")
-            plans.append((group, params, grads, [state[p] for p in params], foreach, constants))
+            states = [state[p] for p in params]
+            if fused is not None:  # this step's tensors into its C arrays (or, where one does not fit, the torch path)
+                why = fused.gather(params, grads, states)
+                if why is not None:
+                    if group["fused"]:
+                        raise ValueError(f"Invalid fused value: True, but in group {gi} {why}; pass fused=None to "
+                                         "take the fused step only where it applies")
+                    fused = None
+            plans.append((group, params, grads, states, foreach, constants, fused))
         ok = None
         if check_reward:  # a tensor reward: its verdict stays on the device (no host sync)
             ok = self._flag("reward", reward.device)
             ok.logical_and_(_all_finite(reward))
         guard = any(group["check_weights"] for group in self.param_groups)
         commits = []
-        for group, params, grads, states, foreach, constants in plans:
+        for group, params, grads, states, foreach, constants, fused in plans:
             traces = [s.get("trace") for s in states]
             if any(t is None for t in traces):
                 for i, (p, s) in enumerate(zip(params, states)):
                     if traces[i] is None:
                         traces[i] = s["trace"] = torch.zeros_like(p, memory_format=torch.preserve_format)
             running = isinstance(group["baseline"], str)  # "running"
+            if fused is not None:  # (never with the guard: check_weights refuses the fused step)
+                _fused_step(fused, params, traces, reward=reward, gamma=group["gamma"], baseline=group["baseline"],
+                            running_states=states if running else None,
+                            ok=None if ok is None or group["allow_nonfinite"] else ok, constants=constants)
+                continue
             if guard:  # the new weights, traces and means in copies; committed below if all are finite
                 saved = [t.clone() for t in traces]
                 means = [s["reward_mean"].clone() if running and "reward_mean" in s else None for s in states]
@@ -388,11 +427,12 @@ class SGAOptimizer(Optimizer):
                 if old_mean is not None:
                     state["reward_mean"].copy_(torch.where(keep.to(old_mean.device), state["reward_mean"], old_mean))
 
-    def _check_group(self, gi: int, group: dict[str, Any], reward: Reward, compiling: bool) -> tuple[bool, Any]:
+    def _check_group(self, gi: int, group: dict[str, Any], reward: Reward,
+                     compiling: bool) -> tuple[bool, Any, _fused.GroupPlan | None]:
         """Check group ``gi``'s settings when they changed since its last step (a scheduler, a
         write into ``param_groups``, a load), and the reward's fit to its parameters when the
-        reward's shape changed; returns whether the group runs the multi-tensor path, and its
-        constant operands (:func:`_group_constants`)."""
+        reward's shape changed; returns whether the group runs the multi-tensor path, its
+        constant operands (:func:`_group_constants`) and its fused plan (``None``: the torch path)."""
         params = group["params"]
         key = [_setting_key(group[k], compiling) for k in _HYPERPARAMETERS]
         key.append(len(params))
@@ -400,7 +440,7 @@ class SGAOptimizer(Optimizer):
         reward_key = (reward.shape, reward.device) if isinstance(reward, Tensor) else None
         cached = self._checked.get(gi)
         if cached is not None and cached[0] == key and cached[1] == reward_key:
-            return cached[2], cached[3]
+            return cached[2], cached[3], cached[4]
         if cached is None or cached[0] != key:
             if compiling:  # numbers only: tensors were checked entry by entry when they were set
                 _check_hyperparameters(**{k: group[k] for k in _HYPERPARAMETERS if not isinstance(group[k], Tensor)})
@@ -423,8 +463,31 @@ class SGAOptimizer(Optimizer):
         if foreach is None:
             foreach = _default_to_fused_or_foreach(params, differentiable=False, use_fused=False)[1]
         constants = None if compiling else _group_constants(group, params)
-        self._checked[gi] = (key, reward_key, foreach, constants)
-        return foreach, constants
+        plan = self._fused_plan(gi, group, reward, compiling)
+        self._checked[gi] = (key, reward_key, foreach, constants, plan)
+        return foreach, constants, plan
+
+    def _fused_plan(self, gi: int, group: dict[str, Any], reward: Reward, compiling: bool) -> _fused.GroupPlan | None:
+        """Group ``gi``'s fused step where it applies (``fused`` True, or None with ``foreach`` None),
+        else None; ``fused=True`` where it does not apply raises, naming why."""
+        if group["fused"] is False or (group["fused"] is None and group["foreach"] is not None):
+            return None
+        params = group["params"]
+        if compiling:
+            why = "the step runs under torch.compile"
+        elif isinstance(reward, Tensor) and (reward.ndim != 0 or reward.device.type != "cpu"):
+            why = (f"the reward is a {tuple(reward.shape)} tensor on {reward.device} (the fused step takes a number "
+                   "or a 0-d CPU tensor)")
+        else:
+            why = _fused.refusal(params, lr=group["lr"], gamma=group["gamma"], baseline=group["baseline"],
+                                 check_weights=group["check_weights"], name=f"group {gi}")
+        if why is None:
+            return _fused.GroupPlan(params, params[0].dtype, gamma=group["gamma"], lr=group["lr"],
+                                    flush=group["flush_subnormals"])
+        if group["fused"]:
+            raise ValueError(f"Invalid fused value: True, but {why}; pass fused=None to take the fused step only "
+                             "where it applies")
+        return None
 
     @torch.no_grad()
     def reset_traces(self, mask: Tensor | None = None) -> None:
@@ -539,23 +602,10 @@ def _step_tensors(params: list[Tensor], grads: list[Tensor | None], traces: list
         buckets = list(groups.values())
     for ps, gs, ts, i in buckets:  # i: the index of the bucket's first tensor
         p = ps[0]
-        if running_states is not None:
-            state = running_states[i]
-            r = torch.as_tensor(reward, dtype=p.dtype, device=p.device)
-            if ok is not None:
-                if "reward_mean" not in state:
-                    state["reward_mean"] = torch.zeros_like(r)
-                r = torch.where(ok.to(p.device), r, state["reward_mean"])  # a refused reward: advantage 0
-            adv: float | Tensor = running_advantage(state, r, p)
         ops = constants.get(p.dtype) if constants is not None else None
-        if running_states is None:
-            # a tensor reward meets a number baseline made an operand once: the same bits, fewer conversions
-            b = ops[1] if ops is not None and ops[1] is not None and isinstance(reward, Tensor) else baseline
-            adv = advantage(reward, b, p)
-        factor = direction_factor(adv, gamma, p.dtype, ops[2] if ops is not None else None)
-        if ok is not None and isinstance(factor, Tensor):
-            zero = _ZERO if factor.dtype == torch.float32 and factor.device.type == "cpu" else 0
-            factor = torch.where(ok.to(p.device), factor, zero)
+        factor = _direction_factor(p, reward, gamma=gamma, baseline=baseline,
+                                   running_state=running_states[i] if running_states is not None else None,
+                                   ok=ok, ops=ops)
         g = ops[0] if ops is not None and not foreach else gamma
         decay_and_fold_(ts, gs, gamma=g, flush_subnormals=flush_subnormals, foreach=foreach)
         buffer = None
@@ -566,6 +616,47 @@ def _step_tensors(params: list[Tensor], grads: list[Tensor | None], traces: list
                 if buffer is None or buffer.numel() < n:
                     buffer = scratch[(p.device, p.dtype)] = torch.empty(n, dtype=p.dtype, device=p.device)
         ascend_along_(ps, ts, factor, lr, foreach=foreach, scratch=buffer)
+
+
+def _direction_factor(p: Tensor, reward: Reward, *, gamma: PerAgent, baseline: PerAgent | str,
+                      running_state: dict[str, Any] | None, ok: Tensor | None, ops: Any) -> float | Tensor:
+    r"""The direction factor :math:`(1-\gamma)(r-b)` of the tensors of one bucket (``p`` its first)
+    in ``p``'s dtype, for both paths of the step: a number for a number reward and baseline, else a
+    tensor (0-d or ``[K]``). ``running_state``: the bucket's running mean (one parameter's state),
+    updated here; ``ok`` where ``False``: the factor is 0 and the running mean keeps its value;
+    ``ops``: the group's operands for ``p``'s dtype (:func:`_group_constants`) or None."""
+    if running_state is not None:
+        r = torch.as_tensor(reward, dtype=p.dtype, device=p.device)
+        if ok is not None:
+            if "reward_mean" not in running_state:
+                running_state["reward_mean"] = torch.zeros_like(r)
+            r = torch.where(ok.to(p.device), r, running_state["reward_mean"])  # a refused reward: advantage 0
+        adv: float | Tensor = running_advantage(running_state, r, p)
+    else:
+        # a tensor reward meets a number baseline made an operand once: the same bits, fewer conversions
+        b = ops[1] if ops is not None and ops[1] is not None and isinstance(reward, Tensor) else baseline
+        adv = advantage(reward, b, p)
+    factor = direction_factor(adv, gamma, p.dtype, ops[2] if ops is not None else None)
+    if ok is not None and isinstance(factor, Tensor):
+        zero = _ZERO if factor.dtype == torch.float32 and factor.device.type == "cpu" else 0
+        factor = torch.where(ok.to(p.device), factor, zero)
+    return factor
+
+
+def _fused_step(plan: _fused.GroupPlan, params: list[Tensor], traces: list[Tensor], *, reward: Reward,
+                gamma: float, baseline: float | str, running_states: Sequence[dict[str, Any]] | None,
+                ok: Tensor | None, constants: dict[torch.dtype, Any]) -> None:
+    """The step of one group on the fused path (after ``plan.gather``): the direction factors as the
+    torch path forms them (:func:`_direction_factor`, the same functions; a tensor factor read as a
+    number), then one C call for every tensor of the group."""
+    ops = constants[params[0].dtype]
+    if running_states is None:
+        factor = _direction_factor(params[0], reward, gamma=gamma, baseline=baseline, running_state=None, ok=ok,
+                                   ops=ops)
+        plan.run(factor.item() if isinstance(factor, Tensor) else factor, traces)
+    else:  # one running mean, and so one factor, per parameter
+        plan.run([_direction_factor(p, reward, gamma=gamma, baseline=baseline, running_state=state, ok=ok,
+                                    ops=ops).item() for p, state in zip(params, running_states)], traces)
 
 
 def _check_per_agent_fits(hyper: dict[str, Any], p: Tensor, name: str) -> None:
@@ -580,7 +671,8 @@ def _check_per_agent_fits(hyper: dict[str, Any], p: Tensor, name: str) -> None:
             check_agent_dim(arg, value, p, name)
 
 
-_HYPERPARAMETERS = ("lr", "gamma", "baseline", "allow_nonfinite", "check_weights", "flush_subnormals", "foreach")
+_HYPERPARAMETERS = ("lr", "gamma", "baseline", "allow_nonfinite", "check_weights", "flush_subnormals", "foreach",
+                    "fused")
 
 _ZERO = torch.zeros((), dtype=torch.float32)  # the factor of a refused step (a CPU scalar operand)
 
@@ -639,11 +731,15 @@ def _check_hyperparameters(**kwargs: Any) -> dict[str, Any]:
     for flag in ("allow_nonfinite", "check_weights", "flush_subnormals"):
         if flag in kwargs:
             out[flag] = check_bool(kwargs[flag], flag)
-    if "foreach" in kwargs and kwargs["foreach"] is not None:
-        try:
-            out["foreach"] = check_bool(kwargs["foreach"], "foreach")
-        except TypeError:
-            raise InvalidTypeError(f"Invalid foreach value: {kwargs['foreach']!r} (expected None, True or False)") from None
+    for flag in ("foreach", "fused"):
+        if kwargs.get(flag) is not None:
+            try:
+                out[flag] = check_bool(kwargs[flag], flag)
+            except TypeError:
+                raise InvalidTypeError(f"Invalid {flag} value: {kwargs[flag]!r} (expected None, True or False)") from None
+    if out.get("fused") is True and out.get("foreach") is True:
+        raise ValueError("Invalid fused value: True with foreach=True (fused and foreach cannot both be True: "
+                         "choose one path)")
     return out
 
 
