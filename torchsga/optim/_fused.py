@@ -41,6 +41,7 @@ __all__ = ["unavailable", "refusal", "GroupPlan"]
 #: dtype -> (its C type, the library's function)
 _TYPES = {torch.float32: (ctypes.c_float, "torchsga_sga_step_f32"), torch.float64: (ctypes.c_double, "torchsga_sga_step_f64")}
 _F32_MAX = torch.finfo(torch.float32).max
+_STRIDED = torch.strided
 
 
 @lru_cache(maxsize=1)
@@ -179,26 +180,28 @@ class GroupPlan:
 
     def gather(self, params: list[Tensor], grads: list[Tensor | None], states: list[dict[str, Any]]) -> str | None:
         """Take this step's tensors: their pointers into the arrays; the reason where one no longer fits
-        (a parameter or trace replaced by one of another size, dtype or layout, a gradient that is
-        not dense and contiguous). A trace not yet created is left to :meth:`run`."""
-        dtype, sizes = self.dtype, self.sizes
-        for i, (p, g, state) in enumerate(zip(params, grads, states)):
+        (a parameter or trace replaced by one of another size, dtype, device or layout, a gradient
+        that is not a dense contiguous CPU tensor of its parameter's size and dtype). A trace not
+        yet created is left to :meth:`run`."""
+        dtype, sizes, ptrs, elig, known = self.dtype, self.sizes, self.params, self.eligibilities, self.known
+        for i, p in enumerate(params):
             n = sizes[i]
-            if p.dtype is not dtype or p.numel() != n or not p.is_contiguous():
-                return f"parameter {i} changed dtype, size or layout since the group was checked"
-            self.params[i] = p.data_ptr()
+            if p.dtype is not dtype or not p.is_cpu or p.numel() != n or not p.is_contiguous():
+                return f"parameter {i} changed dtype, size, device or layout since the group was checked"
+            ptrs[i] = p.data_ptr()
+            g = grads[i]
             if g is None:
-                self.eligibilities[i] = None
+                elig[i] = None
+            elif g.layout is _STRIDED and g.dtype is dtype and g.is_cpu and g.numel() == n and g.is_contiguous():
+                elig[i] = g.data_ptr()
             else:
-                if g.layout != torch.strided or g.dtype is not dtype or g.numel() != n or not g.is_contiguous():
-                    return f"the grad of parameter {i} is not a dense contiguous {dtype} tensor of its size"
-                self.eligibilities[i] = g.data_ptr()
-            t = state.get("trace")
-            if t is not self.known[i] and t is not None:
-                if (t.layout != torch.strided or t.dtype is not dtype or t.numel() != n or not t.is_contiguous()
-                        or t.device.type != "cpu"):
-                    return f"the trace of parameter {i} is not a dense contiguous {dtype} tensor of its size"
-                self.known[i], self.traces[i] = t, t.data_ptr()
+                return f"the grad of parameter {i} is not a dense contiguous {dtype} CPU tensor of its size"
+            t = states[i].get("trace")
+            if t is not known[i] and t is not None:
+                if (t.layout is not _STRIDED or t.dtype is not dtype or not t.is_cpu or t.numel() != n
+                        or not t.is_contiguous()):
+                    return f"the trace of parameter {i} is not a dense contiguous {dtype} CPU tensor of its size"
+                known[i], self.traces[i] = t, t.data_ptr()
         self.parameters = params
         return None
 
@@ -219,5 +222,4 @@ class GroupPlan:
                      stride, self.lr, *self.flush)
         if rc != 0:
             raise RuntimeError(f"the fused SGA step failed (code {rc}): the CPU lacks AVX2 or FMA")
-        torch.autograd.graph.increment_version(self.parameters)
-        torch.autograd.graph.increment_version(self.known)
+        torch.autograd.graph.increment_version(self.parameters + self.known)  # as an in-place op would

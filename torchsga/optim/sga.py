@@ -3,6 +3,7 @@ r"""Stochastic gradient ascent with a discounted eligibility trace (Kimura et al
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
@@ -432,14 +433,24 @@ class SGAOptimizer(Optimizer):
         """Check group ``gi``'s settings when they changed since its last step (a scheduler, a
         write into ``param_groups``, a load), and the reward's fit to its parameters when the
         reward's shape changed; returns whether the group runs the multi-tensor path, its
-        constant operands (:func:`_group_constants`) and its fused plan (``None``: the torch path)."""
+        constant operands (:func:`_group_constants`) and its fused plan (``None``: the torch path).
+
+        Eagerly, a step whose settings are the very objects of the last check (and whose tensor
+        settings have the same version counters) skips building the key: numbers and strings do
+        not change in place, and a new object of an equal value is found equal by the key."""
         params = group["params"]
+        reward_key = (reward.shape, reward.device) if isinstance(reward, Tensor) else None
+        cached = self._checked.get(gi)
+        values = _SETTINGS(group)
+        if (cached is not None and not compiling and cached[1] == reward_key and all(map(operator.is_, values, cached[5]))
+                and len(params) == cached[7] and (not params or params[0].device == cached[8])
+                and all(v._version == version for v, version in cached[6])):
+            return cached[2], cached[3], cached[4]
         key = [_setting_key(group[k], compiling) for k in _HYPERPARAMETERS]
         key.append(len(params))
         key.append(params[0].device if params else None)
-        reward_key = (reward.shape, reward.device) if isinstance(reward, Tensor) else None
-        cached = self._checked.get(gi)
         if cached is not None and cached[0] == key and cached[1] == reward_key:
+            self._checked[gi] = (*cached[:5], values, _versions(values), *cached[7:])
             return cached[2], cached[3], cached[4]
         if cached is None or cached[0] != key:
             if compiling:  # numbers only: tensors were checked entry by entry when they were set
@@ -447,6 +458,7 @@ class SGAOptimizer(Optimizer):
             else:
                 group.update(_check_hyperparameters(**{k: group[k] for k in _HYPERPARAMETERS}))
                 key = [_setting_key(group[k], compiling) for k in _HYPERPARAMETERS] + key[len(_HYPERPARAMETERS):]
+                values = _SETTINGS(group)
             for pi, p in enumerate(params):
                 _check_per_agent_fits(group, p, f"parameter {pi} of group {gi}")
         for pi, p in enumerate(params):
@@ -463,21 +475,22 @@ class SGAOptimizer(Optimizer):
         if foreach is None:
             foreach = _default_to_fused_or_foreach(params, differentiable=False, use_fused=False)[1]
         constants = None if compiling else _group_constants(group, params)
-        plan = self._fused_plan(gi, group, reward, compiling)
-        self._checked[gi] = (key, reward_key, foreach, constants, plan)
-        return foreach, constants, plan
+        # the plan of these settings (kept while only the reward's shape changes), then its fit to this reward
+        plan = cached[9] if cached is not None and cached[0] == key else self._fused_plan(gi, group, compiling)
+        fits = plan if plan is None or _fused_takes(reward, gi, group["fused"]) else None
+        self._checked[gi] = (key, reward_key, foreach, constants, fits, values, _versions(values), len(params),
+                             params[0].device if params else None, plan)
+        return foreach, constants, fits
 
-    def _fused_plan(self, gi: int, group: dict[str, Any], reward: Reward, compiling: bool) -> _fused.GroupPlan | None:
-        """Group ``gi``'s fused step where it applies (``fused`` True, or None with ``foreach`` None),
-        else None; ``fused=True`` where it does not apply raises, naming why."""
+    def _fused_plan(self, gi: int, group: dict[str, Any], compiling: bool) -> _fused.GroupPlan | None:
+        """Group ``gi``'s fused step where its settings and parameters allow it and it is asked for
+        (``fused`` True, or None with ``foreach`` None), else None; ``fused=True`` where it does not
+        apply raises, naming why."""
         if group["fused"] is False or (group["fused"] is None and group["foreach"] is not None):
             return None
         params = group["params"]
         if compiling:
             why = "the step runs under torch.compile"
-        elif isinstance(reward, Tensor) and (reward.ndim != 0 or reward.device.type != "cpu"):
-            why = (f"the reward is a {tuple(reward.shape)} tensor on {reward.device} (the fused step takes a number "
-                   "or a 0-d CPU tensor)")
         else:
             why = _fused.refusal(params, lr=group["lr"], gamma=group["gamma"], baseline=group["baseline"],
                                  check_weights=group["check_weights"], name=f"group {gi}")
@@ -488,6 +501,7 @@ class SGAOptimizer(Optimizer):
             raise ValueError(f"Invalid fused value: True, but {why}; pass fused=None to take the fused step only "
                              "where it applies")
         return None
+
 
     @torch.no_grad()
     def reset_traces(self, mask: Tensor | None = None) -> None:
@@ -618,6 +632,22 @@ def _step_tensors(params: list[Tensor], grads: list[Tensor | None], traces: list
         ascend_along_(ps, ts, factor, lr, foreach=foreach, scratch=buffer)
 
 
+def _fused_takes(reward: Reward, gi: int, fused: bool | None) -> bool:
+    """Whether the fused step takes ``reward`` (a number, or a 0-d CPU tensor); ``fused=True`` raises where not."""
+    if not isinstance(reward, Tensor) or (reward.ndim == 0 and reward.device.type == "cpu"):
+        return True
+    if fused:
+        raise ValueError(f"Invalid fused value: True, but the reward is a {tuple(reward.shape)} tensor on "
+                         f"{reward.device} (the fused step of group {gi} takes a number or a 0-d CPU tensor); pass "
+                         "fused=None to take the fused step only where it applies")
+    return False
+
+
+def _versions(values: tuple[Any, ...]) -> tuple[tuple[Tensor, int], ...]:
+    """The tensors among a group's settings, each with its version counter."""
+    return tuple((v, v._version) for v in values if isinstance(v, Tensor))
+
+
 def _direction_factor(p: Tensor, reward: Reward, *, gamma: PerAgent, baseline: PerAgent | str,
                       running_state: dict[str, Any] | None, ok: Tensor | None, ops: Any) -> float | Tensor:
     r"""The direction factor :math:`(1-\gamma)(r-b)` of the tensors of one bucket (``p`` its first)
@@ -673,6 +703,7 @@ def _check_per_agent_fits(hyper: dict[str, Any], p: Tensor, name: str) -> None:
 
 _HYPERPARAMETERS = ("lr", "gamma", "baseline", "allow_nonfinite", "check_weights", "flush_subnormals", "foreach",
                     "fused")
+_SETTINGS = operator.itemgetter(*_HYPERPARAMETERS)  # a group's settings as one tuple
 
 _ZERO = torch.zeros((), dtype=torch.float32)  # the factor of a refused step (a CPU scalar operand)
 
