@@ -90,6 +90,7 @@ def probe_tensors(dtype: torch.dtype) -> tuple[list[Tensor], list[Tensor], list[
         t = torch.randn(n, generator=gen, dtype=torch.float64).to(dtype)
         if n > 7:
             t[:4] = torch.tensor([tiny, -tiny, 0.5 * tiny, -0.0], dtype=dtype)  # subnormal after the decay; -0
+            t[4:6] = _decays_to_tiny(dtype) * torch.tensor([1.0, -1.0], dtype=dtype)  # exactly +-tiny after it
         traces.append(t)
         e = torch.randn(n, generator=gen, dtype=torch.float64).to(dtype)
         if n > 7:
@@ -100,6 +101,19 @@ def probe_tensors(dtype: torch.dtype) -> tuple[list[Tensor], list[Tensor], list[
 
 #: the probe's settings: gamma, the direction factor and lr
 PROBE = (0.9, 0.3, 0.37)
+
+
+def _decays_to_tiny(dtype: torch.dtype) -> Tensor:
+    """A value whose product with the probe's gamma is the dtype's smallest normal number (the flush's
+    boundary, which it flushes), found among the neighbours of tiny / gamma."""
+    g = torch.scalar_tensor(PROBE[0], dtype=dtype)
+    tiny = torch.scalar_tensor(torch.finfo(dtype).tiny, dtype=dtype)
+    x = tiny / g
+    for _ in range(4):
+        if torch.equal(x * g, tiny):
+            return x
+        x = torch.nextafter(x, tiny if x * g > tiny else 2 * x)
+    return tiny / g  # none: a value close to the boundary
 
 
 def _probe(dtype: torch.dtype) -> str | None:
@@ -113,8 +127,8 @@ def _probe(dtype: torch.dtype) -> str | None:
     plan.run(factor, traces)
     for got, want in zip(params + traces, want_p + want_t):
         if not torch.equal(_bits(got), _bits(want)):
-            return ("on this machine torch's CPU kernels and the fused step round differently (torch's add_(alpha=lr) "
-                    "is not one fused multiply-add here)")
+            return ("on this machine the fused step and torch's CPU kernels differ in a bit on a probe (is torch's "
+                    "add_(alpha=lr) not one fused multiply-add here?)")
     return None
 
 
