@@ -2,7 +2,10 @@ r"""The SGA update written once: trace decay, subnormal flush, baseline and dire
 
 :class:`~torchsga.SGAOptimizer` (through :func:`torchsga.optim.sga`) and
 :class:`~torchsga.optim.EligibilityTraces` both call these functions, and the fused C kernel
-(torchsga/fast/sga_crawler.c) ports them line for line, so the three compute the same numbers:
+(torchsga/fast/sga_crawler.c) ports them line for line, so the three compute the same numbers;
+the optimizer's fused CPU step (torchsga/optim/_sga_step.c, :mod:`torchsga.optim._fused`) ports
+:func:`decay_and_fold_`, :func:`flush_subnormals_` and :func:`ascend_along_` element by element,
+with the factor formed here, and is checked against them (tests/unit/optim/test_fused.py):
 
 * :func:`advantage` / :func:`running_advantage`: :math:`r - b`, with :math:`b` a constant or the
   mean of the *earlier* rewards. The mean is kept in the parameter's dtype, the count is an
