@@ -2,15 +2,17 @@ r"""Stochastic gradient ascent with a discounted eligibility trace (Kimura et al
 
 from __future__ import annotations
 
+import functools
 import math
 import operator
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from itertools import chain
 from typing import Any
 
 import torch
 from torch import Tensor
 from torch.optim import Optimizer
-from torch.optim.optimizer import _default_to_fused_or_foreach
+from torch.optim.optimizer import _default_to_fused_or_foreach, _global_optimizer_post_hooks, _global_optimizer_pre_hooks
 
 from torchsga._per_agent import PerAgent, check_agent_dim, check_per_agent, finite
 from torchsga.checks import InvalidTypeError, check_bool, is_real
@@ -25,6 +27,56 @@ Reward = float | int | Tensor
 
 #: what the finite-reward check of SGAOptimizer and sga() suggests
 _SKIP_HINT = "pass allow_nonfinite=True to the optimizer to skip this check"
+
+
+def _step_hooks(func: Callable[..., Any]) -> Callable[..., Any]:
+    """``func`` (a ``step``) run as :class:`torch.optim.Optimizer`'s ``profile_hook_step`` runs it, the
+    step hooks (global and the optimizer's, pre and post) in the same order and with the same
+    arguments, and ``func`` itself without gradients, as ``@torch.no_grad()`` would: at a cost
+    that fits a step of a few microseconds. The profiler's ``Optimizer.step#<class>.step`` range
+    is opened only while a profiler runs (``torch.autograd.profiler._is_profiler_enabled``, torch's
+    own fast check) or under ``torch.compile``; entering it costs more than the fused step of a
+    small network. ``hooked`` tells torch's ``Optimizer`` not to wrap the step a second time."""
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        self = args[0]
+        if torch.autograd.profiler._is_profiler_enabled or torch.compiler.is_compiling():
+            with torch.autograd.profiler.record_function(f"Optimizer.step#{type(self).__name__}.step"):
+                return _run_with_hooks(func, self, args, kwargs, functional=True)
+        return _run_with_hooks(func, self, args, kwargs, functional=False)
+
+    wrapper.hooked = True  # type: ignore[attr-defined]
+    return wrapper
+
+
+def _run_with_hooks(func: Callable[..., Any], self: Optimizer, args: tuple[Any, ...], kwargs: dict[str, Any],
+                    functional: bool) -> Any:
+    pre = self._optimizer_step_pre_hooks
+    if pre or _global_optimizer_pre_hooks:
+        for pre_hook in chain(_global_optimizer_pre_hooks.values(), pre.values()):
+            result = pre_hook(self, args, kwargs)
+            if result is not None:
+                if isinstance(result, tuple) and len(result) == 2:
+                    args, kwargs = result
+                else:
+                    raise RuntimeError(f"{func} must return None or a tuple of (new_args, new_kwargs), but got {result}.")
+    if functional:  # traced: the context manager dynamo knows
+        with torch.no_grad():
+            out = func(*args, **kwargs)
+    else:
+        enabled = torch.is_grad_enabled()
+        torch._C._set_grad_enabled(False)
+        try:
+            out = func(*args, **kwargs)
+        finally:
+            torch._C._set_grad_enabled(enabled)
+    self._optimizer_step_code()
+    post = self._optimizer_step_post_hooks
+    if post or _global_optimizer_post_hooks:
+        for post_hook in chain(post.values(), _global_optimizer_post_hooks.values()):
+            post_hook(self, args, kwargs)
+    return out
 
 
 class NonFiniteRewardError(ValueError):
@@ -306,7 +358,7 @@ class SGAOptimizer(Optimizer):
                 "or a reward or lr too large); it and any later steps until this check changed no weight or "
                 "trace (the weights are those before it): lower the learning rate or check the gradients")
 
-    @torch.no_grad()
+    @_step_hooks
     def step(self, closure: Callable[[], Any] | None = None, *, reward: Reward | None = None) -> Any:
         """Fold the current gradients into the traces and take one ascent step.
 
@@ -441,9 +493,10 @@ class SGAOptimizer(Optimizer):
         params = group["params"]
         reward_key = (reward.shape, reward.device) if isinstance(reward, Tensor) else None
         cached = self._checked.get(gi)
-        values = _SETTINGS(group)
-        if (cached is not None and not compiling and cached[1] == reward_key and all(map(operator.is_, values, cached[5]))
-                and len(params) == cached[7] and (not params or params[0].device == cached[8])
+        values = None if compiling else _SETTINGS(group)  # (itemgetter: not traced by dynamo)
+        if (values is not None and cached is not None and cached[5] is not None and cached[1] == reward_key
+                and all(map(operator.is_, values, cached[5])) and len(params) == cached[7]
+                and (not params or params[0].device == cached[8])
                 and all(v._version == version for v, version in cached[6])):
             return cached[2], cached[3], cached[4]
         key = [_setting_key(group[k], compiling) for k in _HYPERPARAMETERS]
@@ -458,7 +511,7 @@ class SGAOptimizer(Optimizer):
             else:
                 group.update(_check_hyperparameters(**{k: group[k] for k in _HYPERPARAMETERS}))
                 key = [_setting_key(group[k], compiling) for k in _HYPERPARAMETERS] + key[len(_HYPERPARAMETERS):]
-                values = _SETTINGS(group)
+                values = _SETTINGS(group)  # the checked copies
             for pi, p in enumerate(params):
                 _check_per_agent_fits(group, p, f"parameter {pi} of group {gi}")
         for pi, p in enumerate(params):
@@ -643,9 +696,9 @@ def _fused_takes(reward: Reward, gi: int, fused: bool | None) -> bool:
     return False
 
 
-def _versions(values: tuple[Any, ...]) -> tuple[tuple[Tensor, int], ...]:
-    """The tensors among a group's settings, each with its version counter."""
-    return tuple((v, v._version) for v in values if isinstance(v, Tensor))
+def _versions(values: tuple[Any, ...] | None) -> tuple[tuple[Tensor, int], ...]:
+    """The tensors among a group's settings, each with its version counter (none under torch.compile)."""
+    return () if values is None else tuple((v, v._version) for v in values if isinstance(v, Tensor))
 
 
 def _direction_factor(p: Tensor, reward: Reward, *, gamma: PerAgent, baseline: PerAgent | str,

@@ -384,3 +384,75 @@ def test_the_source_compiles_with_warnings_as_errors(tmp_path):
     _step_build.compile_library(out)
     assert "-Werror" in _step_build.FLAGS and "-ffp-contract=off" in _step_build.FLAGS
     assert _step_build._native.key_of(_step_build._native.open_library(out)) == _step_build.build_key()
+
+
+# ---- the step's own wrapper: torch's step hooks, the profiler's range only while a profiler runs ----------
+
+
+def test_step_hooks_global_and_own_fire_once_in_torchs_order_and_may_change_the_arguments():
+    """As torch.optim.Optimizer's wrapper runs them: global pre-hooks, then the optimizer's; the
+    step; the optimizer's post-hooks, then the global ones. A pre-hook's (args, kwargs) replace the
+    call's; any other non-None return is refused."""
+    from torch.optim.optimizer import register_optimizer_step_post_hook, register_optimizer_step_pre_hook
+
+    w = nn.Parameter(torch.zeros(2))
+    opt = SGAOptimizer([w], lr=1.0, gamma=0.0, baseline=0.0)
+    calls = []
+    handles = [register_optimizer_step_pre_hook(lambda o, a, k: calls.append("global pre")),
+               opt.register_step_pre_hook(lambda o, a, k: (calls.append("pre"), (a, {"reward": 2.0}))[1]),
+               opt.register_step_post_hook(lambda o, a, k: calls.append(("post", k["reward"]))),
+               register_optimizer_step_post_hook(lambda o, a, k: calls.append("global post"))]
+    try:
+        w.grad = torch.ones(2)
+        opt.step(reward=1.0)
+        assert calls == ["global pre", "pre", ("post", 2.0), "global post"]
+        assert torch.equal(w.detach(), torch.full((2,), 2.0))  # lr (1 - gamma) * 2.0 * 1
+        opt.register_step_pre_hook(lambda o, a, k: 3)
+        with pytest.raises(RuntimeError, match=r"must return None or a tuple of \(new_args, new_kwargs\), but got 3"):
+            opt.step(reward=1.0)
+    finally:
+        for h in handles:
+            h.remove()
+
+
+def test_the_step_runs_without_grad_the_closure_with_it_and_restores_the_mode():
+    w = nn.Parameter(torch.ones(2))
+    opt = SGAOptimizer([w])
+    seen = []
+
+    def closure():
+        seen.append(torch.is_grad_enabled())
+        w.grad = torch.ones(2)
+        return 7
+
+    for mode in (True, False):
+        with torch.set_grad_enabled(mode):
+            assert opt.step(closure, reward=1.0) == 7
+            assert torch.is_grad_enabled() is mode
+    assert seen == [True, True]
+    opt.register_step_pre_hook(lambda o, a, k: seen.append(("pre", torch.is_grad_enabled())))
+    opt.step(reward=1.0)
+    assert seen[-1] == ("pre", True)  # hooks run outside the no-grad step, as torch's wrapper runs them
+    with pytest.raises(TypeError):  # an error inside the step: the mode is restored all the same
+        opt.step(reward="x")
+    assert torch.is_grad_enabled()
+
+
+def test_a_profiler_sees_the_step_range_and_torch_does_not_wrap_the_step_again():
+    w = nn.Parameter(torch.ones(2))
+    opt = SGAOptimizer([w])
+    w.grad = torch.ones(2)
+    assert SGAOptimizer.step.hooked  # torch's Optimizer leaves it as it is
+    assert SGAOptimizer.step.__code__ is sga_mod._step_hooks(lambda *a, **k: None).__code__
+    with torch.profiler.profile() as prof:
+        opt.step(reward=1.0)
+    assert [e.name for e in prof.events() if e.name.startswith("Optimizer.step")] == ["Optimizer.step#SGAOptimizer.step"]
+
+    class Sub(SGAOptimizer):  # a subclass that keeps the step: its hooks fire once
+        pass
+
+    sub = Sub([nn.Parameter(torch.ones(2))])
+    calls = []
+    sub.register_step_post_hook(lambda o, a, k: calls.append(1))
+    sub.step(reward=1.0)
+    assert calls == [1]
