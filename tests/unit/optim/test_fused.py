@@ -456,3 +456,16 @@ def test_a_profiler_sees_the_step_range_and_torch_does_not_wrap_the_step_again()
     sub.register_step_post_hook(lambda o, a, k: calls.append(1))
     sub.step(reward=1.0)
     assert calls == [1]
+
+
+def test_without_the_library_fused_none_runs_the_torch_path_and_fused_true_says_why(monkeypatch, c_calls):
+    why = "its C library is not available (no C compiler found (set CC), and no _sga_step_lib library built)"
+    monkeypatch.setattr(_fused, "unavailable", lambda dtype: why)
+    w = nn.Parameter(torch.ones(3))
+    opt = SGAOptimizer([w])
+    w.grad = torch.ones(3)
+    opt.step(reward=1.0)
+    assert c_calls == [] and not torch.equal(w.detach(), torch.ones(3))
+    with pytest.raises(ValueError, match=r"^Invalid fused value: True, but its C library is not available \(no C "
+                                         r"compiler found"):
+        SGAOptimizer([w], fused=True)
