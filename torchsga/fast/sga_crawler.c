@@ -1,33 +1,43 @@
-/* The fused fast path: crawler model v1 + the paper's SGA agent, many steps per call.
+/* The fused fast path: crawler model v1 + the paper's learners (SGA, Q-learning, JSJ), many steps per call.
  *
- * Every trial is independent, so each trial runs all n steps in an inner loop with its weights,
- * traces and state in cache; trials are spread over threads (run_parallel). SGA has one kernel, the
- * SIMD kernel (sga_simd_crawler_run, below: LANES trials side by side in vector lanes), built by
- * _build.py for the compiler's default target, with one lane (simd=False), and for AVX2 and
- * AVX-512; every build gives the same bits. Q-learning and JSJ run one trial at a time. The arithmetic is the
- * general path's (envs/_crawler_core.py, torchsga.optim.SGAOptimizer with the closed-form
- * eligibility e_ij = x_i (y_j - f_j)); random numbers come from a per-trial xoshiro256++
- * stream, or from caller-supplied draws (tests compare both paths on the same draws).
+ * Every trial is independent, so a group of LANES trials runs all n steps in an inner loop with its
+ * weights, traces and state in cache, the trials side by side in vector lanes (GCC / clang vector
+ * types); groups are spread over threads (run_parallel). The crawler step (pose, substeps, contact,
+ * displacement reward, observation with noise and quantization) is written once, in lanes (the
+ * group_* and vcrawler_* functions below), and every kernel steps the crawler with it:
+ *   sga_simd_crawler_run  SGA, the learner in lanes too; built by _build.py for the compiler's
+ *                         default target, with one lane (simd=False), and for AVX2 and AVX-512;
+ *   q_crawler_run, jsj_crawler_run
+ *                         Q-learning and JSJ, the crawler in lanes and the table learners lane by
+ *                         lane; built for the default target only.
+ * Every build and lane count gives the same bits. The arithmetic is the general path's
+ * (envs/_crawler_core.py, torchsga.optim.SGAOptimizer with the closed-form eligibility
+ * e_ij = x_i (y_j - f_j), torchsga.learners.qlearning, torchsga.learners.JSJLearner) with the same
+ * operations in the same order, except these, which round differently from libm's (and torch's):
+ * exp (the policy's sigmoid, Q-learning's Boltzmann probabilities), log (the polar method's normal
+ * draws), sin and cos (the arm's pose, and per-substep rotations of 0.1 rad or more) are vector
+ * polynomials (vexp, vlog, vsincos below, within a few units in the last place of libm's); the
+ * square root is IEEE, as libm's. Random numbers come from a per-trial xoshiro256++ stream, or from
+ * caller-supplied draws (tests compare both paths on the same draws).
  *
  * Compiled twice by torchsga/fast/_build.py: REAL=float (suffix _f32) and REAL=double (_f64); all
- * arithmetic, libm calls and random numbers are in that precision, like the general path's.
+ * arithmetic and random numbers are in that precision, like the general path's.
  * Trace and weight arithmetic runs with flush-to-zero and denormals-are-zero set for the duration
  * of the call (and restored), so traces of unvisited cells do not decay into slow subnormals.
  *
- * What each part ports (the Python function it mirrors, line for line; tests/test_fast_path.py runs
- * both on the same draws):
- *   next_u64, uniform01, normal_pair  per-trial streams in place of the learner's and env's
- *                          torch.Generator (seeded by torchsga.fast.engine._splitmix64); replaced
- *                          by caller-supplied draws [n, K, 6] where given
- *   small_sincos, pose_at, displacement
- *                          envs._crawler_core.body_displacement (with _tip_xy); the early exit uses
- *                          torchsga.fast.engine._contact_bounds
- *   crawler_move           envs._crawler_core.step_state = move_joints + body_displacement, the first
- *                          half of envs._crawler_core.env_step
- *   crawler_observe, obs_read, obs_write
+ * What each part ports (the Python function it mirrors, line for line;
+ * tests/integration/test_fast_path.py runs both on the same draws):
+ *   vnext, vuniform, vnormal_pair
+ *                          per-trial streams in place of the learner's and env's torch.Generator
+ *                          (seeded by torchsga.fast.engine._splitmix64); replaced by
+ *                          caller-supplied draws [n, K, 6] where given (vcolumn)
+ *   vcrawler_move          envs._crawler_core.step_state = move_joints + body_displacement (with
+ *                          _tip_xy), the first half of envs._crawler_core.env_step; the early exit
+ *                          uses torchsga.fast.engine._contact_bounds
+ *   group_observe, group_load, group_store
  *                          envs._crawler_core.observe (normalized_readings, cell_index), the second
- *                          half of env_step
- *   acc_add                torchsga.experiment.curve.BinnedCurve.add
+ *                          half of env_step; envs.history.HistoryWindow.step (newest block first)
+ *   group_record           torchsga.experiment.curve.BinnedCurve.add
  *   sga_simd_crawler_run   torchsga.learners.SGALearner.act / learn:
  *     policy               torchsga.policies.BernoulliPolicy (f = sigmoid of the logits) and
  *                          torchsga.policies.sample (Bernoulli: y = [u < f])
@@ -39,8 +49,7 @@
  *                          torchsga.optim.sga._single_tensor_sga (W += lr d); the kernel associates
  *                          the product as (lr (1 - gamma) (r - b)) D, Python as lr (D ((1 - gamma) (r - b))):
  *                          equal up to rounding
- *     history window       envs.history.HistoryWindow.step (newest block first)
- *   inverse_cdf            torchsga._primitives.categorical_sample
+ *   vinverse_cdf           torchsga._primitives.categorical_sample
  *   (act >> 1, act & 1)    torchsga._primitives.index_to_bits (envs.Crawler's action indices)
  *   q_values, q_crawler_run
  *                          torchsga.learners.qlearning: BoltzmannSchedule.__call__, boltzmann_probs,
@@ -49,6 +58,9 @@
  *   jsj_evaluate           torchsga.learners.JSJLearner._evaluate
  *   jsj_crawler_run        torchsga.learners.JSJLearner.act / learn (its rbar includes r_t)
  */
+#if !defined(__GNUC__)
+#error "sga_crawler.c needs GCC or clang (vector extensions)"
+#endif
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -75,12 +87,8 @@
 typedef REAL real;
 #define IS_FLOAT (sizeof(REAL) == sizeof(float))
 /* libm in the kernel's precision: float kernels use the float functions throughout */
-#define EXP(x) (IS_FLOAT ? (real)expf((float)(x)) : (real)exp((double)(x)))
-#define SIN(x) (IS_FLOAT ? (real)sinf((float)(x)) : (real)sin((double)(x)))
-#define COS(x) (IS_FLOAT ? (real)cosf((float)(x)) : (real)cos((double)(x)))
-#define LOG(x) (IS_FLOAT ? (real)logf((float)(x)) : (real)log((double)(x)))
+/* libm in the kernel's precision */
 #define SQRT(x) (IS_FLOAT ? (real)sqrtf((float)(x)) : (real)sqrt((double)(x)))
-#define FABS(x) (IS_FLOAT ? (real)fabsf((float)(x)) : (real)fabs((double)(x)))
 
 typedef struct {
     double joint_x, joint_y, upper_arm, forearm;
@@ -102,155 +110,16 @@ typedef struct {
 
 #define MAX_HIST 16
 
-static inline uint64_t rotl(uint64_t x, int k) { return (x << k) | (x >> (64 - k)); }
-
-static inline uint64_t next_u64(uint64_t *s) {  /* xoshiro256++ (Blackman & Vigna) */
-    uint64_t result = rotl(s[0] + s[3], 23) + s[0];
-    uint64_t t = s[1] << 17;
-    s[2] ^= s[0];
-    s[3] ^= s[1];
-    s[1] ^= s[2];
-    s[0] ^= s[3];
-    s[2] ^= t;
-    s[3] = rotl(s[3], 45);
-    return result;
-}
-
-/* uniform on [0, 1) with the precision's full mantissa: never rounds up to 1 */
-static inline real uniform01(uint64_t *s) {
-    return IS_FLOAT ? (real)((float)(next_u64(s) >> 40) * 0x1.0p-24f) : (real)((double)(next_u64(s) >> 11) * 0x1.0p-53);
-}
-
-/* Marsaglia's polar method draws pairs until one falls inside the unit circle, at most POLAR_TRIES
- * of them. A working stream accepts a pair with probability pi / 4, so it needs more with
- * probability (1 - pi / 4)^64 < 1e-42, never in practice; a stream in the all-zero state (which
- * xoshiro256++ never leaves: it draws 0 for ever) is rejected every time. Past the bound the pair
- * is (0, 0), a noise-free reading, and the call goes on: no state makes it loop for ever. The
+/* Marsaglia's polar method (vnormal_pair) draws pairs until one falls inside the unit circle, at
+ * most POLAR_TRIES of them. A working stream accepts a pair with probability pi / 4, so it needs
+ * more with probability (1 - pi / 4)^64 < 1e-42, never in practice; a stream in the all-zero state
+ * (which xoshiro256++ never leaves: it draws 0 for ever) is rejected every time. Past the bound the
+ * pair is (0, 0), a noise-free reading, and the call goes on: no state makes it loop for ever. The
  * engine refuses an all-zero state before it calls a kernel (torchsga.fast.engine), so the bound
  * is a backstop that no run reaches. */
 #define POLAR_TRIES 64
 
-#ifndef SIMD_ONLY /* the scalar kernels' (Q-learning, JSJ) only */
-static void normal_pair(uint64_t *s, real *z0, real *z1) {
-    real v0 = 0, v1 = 0, q = 1;
-    for (int tries = 0; tries < POLAR_TRIES; ++tries) {
-        v0 = (real)2 * uniform01(s) - (real)1;
-        v1 = (real)2 * uniform01(s) - (real)1;
-        q = v0 * v0 + v1 * v1;
-        if (q < (real)1 && q != (real)0) break;
-        v0 = 0; v1 = 0; q = 1;  /* rejected: what the bound leaves if no later pair is taken */
-    }
-    real f = SQRT((real)-2 * LOG(q) / q);
-    *z0 = v0 * f;
-    *z1 = v1 * f;
-}
-#endif
-
-/* sin and cos of a small angle by their Taylor series (|x| < 0.1 rad: error below 1e-18, under
- * double rounding); the per-substep increments of a step are at most (16 + 16) / substeps degrees. */
-static inline void small_sincos(real x, real *sn, real *cs) {
-    if (FABS(x) >= (real)0.1) { *sn = SIN(x); *cs = COS(x); return; }
-    real x2 = x * x;
-#define R(n) ((real)(1.0 / (n)))  /* multiply by reciprocals: a division costs several multiplications */
-    *sn = x * (1 - x2 * R(6) * (1 - x2 * R(20) * (1 - x2 * R(42) * (1 - x2 * R(72) * (1 - x2 * R(110))))));
-    *cs = 1 - x2 * R(2) * (1 - x2 * R(12) * (1 - x2 * R(30) * (1 - x2 * R(56) * (1 - x2 * R(90) * (1 - x2 * R(132))))));
-#undef R
-}
-
-/* The arm's trigonometry at one pose: cos and sin of theta1 and of theta1 + theta2. */
-typedef struct { real c1, s1, c12, s12; int valid; } Pose;
-
 #define DEG ((real)(3.141592653589793 / 180.0))
-
-static inline void pose_at(Pose *q, real t1, real t2) {
-    real a1 = t1 * DEG, a12 = (t1 + t2) * DEG;
-    q->c1 = COS(a1); q->s1 = SIN(a1); q->c12 = COS(a12); q->s12 = SIN(a12); q->valid = 1;
-}
-
-/* Body displacement while the joints move linearly from (o1, o2) to (n1, n2), in degrees.
- * `cur` holds the trigonometry of the old pose if valid, and receives the new pose's. */
-static real displacement(const Params *p, Pose *cur, real o1, real o2, real n1, real n2) {
-    /* Both bounds hold along the whole (linear) path when they hold at its ends: the tip cannot reach y = 0. */
-    if ((o1 > p->contact_theta1 && n1 > p->contact_theta1) ||
-        (o1 + o2 > p->contact_theta12 && n1 + n2 > p->contact_theta12)) {
-        cur->valid = 0;
-        return 0;
-    }
-    const int64_t S = p->substeps;
-    const real jx = (real)p->joint_x, jy = (real)p->joint_y, ua = (real)p->upper_arm, fa = (real)p->forearm;
-    if (!cur->valid) pose_at(cur, o1, o2);
-    real c1 = cur->c1, s1 = cur->s1, c12 = cur->c12, s12 = cur->s12;
-    real sd1, cd1, sd12, cd12;
-    small_sincos((n1 - o1) * DEG / (real)S, &sd1, &cd1);
-    small_sincos(((n1 + n2) - (o1 + o2)) * DEG / (real)S, &sd12, &cd12);
-    real tx = jx + ua * c1 + fa * c12;
-    real ty = jy + ua * s1 + fa * s12;
-    real dx = 0;
-    for (int64_t i = 1; i <= S; ++i) {
-        if (i == S) { /* the last point is exactly the new pose, as in the general path */
-            pose_at(cur, n1, n2);
-            c1 = cur->c1; s1 = cur->s1; c12 = cur->c12; s12 = cur->s12;
-        } else {       /* rotate by the per-substep increment */
-            real c = c1 * cd1 - s1 * sd1; s1 = s1 * cd1 + c1 * sd1; c1 = c;
-            c = c12 * cd12 - s12 * sd12; s12 = s12 * cd12 + c12 * sd12; c12 = c;
-        }
-        real tx2 = jx + ua * c1 + fa * c12;
-        real ty2 = jy + ua * s1 + fa * s12;
-        if (ty <= 0 && ty2 <= 0) dx -= tx2 - tx;
-        tx = tx2; ty = ty2;
-    }
-    return dx;
-}
-
-static inline real clampr(real x, real lo, real hi) { return x < lo ? lo : (x > hi ? hi : x); }
-
-/* One crawler transition for motor bits (y0, y1) and motor draws (mu0, mu1): the angles move and
- * clip, the body slides; returns the reward (the body's displacement). */
-static inline real crawler_move(const Params *p, Pose *pose, real *t1, real *t2, real *bx, real y0, real y1,
-                                real mu0, real mu1) {
-    const real mlow = (real)p->motor_low, mspan = (real)(p->motor_high - p->motor_low);
-    real n1 = clampr(*t1 + ((real)2 * y0 - (real)1) * (mlow + mspan * mu0), (real)p->lo1, (real)p->hi1);
-    real n2 = clampr(*t2 + ((real)2 * y1 - (real)1) * (mlow + mspan * mu1), (real)p->lo2, (real)p->hi2);
-    real r = displacement(p, pose, *t1, *t2, n1, n2);
-    *t1 = n1; *t2 = n2; *bx += r;
-    return r;
-}
-
-/* The observation of angles (t1, t2) read through sensor draws (z0, z1): the cell (grid) or the
- * normalized readings (x0, x1) (continuous). */
-static inline void crawler_observe(const Params *p, real t1, real t2, real z0, real z1, int64_t *cell, real *x0,
-                                   real *x1) {
-    const real sd = (real)p->noise_std;
-    real u0 = clampr((t1 + sd * z0 - (real)p->lo1) / ((real)p->hi1 - (real)p->lo1), 0, 1);
-    real u1 = clampr((t2 + sd * z1 - (real)p->lo2) / ((real)p->hi2 - (real)p->lo2), 0, 1);
-    const int64_t k = p->k;
-    if (k > 0) {
-        int64_t i0 = (int64_t)((real)k * u0), i1 = (int64_t)((real)k * u1); /* u >= 0: floor */
-        if (i0 > k - 1) i0 = k - 1;
-        if (i1 > k - 1) i1 = k - 1;
-        *cell = i0 * k + i1;
-    } else {
-        *x0 = u0; *x1 = u1;
-    }
-}
-
-/* Read / write one trial's observation row: one-hot cells, or (u1, u2, 1). */
-static inline void obs_read(const Params *p, const real *o, int64_t *cell, real *x0, real *x1) {
-    if (p->k > 0) { *cell = 0; for (int64_t c = 0; c < p->obs_dim; ++c) if (o[c] > (real)0.5) { *cell = c; break; } }
-    else { *x0 = o[0]; *x1 = o[1]; }
-}
-static inline void obs_write(const Params *p, real *o, int64_t cell, real x0, real x1) {
-    if (p->k > 0) { memset(o, 0, sizeof(real) * p->obs_dim); o[cell] = 1; }
-    else { o[0] = x0; o[1] = x1; o[2] = 1; }
-}
-
-/* The curve and logging accumulators: float64 sums in step order, as BinnedCurve.add does. */
-typedef struct { double cacc, lacc; int64_t ccount, nbin; } Acc;
-static inline void acc_add(Acc *a, real r, int64_t bin_size, double *bins_out, int64_t K, int64_t i) {
-    a->cacc += (double)r;
-    a->lacc += (double)r;
-    if (++a->ccount == bin_size) { bins_out[a->nbin * K + i] = a->cacc; ++a->nbin; a->cacc = 0.0; a->ccount = 0; }
-}
 
 #ifdef HAVE_MXCSR
 #define FTZ_ENTER(p) unsigned int saved_csr = _mm_getcsr(); if ((p)->flush_subnormals) _mm_setcsr(saved_csr | 0x8040);
@@ -335,69 +204,17 @@ typedef struct {
         *hp_increment;
 } Common;
 #define COMMON_ARGS const Common *common
-/* the shared arguments as locals, under the names the macros below use */
-#define COMMON_UNPACK                                                                              \
-    real *theta = common->theta, *body_x = common->body_x, *obs = common->obs, *rewards = common->rewards; \
-    int64_t *env_steps = common->env_steps;                                                          \
-    uint64_t *rng = common->rng;                                                                     \
-    const real *draws = common->draws;                                                               \
-    double *curve_acc = common->curve_acc, *bins_out = common->bins_out, *log_acc = common->log_acc;  \
-    const int64_t curve_count = common->curve_count, bin_size = common->bin_size;
-
-#define TRIAL_BEGIN                                                                         \
-    real t1 = theta[2 * i], t2 = theta[2 * i + 1], bx = body_x[i];                          \
-    real *o = obs + i * p->obs_dim;                                                         \
-    uint64_t *s = rng + 4 * i;                                                              \
-    Acc acc = {curve_acc[i], log_acc[i], curve_count, 0};                                   \
-    int64_t cell = 0;                                                                       \
-    real x0 = 0, x1 = 0;                                                                    \
-    Pose pose = {0, 0, 0, 0, 0};                                                            \
-    obs_read(p, o, &cell, &x0, &x1);
-
-#define STEP_DRAWS const real *dr = draws ? draws + (t * K + i) * 6 : NULL;
-#define DRAW(j) (dr ? dr[j] : uniform01(s))
-#define OBSERVE_NEXT                                                                        \
-    {                                                                                       \
-        real z0, z1;                                                                        \
-        if (dr) { z0 = dr[4]; z1 = dr[5]; } else normal_pair(s, &z0, &z1);                  \
-        crawler_observe(p, t1, t2, z0, z1, &cell, &x0, &x1);                                \
-    }
-#define RECORD(r)                                                                           \
-    if (rewards) rewards[t * K + i] = (r);                                                  \
-    acc_add(&acc, (r), bin_size, bins_out, K, i);
-
-/* the trial's state back to the arrays; TRIAL_END also writes its last observation */
-#define TRIAL_STATE_END                                                                     \
-    theta[2 * i] = t1; theta[2 * i + 1] = t2; body_x[i] = bx;                               \
-    env_steps[i] += n;                                                                      \
-    curve_acc[i] = acc.cacc; log_acc[i] = acc.lacc;
-#define TRIAL_END TRIAL_STATE_END obs_write(p, o, cell, x0, x1);
-
 
 /* ------------------------------------------------------------------------------------------------
- * The SIMD SGA kernel: LANES trials side by side, one per lane of GCC / clang vector types.
- *
- * The trials are independent, so a group of LANES trials runs the same straight-line code with
- * each trial in its own lane (structure of arrays): the per-trial state is held in vectors, the
- * weights and traces of the group are copied into lane-interleaved buffers [2X][LANES] for the
- * call and back at its end. Every lane computes the crawler step of crawler_move and
- * crawler_observe (the scalar helpers of the Q-learning and JSJ kernels) with the same operations
- * in the same order, except exp, log, sin and cos (vector polynomials below, within a few units in
- * the last place of libm's) and the square root (IEEE, as libm's). Branches on data become
- * selects: the contact test of the substeps, the clamps, the policy's comparison; where a group
- * needs the substep geometry (some lane may touch the ground) all lanes compute it and a lane that
- * cannot touch keeps the reward 0, as displacement's early exit does.
+ * Lanes: LANES trials side by side, one per lane of GCC / clang vector types, and the vector math.
  *
  * A lane's numbers depend on its own trial only: lane arithmetic never mixes lanes; the polar
  * method's rejection loop advances only the lanes still drawing; a group whose last lanes lie
  * past K fills them with a copy of its first trial and never writes them back. So a trial gets
  * the same bits whatever K is, whichever group or lane it lands in, and whatever the lane count
  * and instruction set (with -ffp-contract=off nothing is fused): trials 0..49 of K = 100 equal
- * K = 50 (tests/test_fast_simd.py). The random streams are next_u64's (the same xoshiro256++
- * states and uniforms as the Q-learning and JSJ kernels draw).
+ * K = 50 (tests/unit/fast/test_fast_simd.py).
  * ------------------------------------------------------------------------------------------------ */
-#if defined(__GNUC__)
-#define HAVE_SIMD 1
 #ifndef LANES
 #define LANES 8
 #endif
@@ -559,7 +376,9 @@ static inline vu vnext(vu *s) {  /* xoshiro256++ in every lane */
     s[3] = vrotl(s[3], 45);
     return result;
 }
-/* uniform01 in lanes, bit for bit: the integer is exact in the precision, so is its conversion */
+/* uniform on [0, 1) with the precision's full mantissa (never rounds up to 1): the top 24 (float) or
+ * 53 (double) bits of a draw, times 2^-24 or 2^-53; the integer is exact in the precision, so is its
+ * conversion */
 static inline vr vuniform(vu *s) {
     vu x = vnext(s);
 #if REAL_BITS == 32
@@ -571,8 +390,8 @@ static inline vr vuniform(vu *s) {
     return (hi * 0x1.0p26 + lo) * 0x1.0p-53;
 #endif
 }
-/* normal_pair in lanes: each lane draws pairs from its own stream until it accepts one, at most
- * POLAR_TRIES pairs; a lane still drawing after them gets (0, 0), as normal_pair does */
+/* two standard normal draws by the polar method: each lane draws pairs from its own stream until it
+ * accepts one, at most POLAR_TRIES pairs; a lane still drawing after them gets (0, 0) */
 static inline void vnormal_pair(vu *s, vr *z0, vr *z1) {
     vr V0 = VS(0), V1 = VS(0), Q = VS(1);
     vi pending = VS(0) == VS(0);
@@ -598,12 +417,194 @@ static inline void vpose_at(vr t1, vr t2, vr *c1, vr *s1, vr *c12, vr *s12) {
     vsincos((t1 + t2) * DEG, s12, c12);
 }
 
+/* ------------------------------------------------------------------------------------------------
+ * The crawler step, in lanes: a group of LANES trials (structure of arrays), each in its own lane.
+ * Branches on data are selects: the contact test of the substeps, the clamps; where a group needs
+ * the substep geometry (some lane may touch the ground) all lanes compute it and a lane that
+ * cannot touch keeps the reward 0, as the general path's contact bounds imply.
+ * ------------------------------------------------------------------------------------------------ */
+
+/* The crawler's constants, in the kernel's precision. */
+typedef struct {
+    int64_t S, k, m, X0, X;  /* substeps; cells per joint (0: continuous); history blocks, cells a block, obs_dim */
+    real ct1, ct12, jx, jy, ua, fa, mlow, mspan, lo1, hi1, lo2, hi2, sd;
+} Body;
+
+static inline Body body_of(const Params *p) {
+    const int64_t m = p->hist > 0 ? p->hist : 1;
+    return (Body){p->substeps, p->k, m, p->obs_dim / m, p->obs_dim, (real)p->contact_theta1, (real)p->contact_theta12,
+                  (real)p->joint_x, (real)p->joint_y, (real)p->upper_arm, (real)p->forearm, (real)p->motor_low,
+                  (real)(p->motor_high - p->motor_low), (real)p->lo1, (real)p->hi1, (real)p->lo2, (real)p->hi2,
+                  (real)p->noise_std};
+}
+
+/* A group's crawler, stream and record state. Lanes past K hold a copy of the group's first trial
+ * and are never written back. */
+typedef struct {
+    int64_t i0, nl, idx[LANES];  /* the first trial, the real lanes, each lane's trial */
+    vr t1, t2, bx;               /* joint angles (degrees), body position */
+    vr x0, x1;                   /* continuous: the normalized readings */
+    vi rows[MAX_HIST];           /* cells: block h's one-hot index h X0 + cell, newest first */
+    vr c1, s1, c12, s12;         /* the current angles' trigonometry, where valid (all lanes) */
+    int valid;
+    vd cacc, lacc;               /* the curve bin's and the logging interval's reward sums */
+    int64_t ccount, nbin;
+    vu s[4];                     /* xoshiro256++ states */
+} Group;
+
+/* group g's trials from the arrays */
+static inline void group_load(const Body *b, const Common *c, int64_t g, int64_t K, Group *G) {
+    G->i0 = g * LANES;
+    G->nl = K - G->i0 < LANES ? K - G->i0 : LANES;
+    for (int l = 0; l < LANES; ++l) G->idx[l] = G->i0 + (l < G->nl ? l : 0);
+    /* filled lane by lane below (zeros first, so that no lane is ever read unset) */
+    G->t1 = VS(0); G->t2 = VS(0); G->bx = VS(0); G->x0 = VS(0); G->x1 = VS(0);
+    G->c1 = VS(0); G->s1 = VS(0); G->c12 = VS(0); G->s12 = VS(0); G->valid = 0;
+    G->cacc = (vd){0}; G->lacc = (vd){0};
+    for (int64_t h = 0; h < MAX_HIST; ++h) G->rows[h] = (vi){0};
+    uint64_t words[4][LANES];  /* the lanes' xoshiro states, gathered here, then into s */
+    for (int l = 0; l < LANES; ++l) {
+        const int64_t i = G->idx[l];
+        G->t1[l] = c->theta[2 * i]; G->t2[l] = c->theta[2 * i + 1]; G->bx[l] = c->body_x[i];
+        G->cacc[l] = c->curve_acc[i]; G->lacc[l] = c->log_acc[i];
+        for (int j = 0; j < 4; ++j) words[j][l] = c->rng[4 * i + j];
+        const real *o = c->obs + i * b->X;
+        if (b->k > 0) {
+            for (int64_t h = 0; h < b->m; ++h) {
+                G->rows[h][l] = (ireal)(h * b->X0);
+                for (int64_t q = 0; q < b->X0; ++q)
+                    if (o[h * b->X0 + q] > (real)0.5) { G->rows[h][l] = (ireal)(h * b->X0 + q); break; }
+            }
+        } else {
+            G->x0[l] = o[0]; G->x1[l] = o[1];
+        }
+    }
+    memcpy(G->s, words, sizeof G->s);
+    G->ccount = c->curve_count;
+    G->nbin = 0;
+}
+
+/* the group's real trials back to the arrays, after n steps */
+static inline void group_store(const Body *b, const Common *c, const Group *G, int64_t n) {
+    for (int64_t l = 0; l < G->nl; ++l) {
+        const int64_t i = G->i0 + l;
+        c->theta[2 * i] = G->t1[l]; c->theta[2 * i + 1] = G->t2[l]; c->body_x[i] = G->bx[l];
+        c->env_steps[i] += n;
+        c->curve_acc[i] = G->cacc[l]; c->log_acc[i] = G->lacc[l];
+        for (int j = 0; j < 4; ++j) c->rng[4 * i + j] = G->s[j][l];
+        real *o = c->obs + i * b->X;
+        if (b->k > 0) { memset(o, 0, sizeof(real) * b->X); for (int64_t h = 0; h < b->m; ++h) o[G->rows[h][l]] = 1; }
+        else { o[0] = G->x0[l]; o[1] = G->x1[l]; o[2] = 1; }
+    }
+}
+
+/* column j of step t's caller-supplied draws [n, K, 6], in lanes */
+static inline vr vcolumn(const real *draws, int64_t t, int64_t K, const Group *G, int j) {
+    vr v;
+    for (int l = 0; l < LANES; ++l) v[l] = draws[(t * K + G->idx[l]) * 6 + j];
+    return v;
+}
+
+/* One crawler transition for motor bits (y0, y1) and motor draws (mu0, mu1): the angles move and
+ * clip, the body slides; returns the reward (the body's displacement). */
+static inline vr vcrawler_move(const Body *b, Group *G, vr y0, vr y1, vr mu0, vr mu1) {
+    const vr t1 = G->t1, t2 = G->t2;
+    vr n1 = vclamp(t1 + ((real)2 * y0 - (real)1) * (b->mlow + b->mspan * mu0), b->lo1, b->hi1);
+    vr n2 = vclamp(t2 + ((real)2 * y1 - (real)1) * (b->mlow + b->mspan * mu1), b->lo2, b->hi2);
+    /* both bounds hold along the whole (linear) path when they hold at its ends: the tip cannot reach y = 0 */
+    vi free_ = ((t1 > b->ct1) & (n1 > b->ct1)) | ((t1 + t2 > b->ct12) & (n1 + n2 > b->ct12));
+    vr r = VS(0);
+    if (vany(~free_)) {  /* the displacement, for every lane; those that cannot touch keep 0 */
+        const int64_t S = b->S;
+        const real jx = b->jx, jy = b->jy, ua = b->ua, fa = b->fa;
+        vr c1 = G->c1, s1 = G->s1, c12 = G->c12, s12 = G->s12;
+        if (!G->valid) vpose_at(t1, t2, &c1, &s1, &c12, &s12);
+        vr sd1, cd1, sd12, cd12;
+        vsmall_sincos((n1 - t1) * DEG / (real)S, &sd1, &cd1);
+        vsmall_sincos(((n1 + n2) - (t1 + t2)) * DEG / (real)S, &sd12, &cd12);
+        vr tx = jx + ua * c1 + fa * c12;
+        vr ty = jy + ua * s1 + fa * s12;
+        vr dx = VS(0);
+        for (int64_t i = 1; i <= S; ++i) {
+            if (i == S) { /* the last point is exactly the new pose, as in the general path */
+                vpose_at(n1, n2, &c1, &s1, &c12, &s12);
+            } else {       /* rotate by the per-substep increment */
+                vr c = c1 * cd1 - s1 * sd1; s1 = s1 * cd1 + c1 * sd1; c1 = c;
+                c = c12 * cd12 - s12 * sd12; s12 = s12 * cd12 + c12 * sd12; c12 = c;
+            }
+            vr tx2 = jx + ua * c1 + fa * c12;
+            vr ty2 = jy + ua * s1 + fa * s12;
+            dx -= vsel((ty <= 0) & (ty2 <= 0), tx2 - tx, VS(0));
+            tx = tx2; ty = ty2;
+        }
+        r = vsel(free_, VS(0), dx);
+        G->c1 = c1; G->s1 = s1; G->c12 = c12; G->s12 = s12;
+        G->valid = 1;
+    } else {
+        G->valid = 0;
+    }
+    G->t1 = n1; G->t2 = n2; G->bx += r;
+    return r;
+}
+
+/* Step t's rewards into the float64 sums, in step order (as BinnedCurve.add does), and out. */
+static inline void group_record(const Common *c, Group *G, vr r, int64_t t, int64_t K) {
+    if (c->rewards) for (int64_t l = 0; l < G->nl; ++l) c->rewards[t * K + G->i0 + l] = r[l];
+    vd rd = __builtin_convertvector(r, vd);
+    G->cacc += rd; G->lacc += rd;
+    if (++G->ccount == c->bin_size) {
+        for (int64_t l = 0; l < G->nl; ++l) c->bins_out[G->nbin * K + G->i0 + l] = G->cacc[l];
+        ++G->nbin; G->cacc = (vd){0}; G->ccount = 0;
+    }
+}
+
+/* The observation of the current angles through sensor draws (step t's, or the streams' normal
+ * pair): the cell, pushed on the history's newest block (grid), or the normalized readings. */
+static inline void group_observe(const Body *b, const Common *c, Group *G, int64_t t, int64_t K) {
+    vr z0, z1;
+    if (c->draws) { z0 = vcolumn(c->draws, t, K, G, 4); z1 = vcolumn(c->draws, t, K, G, 5); }
+    else vnormal_pair(G->s, &z0, &z1);
+    vr u0 = vclamp((G->t1 + b->sd * z0 - b->lo1) / (b->hi1 - b->lo1), 0, 1);
+    vr u1 = vclamp((G->t2 + b->sd * z1 - b->lo2) / (b->hi2 - b->lo2), 0, 1);
+    const int64_t k = b->k;
+    if (k > 0) {
+        const ireal km1 = (ireal)(k - 1);
+        vi a0 = vtoi((real)k * u0), a1 = vtoi((real)k * u1);  /* u >= 0: floor */
+        a0 = visel(a0 > km1, (vi){0} + km1, a0);
+        a1 = visel(a1 > km1, (vi){0} + km1, a1);
+        for (int64_t h = b->m - 1; h > 0; --h) G->rows[h] = G->rows[h - 1] + (ireal)b->X0;
+        G->rows[0] = a0 * (ireal)k + a1;
+    } else {
+        G->x0 = u0; G->x1 = u1;
+    }
+}
+
+/* The policy and motor draws of step t: columns 0..3 of the caller's draws, or the next nu uniforms
+ * of each lane's stream (SGA: policy u1, u2, motor u1, u2; Q-learning and JSJ: policy u, motor u1, u2,
+ * drawn in that order). */
+static inline void step_draws(const Common *c, Group *G, int64_t t, int64_t K, int nu, vr *pu0, vr *pu1, vr *mu0,
+                              vr *mu1) {
+    if (c->draws) {
+        *pu0 = vcolumn(c->draws, t, K, G, 0);
+        *pu1 = nu == 4 ? vcolumn(c->draws, t, K, G, 1) : VS(0);
+        *mu0 = vcolumn(c->draws, t, K, G, 2);
+        *mu1 = vcolumn(c->draws, t, K, G, 3);
+    } else {
+        *pu0 = vuniform(G->s);
+        *pu1 = nu == 4 ? vuniform(G->s) : VS(0);
+        *mu0 = vuniform(G->s);
+        *mu1 = vuniform(G->s);
+    }
+}
+
 /* SGA (Figure 8) with the paper's Bernoulli policy, on groups of LANES trials spread over threads.
  *   W, D        [K, obs_dim, 2]  weights and traces (in place)
  *   reward_mean [K] running baseline (used if p->running_baseline); reward_count: earlier steps
  * With cells and p->hist = m > 1 the observation is m one-hot blocks, newest first (a history
- * window, envs.history.HistoryWindow); the logits add one weight row per block. Returns 0, or -1
- * where the lane buffers could not be allocated (before anything is changed). */
+ * window, envs.history.HistoryWindow); the logits add one weight row per block. The weights and
+ * traces of a group are copied into lane-interleaved buffers [2X][LANES] for the call and back at
+ * its end. Returns 0, or -1 where the lane buffers could not be allocated (before anything is
+ * changed). */
 typedef struct {
     const Params *p;
     int64_t K, n;
@@ -620,174 +621,77 @@ static void sga_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker
     const int64_t K = job->K, n = job->n, reward_count = job->reward_count;
     real *W = job->W, *D = job->D, *reward_mean = job->reward_mean;
     const Common *common = job->common;
-    COMMON_UNPACK
-    const int64_t X = p->obs_dim, k = p->k, m = p->hist > 0 ? p->hist : 1, X0 = X / m, Q2 = 2 * X;
+    const Body B = body_of(p);
+    const int64_t X = B.X, k = B.k, m = B.m, X0 = B.X0, Q2 = 2 * X;
     const double *hp_lr = common->hp_lr, *hp_gamma = common->hp_gamma, *hp_baseline = common->hp_baseline;
     const int running = p->running_baseline != 0;
-    const int64_t S = p->substeps;
-    const real ct1 = (real)p->contact_theta1, ct12 = (real)p->contact_theta12;
-    const real jx = (real)p->joint_x, jy = (real)p->joint_y, ua = (real)p->upper_arm, fa = (real)p->forearm;
-    const real mlow = (real)p->motor_low, mspan = (real)(p->motor_high - p->motor_low);
-    const real lo1 = (real)p->lo1, hi1 = (real)p->hi1, lo2 = (real)p->lo2, hi2 = (real)p->hi2;
-    const real sd = (real)p->noise_std;
     vr *wl = job->buffers + worker * 2 * Q2, *dl = wl + Q2;
-        for (int64_t g = g_begin; g < g_end; ++g) {
-            const int64_t i0 = g * LANES, nl = K - i0 < LANES ? K - i0 : LANES;
-            int64_t idx[LANES];  /* each lane's trial; lanes past K copy the group's first */
-            for (int l = 0; l < LANES; ++l) idx[l] = i0 + (l < nl ? l : 0);
-            /* filled lane by lane below (zeros first, so that no lane is ever read unset) */
-            vr t1 = VS(0), t2 = VS(0), bx = VS(0), mean = VS(0), gam = VS(0), scale = VS(0), b = VS(0), x0 = VS(0),
-               x1 = VS(0);
-            vd cacc = {0}, lacc = {0};
-            uint64_t words[4][LANES];  /* the lanes' xoshiro states, gathered here, then into s */
-            vu s[4];
-            vi rows[MAX_HIST] = {{0}};
-            for (int l = 0; l < LANES; ++l) {
-                const int64_t i = idx[l];
-                t1[l] = theta[2 * i]; t2[l] = theta[2 * i + 1]; bx[l] = body_x[i];
-                mean[l] = reward_mean[i];
-                gam[l] = (real)hp_gamma[i];
-                scale[l] = (real)(hp_lr[i] * (1.0 - hp_gamma[i]));
-                b[l] = running ? (real)0 : (real)hp_baseline[i];
-                cacc[l] = curve_acc[i]; lacc[l] = log_acc[i];
-                for (int j = 0; j < 4; ++j) words[j][l] = rng[4 * i + j];
-                const real *o = obs + i * X;
-                if (k > 0) {
-                    for (int64_t h = 0; h < m; ++h) {
-                        rows[h][l] = (ireal)(h * X0);
-                        for (int64_t c = 0; c < X0; ++c) if (o[h * X0 + c] > (real)0.5) { rows[h][l] = (ireal)(h * X0 + c); break; }
-                    }
-                } else {
-                    x0[l] = o[0]; x1[l] = o[1];
-                }
-                const real *w = W + i * Q2, *d = D + i * Q2;
-                for (int64_t q = 0; q < Q2; ++q) { wl[q][l] = w[q]; dl[q][l] = d[q]; }
-            }
-            memcpy(s, words, sizeof s);
-            int64_t ccount = curve_count, nbin = 0;
-            int valid = 0;  /* the pose below holds the current angles' trigonometry (all lanes) */
-            vr c1 = VS(0), s1 = VS(0), c12 = VS(0), s12 = VS(0);
-            for (int64_t t = 0; t < n; ++t) {
-                vr pu0, pu1, mu0, mu1;
-                if (draws) {
-                    for (int l = 0; l < LANES; ++l) {
-                        const real *dr = draws + (t * K + idx[l]) * 6;
-                        pu0[l] = dr[0]; pu1[l] = dr[1]; mu0[l] = dr[2]; mu1[l] = dr[3];
-                    }
-                } else {
-                    pu0 = vuniform(s); pu1 = vuniform(s); mu0 = vuniform(s); mu1 = vuniform(s);
-                }
-                /* policy: f_j = sigmoid(sum_i x_i w_ij), y_j = [u_j < f_j] */
-                vr l0, l1;
-                if (k > 0) {
-                    for (int l = 0; l < LANES; ++l) {
-                        real a0 = wl[2 * rows[0][l]][l], a1 = wl[2 * rows[0][l] + 1][l];
-                        for (int64_t h = 1; h < m; ++h) { a0 += wl[2 * rows[h][l]][l]; a1 += wl[2 * rows[h][l] + 1][l]; }
-                        l0[l] = a0; l1[l] = a1;
-                    }
-                } else {
-                    l0 = x0 * wl[0] + x1 * wl[2] + wl[4];
-                    l1 = x0 * wl[1] + x1 * wl[3] + wl[5];
-                }
-                vr f0 = (real)1 / ((real)1 + vexp(-l0));
-                vr f1 = (real)1 / ((real)1 + vexp(-l1));
-                vr y0 = vsel(pu0 < f0, VS(1), VS(0)), y1 = vsel(pu1 < f1, VS(1), VS(0));
-                /* crawler_move */
-                vr n1 = vclamp(t1 + ((real)2 * y0 - (real)1) * (mlow + mspan * mu0), lo1, hi1);
-                vr n2 = vclamp(t2 + ((real)2 * y1 - (real)1) * (mlow + mspan * mu1), lo2, hi2);
-                vi free_ = ((t1 > ct1) & (n1 > ct1)) | ((t1 + t2 > ct12) & (n1 + n2 > ct12));
-                vr r = VS(0);
-                if (vany(~free_)) {  /* displacement, for every lane; those that cannot touch keep 0 */
-                    if (!valid) vpose_at(t1, t2, &c1, &s1, &c12, &s12);
-                    vr sd1, cd1, sd12, cd12;
-                    vsmall_sincos((n1 - t1) * DEG / (real)S, &sd1, &cd1);
-                    vsmall_sincos(((n1 + n2) - (t1 + t2)) * DEG / (real)S, &sd12, &cd12);
-                    vr tx = jx + ua * c1 + fa * c12;
-                    vr ty = jy + ua * s1 + fa * s12;
-                    vr dx = VS(0);
-                    for (int64_t i = 1; i <= S; ++i) {
-                        if (i == S) {
-                            vpose_at(n1, n2, &c1, &s1, &c12, &s12);
-                        } else {
-                            vr c = c1 * cd1 - s1 * sd1; s1 = s1 * cd1 + c1 * sd1; c1 = c;
-                            c = c12 * cd12 - s12 * sd12; s12 = s12 * cd12 + c12 * sd12; c12 = c;
-                        }
-                        vr tx2 = jx + ua * c1 + fa * c12;
-                        vr ty2 = jy + ua * s1 + fa * s12;
-                        dx -= vsel((ty <= 0) & (ty2 <= 0), tx2 - tx, VS(0));
-                        tx = tx2; ty = ty2;
-                    }
-                    r = vsel(free_, VS(0), dx);
-                    valid = 1;
-                } else {
-                    valid = 0;
-                }
-                t1 = n1; t2 = n2; bx += r;
-                /* update: W += lr (1 - gamma) (r - b) D */
-                vr base = b;
-                if (running) {
-                    base = mean;
-                    mean += (r - mean) * (real)(1.0 / (double)(reward_count + t + 1));
-                }
-                vr c = scale * (r - base);
-                vr e0 = y0 - f0, e1 = y1 - f1;
-                if (k > 0) {  /* D = gamma D + e (e nonzero in each block's row), W += c D */
-                    const vr nz = VS(-0.0);  /* x + -0 is x for every x */
-                    for (int64_t h = 0; h < m; ++h) {
-                        const vi row = rows[h];
-                        for (int64_t q = h * X0; q < (h + 1) * X0; ++q) {
-                            vi hit = row == (ireal)q;
-                            vr d0 = dl[2 * q] * gam + vsel(hit, e0, nz), d1 = dl[2 * q + 1] * gam + vsel(hit, e1, nz);
-                            dl[2 * q] = d0; dl[2 * q + 1] = d1;
-                            wl[2 * q] += c * d0; wl[2 * q + 1] += c * d1;
-                        }
-                    }
-                } else {
-                    vr e[6] = {x0 * e0, x0 * e1, x1 * e0, x1 * e1, e0, e1};
-                    for (int q = 0; q < 6; ++q) { dl[q] = dl[q] * gam + e[q]; wl[q] += c * dl[q]; }
-                }
-                /* RECORD */
-                if (rewards) for (int64_t l = 0; l < nl; ++l) rewards[t * K + i0 + l] = r[l];
-                vd rd = __builtin_convertvector(r, vd);
-                cacc += rd; lacc += rd;
-                if (++ccount == bin_size) {
-                    for (int64_t l = 0; l < nl; ++l) bins_out[nbin * K + i0 + l] = cacc[l];
-                    ++nbin; cacc = (vd){0}; ccount = 0;
-                }
-                /* OBSERVE_NEXT */
-                vr z0, z1;
-                if (draws) {
-                    for (int l = 0; l < LANES; ++l) { const real *dr = draws + (t * K + idx[l]) * 6; z0[l] = dr[4]; z1[l] = dr[5]; }
-                } else {
-                    vnormal_pair(s, &z0, &z1);
-                }
-                vr u0 = vclamp((t1 + sd * z0 - lo1) / (hi1 - lo1), 0, 1);
-                vr u1 = vclamp((t2 + sd * z1 - lo2) / (hi2 - lo2), 0, 1);
-                if (k > 0) {
-                    const ireal km1 = (ireal)(k - 1);
-                    vi a0 = vtoi((real)k * u0), a1 = vtoi((real)k * u1);
-                    a0 = visel(a0 > km1, (vi){0} + km1, a0);
-                    a1 = visel(a1 > km1, (vi){0} + km1, a1);
-                    for (int64_t h = m - 1; h > 0; --h) rows[h] = rows[h - 1] + (ireal)X0;
-                    rows[0] = a0 * (ireal)k + a1;
-                } else {
-                    x0 = u0; x1 = u1;
-                }
-            }
-            for (int64_t l = 0; l < nl; ++l) {  /* the group's real trials back to the arrays */
-                const int64_t i = i0 + l;
-                theta[2 * i] = t1[l]; theta[2 * i + 1] = t2[l]; body_x[i] = bx[l];
-                env_steps[i] += n;
-                curve_acc[i] = cacc[l]; log_acc[i] = lacc[l];
-                reward_mean[i] = mean[l];
-                for (int j = 0; j < 4; ++j) rng[4 * i + j] = s[j][l];
-                real *w = W + i * Q2, *d = D + i * Q2;
-                for (int64_t q = 0; q < Q2; ++q) { w[q] = wl[q][l]; d[q] = dl[q][l]; }
-                real *o = obs + i * X;
-                if (k > 0) { memset(o, 0, sizeof(real) * X); for (int64_t h = 0; h < m; ++h) o[rows[h][l]] = 1; }
-                else { o[0] = x0[l]; o[1] = x1[l]; o[2] = 1; }
-            }
+    for (int64_t g = g_begin; g < g_end; ++g) {
+        Group G;
+        group_load(&B, common, g, K, &G);
+        vr mean = VS(0), gam = VS(0), scale = VS(0), b = VS(0);
+        for (int l = 0; l < LANES; ++l) {
+            const int64_t i = G.idx[l];
+            mean[l] = reward_mean[i];
+            gam[l] = (real)hp_gamma[i];
+            scale[l] = (real)(hp_lr[i] * (1.0 - hp_gamma[i]));
+            b[l] = running ? (real)0 : (real)hp_baseline[i];
+            const real *w = W + i * Q2, *d = D + i * Q2;
+            for (int64_t q = 0; q < Q2; ++q) { wl[q][l] = w[q]; dl[q][l] = d[q]; }
         }
+        for (int64_t t = 0; t < n; ++t) {
+            vr pu0, pu1, mu0, mu1;
+            step_draws(common, &G, t, K, 4, &pu0, &pu1, &mu0, &mu1);
+            /* policy: f_j = sigmoid(sum_i x_i w_ij), y_j = [u_j < f_j] */
+            vr l0, l1;
+            if (k > 0) {
+                for (int l = 0; l < LANES; ++l) {
+                    real a0 = wl[2 * G.rows[0][l]][l], a1 = wl[2 * G.rows[0][l] + 1][l];
+                    for (int64_t h = 1; h < m; ++h) { a0 += wl[2 * G.rows[h][l]][l]; a1 += wl[2 * G.rows[h][l] + 1][l]; }
+                    l0[l] = a0; l1[l] = a1;
+                }
+            } else {
+                l0 = G.x0 * wl[0] + G.x1 * wl[2] + wl[4];
+                l1 = G.x0 * wl[1] + G.x1 * wl[3] + wl[5];
+            }
+            vr f0 = (real)1 / ((real)1 + vexp(-l0));
+            vr f1 = (real)1 / ((real)1 + vexp(-l1));
+            vr y0 = vsel(pu0 < f0, VS(1), VS(0)), y1 = vsel(pu1 < f1, VS(1), VS(0));
+            vr r = vcrawler_move(&B, &G, y0, y1, mu0, mu1);
+            /* update: W += lr (1 - gamma) (r - b) D */
+            vr base = b;
+            if (running) {
+                base = mean;
+                mean += (r - mean) * (real)(1.0 / (double)(reward_count + t + 1));
+            }
+            vr c = scale * (r - base);
+            vr e0 = y0 - f0, e1 = y1 - f1;
+            if (k > 0) {  /* D = gamma D + e (e nonzero in each block's row), W += c D */
+                const vr nz = VS(-0.0);  /* x + -0 is x for every x */
+                for (int64_t h = 0; h < m; ++h) {
+                    const vi row = G.rows[h];
+                    for (int64_t q = h * X0; q < (h + 1) * X0; ++q) {
+                        vi hit = row == (ireal)q;
+                        vr d0 = dl[2 * q] * gam + vsel(hit, e0, nz), d1 = dl[2 * q + 1] * gam + vsel(hit, e1, nz);
+                        dl[2 * q] = d0; dl[2 * q + 1] = d1;
+                        wl[2 * q] += c * d0; wl[2 * q + 1] += c * d1;
+                    }
+                }
+            } else {
+                vr e[6] = {G.x0 * e0, G.x0 * e1, G.x1 * e0, G.x1 * e1, e0, e1};
+                for (int q = 0; q < 6; ++q) { dl[q] = dl[q] * gam + e[q]; wl[q] += c * dl[q]; }
+            }
+            group_record(common, &G, r, t, K);
+            group_observe(&B, common, &G, t, K);
+        }
+        group_store(&B, common, &G, n);
+        for (int64_t l = 0; l < G.nl; ++l) {  /* the group's real trials' learner back to the arrays */
+            const int64_t i = G.i0 + l;
+            reward_mean[i] = mean[l];
+            real *w = W + i * Q2, *d = D + i * Q2;
+            for (int64_t q = 0; q < Q2; ++q) { w[q] = wl[q][l]; d[q] = dl[q][l]; }
+        }
+    }
 }
 
 int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *W, real *D,
@@ -805,12 +709,11 @@ int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t 
 }
 
 int64_t FN(sga_simd_lanes)(void) { return LANES; }
-#endif /* __GNUC__ */
 
 #ifndef SIMD_ONLY
-/* The widest SIMD build this CPU runs: 2 AVX-512 (F, DQ, VL, BW), 1 AVX2, 0 neither (or not x86 / GCC). */
+/* The widest SIMD build this CPU runs: 2 AVX-512 (F, DQ, VL, BW), 1 AVX2, 0 neither (or not x86). */
 int64_t FN(torchsga_simd_isa)(void) {
-#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+#if defined(__x86_64__) || defined(__i386__)
     __builtin_cpu_init();
     if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vl") &&
         __builtin_cpu_supports("avx512bw"))
@@ -819,16 +722,21 @@ int64_t FN(torchsga_simd_isa)(void) {
 #endif
     return 0;
 }
-#endif
 
-#ifndef SIMD_ONLY
-/* An action index from probabilities by inverse CDF: #{j : u >= p_0 + ... + p_j}, at most A - 1. */
-static inline int64_t inverse_cdf(const real *probs, int64_t A, real u) {
-    real c = 0;
-    int64_t a = 0;
-    for (int64_t j = 0; j < A; ++j) { c += probs[j]; if (u >= c) ++a; }
-    return a < A - 1 ? a : A - 1;
+/* An action index in every lane from probabilities [A] (in lanes) by inverse CDF:
+ * #{j : u >= p_0 + ... + p_j}, at most A - 1. */
+static inline vi vinverse_cdf(const vr *probs, int64_t A, vr u) {
+    vr c = VS(0);
+    vi a = (vi){0};
+    for (int64_t j = 0; j < A; ++j) { c += probs[j]; a -= u >= c; }  /* a true comparison is -1 */
+    const vi last = (vi){0} + (ireal)(A - 1);
+    return visel(a < last, a, last);
 }
+
+/* the crawler's action bits of action indices (envs.Crawler: act >> 1, act & 1) */
+static inline void action_bits(vi act, vr *y0, vr *y1) { *y0 = vfromi(act >> 1); *y1 = vfromi(act & 1); }
+
+#define MAX_ACTIONS 16  /* the engine runs 4 (the crawler's) */
 
 /* Q(a, X) for every action into out[A], tabular (k > 0: row `cell`) or linear (x0, x1, 1); returns the max. */
 static inline real q_values(const real *tab, int64_t k, int64_t cell, real x0, real x1, int64_t A, real *out) {
@@ -841,53 +749,70 @@ static inline real q_values(const real *tab, int64_t k, int64_t cell, real x0, r
 }
 
 /* One-step Q-learning with Boltzmann exploration (section 4.2.2), tabular (cells: table [K, X, A]) or
- * linear (continuous: table [K, 3, A], Q(a, X) = sum_i x_i w_ia); step0 = learn calls so far. */
+ * linear (continuous: table [K, 3, A], Q(a, X) = sum_i x_i w_ia); step0 = learn calls so far. The
+ * crawler and the Boltzmann probabilities run in lanes, the table's reads and updates lane by lane. */
 typedef struct { const Params *p; int64_t K, n; real *table; int64_t step0; const Common *common; } QJob;
 
-static void q_trials(void *arg, int64_t i_begin, int64_t i_end, int64_t worker) {
+static void q_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker) {
     const QJob *job = (const QJob *)arg;
     const Params *p = job->p;
     const int64_t K = job->K, n = job->n, step0 = job->step0;
-    real *table = job->table;
     const Common *common = job->common;
     (void)worker;
-    COMMON_UNPACK
-    const int64_t X = p->obs_dim, A = p->n_actions, k = p->k;
-    {
-        for (int64_t i = i_begin; i < i_end; ++i) {
-            TRIAL_BEGIN
-            const real alpha = (real)common->hp_q_alpha[i], qg = (real)common->hp_q_gamma[i];
-            const double numerator = common->hp_temp_numerator[i];
-            real *tab = table + i * X * A;
-            real qx[16], probs[16], qn[16];
-            for (int64_t t = 0; t < n; ++t) {
-                STEP_DRAWS
-                const real temp = (real)(numerator / (p->temp_offset + (double)(step0 + t)));
-                real fx0 = x0, fx1 = x1;  /* the features of X_t (continuous) */
-                int64_t cx = cell;
-                const real m = q_values(tab, k, cell, x0, x1, A, qx);
-                real sum = 0;
-                for (int64_t a = 0; a < A; ++a) { probs[a] = EXP((qx[a] - m) / temp); sum += probs[a]; }
-                for (int64_t a = 0; a < A; ++a) probs[a] /= sum;
-                int64_t act = inverse_cdf(probs, A, DRAW(0));
-                real mu0 = DRAW(2), mu1 = DRAW(3);
-                real r = crawler_move(p, &pose, &t1, &t2, &bx, (real)(act >> 1), (real)(act & 1), mu0, mu1);
-                RECORD(r)
-                OBSERVE_NEXT
-                const real next_max = q_values(tab, k, cell, x0, x1, A, qn);
-                real step = ((r + qg * next_max) - qx[act]) * alpha;  /* alpha (r + gamma max Q' - Q) */
-                if (k > 0) tab[cx * A + act] += step;
-                else { tab[act] += step * fx0; tab[A + act] += step * fx1; tab[2 * A + act] += step; }
-            }
-            TRIAL_END
+    const Body B = body_of(p);
+    const int64_t X = B.X, A = p->n_actions, k = B.k;
+    for (int64_t g = g_begin; g < g_end; ++g) {
+        Group G;
+        group_load(&B, common, g, K, &G);
+        real alpha[LANES], qg[LANES], *tab[LANES];
+        double numerator[LANES];
+        for (int l = 0; l < LANES; ++l) {
+            const int64_t i = G.idx[l];
+            alpha[l] = (real)common->hp_q_alpha[i];
+            qg[l] = (real)common->hp_q_gamma[i];
+            numerator[l] = common->hp_temp_numerator[i];
+            tab[l] = job->table + i * X * A;
         }
+        for (int64_t t = 0; t < n; ++t) {
+            vr u, unused, mu0, mu1;
+            step_draws(common, &G, t, K, 3, &u, &unused, &mu0, &mu1);
+            const vr fx0 = G.x0, fx1 = G.x1;  /* X_t: its features (continuous) and cells */
+            const vi cx = G.rows[0];
+            vr temp = VS(1), m = VS(0), qx[MAX_ACTIONS], probs[MAX_ACTIONS];
+            for (int64_t a = 0; a < A; ++a) qx[a] = VS(0);
+            for (int l = 0; l < LANES; ++l) {
+                real q[MAX_ACTIONS];
+                m[l] = q_values(tab[l], k, cx[l], fx0[l], fx1[l], A, q);
+                for (int64_t a = 0; a < A; ++a) qx[a][l] = q[a];
+                temp[l] = (real)(numerator[l] / (p->temp_offset + (double)(step0 + t)));
+            }
+            vr sum = VS(0);
+            for (int64_t a = 0; a < A; ++a) { probs[a] = vexp((qx[a] - m) / temp); sum += probs[a]; }
+            for (int64_t a = 0; a < A; ++a) probs[a] = probs[a] / sum;
+            const vi act = vinverse_cdf(probs, A, u);
+            vr y0, y1;
+            action_bits(act, &y0, &y1);
+            const vr r = vcrawler_move(&B, &G, y0, y1, mu0, mu1);
+            group_record(common, &G, r, t, K);
+            group_observe(&B, common, &G, t, K);
+            for (int64_t l = 0; l < G.nl; ++l) {  /* learn: the real lanes' tables */
+                real q[MAX_ACTIONS];
+                const real next_max = q_values(tab[l], k, G.rows[0][l], G.x0[l], G.x1[l], A, q);
+                const int64_t a = act[l];
+                real step = ((r[l] + qg[l] * next_max) - qx[a][l]) * alpha[l];  /* alpha (r + gamma max Q' - Q) */
+                if (k > 0) tab[l][cx[l] * A + a] += step;
+                else { tab[l][a] += step * fx0[l]; tab[l][A + a] += step * fx1[l]; tab[l][2 * A + a] += step; }
+            }
+        }
+        group_store(&B, common, &G, n);
     }
 }
 
 void FN(q_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *table, int64_t step0,
                        COMMON_ARGS) {
     QJob job = {p, K, n, table, step0, common};
-    run_parallel(p, team_size(nthreads, K, 32), K, q_trials, &job);
+    const int64_t G = (K + LANES - 1) / LANES;
+    run_parallel(p, team_size(nthreads, G, (32 + LANES - 1) / LANES), G, q_groups, &job);
 }
 
 /* One branch pair of JSJ's evaluation on N entries (section 4.2.3), visited entry j. */
@@ -901,7 +826,8 @@ static inline void jsj_evaluate(int64_t *kc, real *beta, real *est, int64_t N, i
 
 /* The JSJ method (section 4.2.3): Monte-Carlo evaluation of Q(X, a) and V(X), improvement at X_t.
  * Arrays [K, X, A] (k_xa int64, beta_xa, q, weights) and [K, X] (k_x int64, beta_x, v); reward_mean
- * [K]; step0 = learn calls so far. */
+ * [K]; step0 = learn calls so far. The crawler and the action draw run in lanes, the learner lane
+ * by lane. */
 typedef struct {
     const Params *p;
     int64_t K, n;
@@ -911,50 +837,60 @@ typedef struct {
     const Common *common;
 } JsjJob;
 
-static void jsj_trials(void *arg, int64_t i_begin, int64_t i_end, int64_t worker) {
+static void jsj_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker) {
     const JsjJob *job = (const JsjJob *)arg;
     const Params *p = job->p;
     const int64_t K = job->K, n = job->n, step0 = job->step0;
-    int64_t *k_xa = job->k_xa, *k_x = job->k_x;
-    real *beta_xa = job->beta_xa, *beta_x = job->beta_x, *q = job->q, *v = job->v, *weights = job->weights;
-    real *reward_mean = job->reward_mean;
     const Common *common = job->common;
     (void)worker;
-    COMMON_UNPACK
-    const int64_t X = p->obs_dim, A = p->n_actions;
-    {
-        for (int64_t i = i_begin; i < i_end; ++i) {
-            TRIAL_BEGIN
-            const real g = (real)common->hp_gamma_t[i], inc = (real)common->hp_increment[i];
-            int64_t *kxa = k_xa + i * X * A, *kx = k_x + i * X;
-            real *bxa = beta_xa + i * X * A, *bxx = beta_x + i * X, *qq = q + i * X * A, *vv = v + i * X;
-            real *ww = weights + i * X * A;
-            real mean = reward_mean[i];
-            for (int64_t t = 0; t < n; ++t) {
-                STEP_DRAWS
-                int64_t cx = cell;
-                int64_t act = inverse_cdf(ww + cx * A, A, DRAW(0));
-                real mu0 = DRAW(2), mu1 = DRAW(3);
-                real r = crawler_move(p, &pose, &t1, &t2, &bx, (real)(act >> 1), (real)(act & 1), mu0, mu1);
-                RECORD(r)
-                mean += (r - mean) * (real)(1.0 / (double)(step0 + t + 1));  /* rbar over r_0..r_t */
-                real delta = r - mean;
-                jsj_evaluate(kxa, bxa, qq, X * A, cx * A + act, delta, g);
-                jsj_evaluate(kx, bxx, vv, X, cx, delta, g);
+    const Body B = body_of(p);
+    const int64_t X = B.X, A = p->n_actions;
+    for (int64_t g = g_begin; g < g_end; ++g) {
+        Group G;
+        group_load(&B, common, g, K, &G);
+        real gt[LANES], inc[LANES], mean[LANES];
+        for (int l = 0; l < LANES; ++l) {
+            const int64_t i = G.idx[l];
+            gt[l] = (real)common->hp_gamma_t[i];
+            inc[l] = (real)common->hp_increment[i];
+            mean[l] = job->reward_mean[i];
+        }
+        for (int64_t t = 0; t < n; ++t) {
+            vr u, unused, mu0, mu1;
+            step_draws(common, &G, t, K, 3, &u, &unused, &mu0, &mu1);
+            const vi cx = G.rows[0];  /* X_t's cell */
+            vr probs[MAX_ACTIONS];
+            for (int64_t a = 0; a < A; ++a) {
+                probs[a] = VS(0);
+                for (int l = 0; l < LANES; ++l) probs[a][l] = job->weights[(G.idx[l] * X + cx[l]) * A + a];
+            }
+            const vi act = vinverse_cdf(probs, A, u);
+            vr y0, y1;
+            action_bits(act, &y0, &y1);
+            const vr r = vcrawler_move(&B, &G, y0, y1, mu0, mu1);
+            group_record(common, &G, r, t, K);
+            for (int64_t l = 0; l < G.nl; ++l) {  /* learn: the real lanes' tables */
+                const int64_t i = G.i0 + l, c = cx[l], a = act[l];
+                int64_t *kxa = job->k_xa + i * X * A, *kx = job->k_x + i * X;
+                real *bxa = job->beta_xa + i * X * A, *bxx = job->beta_x + i * X, *qq = job->q + i * X * A;
+                real *vv = job->v + i * X, *row = job->weights + (i * X + c) * A;
+                mean[l] += (r[l] - mean[l]) * (real)(1.0 / (double)(step0 + t + 1));  /* rbar over r_0..r_t */
+                const real delta = r[l] - mean[l];
+                jsj_evaluate(kxa, bxa, qq, X * A, c * A + a, delta, gt[l]);
+                jsj_evaluate(kx, bxx, vv, X, c, delta, gt[l]);
                 /* improvement at X_t: the first argmax of Q(X_t, a) - V(X_t) gains inc, the row renormalizes */
                 int64_t best = 0;
-                real bestv = qq[cx * A] - vv[cx];
-                for (int64_t a = 1; a < A; ++a) { real adv = qq[cx * A + a] - vv[cx]; if (adv > bestv) { bestv = adv; best = a; } }
-                real *row = ww + cx * A;
-                row[best] += inc;
+                real bestv = qq[c * A] - vv[c];
+                for (int64_t b = 1; b < A; ++b) { real adv = qq[c * A + b] - vv[c]; if (adv > bestv) { bestv = adv; best = b; } }
+                row[best] += inc[l];
                 real sum = 0;
-                for (int64_t a = 0; a < A; ++a) sum += row[a];
-                for (int64_t a = 0; a < A; ++a) row[a] /= sum;
-                OBSERVE_NEXT
+                for (int64_t b = 0; b < A; ++b) sum += row[b];
+                for (int64_t b = 0; b < A; ++b) row[b] /= sum;
             }
-            reward_mean[i] = mean;
-            TRIAL_END
+            group_observe(&B, common, &G, t, K);
         }
+        for (int64_t l = 0; l < G.nl; ++l) job->reward_mean[G.i0 + l] = mean[l];
+        group_store(&B, common, &G, n);
     }
 }
 
@@ -962,7 +898,8 @@ void FN(jsj_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
                          real *beta_xa, real *beta_x, real *q, real *v, real *weights, real *reward_mean,
                          int64_t step0, COMMON_ARGS) {
     JsjJob job = {p, K, n, k_xa, k_x, beta_xa, beta_x, q, v, weights, reward_mean, step0, common};
-    run_parallel(p, team_size(nthreads, K, 32), K, jsj_trials, &job);
+    const int64_t G = (K + LANES - 1) / LANES;
+    run_parallel(p, team_size(nthreads, G, (32 + LANES - 1) / LANES), G, jsj_groups, &job);
 }
 
 /* The layouts of Params and Common, exported so that torchsga/fast/engine.py builds its ctypes
