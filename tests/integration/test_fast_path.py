@@ -160,9 +160,10 @@ def _float32_worst(learner, observation, m, baseline, *, wrong=1.0, K=12, n=400,
     each trial's first differing action, and the share of trial-steps compared.
 
     The bound. Until a trial's actions differ, both paths do the same operations on the same
-    float32 inputs, up to the association of some products and libm: the joint angles agree
-    exactly (asserted: same expression, same order), and a reward, a sum of S = substeps
-    differences of tip coordinates no larger than X = joint_x + upper_arm + forearm (86), differs
+    float32 inputs, up to the association of some products and the kernel's exp, log, sin and cos
+    polynomials (torch has its own): the joint angles agree exactly (asserted: same expression,
+    same order), and a reward, a sum of S = substeps differences of tip coordinates no larger
+    than X = joint_x + upper_arm + forearm (86), differs
     by at most 2 S u X, u = 2**-24 (one rounding per coordinate and path). Each learned quantity Q
     changes every step by a step size <= 1 (lr, alpha, 1/k) times terms built from rewards and Q;
     a discounted recursion carries each step's rounding on for 1 / (1 - gamma) steps (SGA's trace,

@@ -267,12 +267,13 @@ class _FusedCrawler:
         if self.isa is not None:
             variant = suffix + ("" if self.isa == "generic" else f"_{self.isa}")
             self._fn = getattr(lib, f"sga_simd_crawler_run{variant}")
-            lanes = getattr(lib, f"sga_simd_lanes{variant}")
-            lanes.restype = _I
-            self.lanes = int(lanes())
-        else:
+        else:  # Q-learning and JSJ: the default target's build
+            variant = suffix
             self._fn = getattr(lib, f"{self.kind}_crawler_run{suffix}")
-            self.lanes = 1
+        lanes = getattr(lib, f"torchsga_lanes{variant}")
+        lanes.restype = _I
+        #: trials per group of the kernel's build (the crawler runs them side by side in vector lanes)
+        self.lanes = int(lanes())
         self._fn.argtypes = _ARGTYPES[self.kind]
         self._fn.restype = _I if self.kind == "sga" else None
         self.env, self.learner = env, learner

@@ -708,7 +708,8 @@ int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t 
     return 0;
 }
 
-int64_t FN(sga_simd_lanes)(void) { return LANES; }
+/* the lanes of this build: every kernel in it runs groups of LANES trials */
+int64_t FN(torchsga_lanes)(void) { return LANES; }
 
 #ifndef SIMD_ONLY
 /* The widest SIMD build this CPU runs: 2 AVX-512 (F, DQ, VL, BW), 1 AVX2, 0 neither (or not x86). */

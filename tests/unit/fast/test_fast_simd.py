@@ -1,7 +1,8 @@
-"""The SGA kernel (sga_simd_crawler_run): each trial's numbers depend on its own state and
-stream only, whatever K, lane, group, lane count (one lane included) or instruction set; it writes
-nothing past the K trials. (tests/integration/test_fast_path.py compares it with the
-general path on identical draws.)"""
+"""The kernels in lanes: each trial's numbers depend on its own state and stream only, whatever K,
+lane, group, lane count (one lane included) or instruction set (SGA, sga_simd_crawler_run), and
+whatever K, lane or group (Q-learning and JSJ, which step the crawler with the same vector code);
+nothing is written past the K trials. (tests/integration/test_fast_path.py compares every kernel
+with the general path on identical draws.)"""
 
 import pytest
 import torch
@@ -166,3 +167,59 @@ def test_a_simd_build_the_cpu_lacks_is_refused_by_name():
     lib = _build.load()
     with pytest.raises(ValueError, match=r"Invalid simd value: 'neon' \(expected True, False or one of generic"):
         _simd_isa(lib, "_f32", "neon")
+
+
+# Q-learning and JSJ: the crawler in lanes (the same vector code as SGA's), the table learners lane by lane
+TABLE_LEARNERS = {"q": ("table",), "jsj": ("k_xa", "k_x", "beta_xa", "beta_x", "q", "v", "weights", "reward_mean")}
+TABLE_SETTINGS = [("q", 4), ("q", "continuous"), ("jsj", 3)]
+
+
+def _table_setup(learner, K, observation, dtype, seed):
+    cfg = Config.from_flat(learner=learner, observation=observation, trials=K, dtype=str(dtype).split(".")[-1], seed=seed)
+    env = Crawler(K, observation=observation, dtype=dtype, seed=seed)
+    obs, _ = env.reset()
+    l = make_learner(cfg, env, torch.device("cpu"))
+    from torchsga.fast import fused_engine
+
+    return env, l, obs, fused_engine(env, l)
+
+
+def _table_run(learner, setup, n):
+    env, l, obs, engine = setup
+    K = l.n_trials
+    curve, log_acc = BinnedCurve(40, K), torch.zeros(K, dtype=F64)
+    rewards = engine.advance(n, obs, curve, log_acc, return_rewards=True)
+    st = env.state
+    out = {"theta": st.theta, "body_x": st.body_x, "steps": st.steps, "rng": engine.rng, "obs": obs,
+           "log_acc": log_acc, "curve": curve.values()[1].T, "curve_acc": curve.accumulator, "rewards": rewards.T,
+           **{name: getattr(l, name) for name in TABLE_LEARNERS[learner]}}
+    return {k: v.clone() for k, v in out.items()}
+
+
+def _table_copy_rows(learner, dst, src, rows):
+    (env_d, l_d, o_d, e_d), (env_s, l_s, o_s, e_s) = dst, src
+    env_d._state = CrawlerState(*(t[rows].clone() for t in env_s.state))
+    o_d.copy_(o_s[rows])
+    e_d.rng.copy_(e_s.rng[rows])
+    for name in TABLE_LEARNERS[learner]:
+        getattr(l_d, name).copy_(getattr(l_s, name)[rows])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("learner, observation", TABLE_SETTINGS)
+def test_q_and_jsj_trials_get_the_same_bits_in_any_lane_group_and_k(learner, observation, dtype):
+    """Q-learning and JSJ kernels (groups of lanes, the last one partly idle): a 37-trial run that
+    has learned for 150 steps, its rows copied into a 20-trial run in reverse order (each trial in
+    another lane and group, K no multiple of the lane count): equal bits in every output and every
+    table row for the next 250 steps."""
+    big = _table_setup(learner, 37, observation, dtype, seed=3)
+    assert big[3].lanes > 1
+    _table_run(learner, big, 150)  # tables, angles and streams away from their start
+    small = _table_setup(learner, 20, observation, dtype, seed=99)  # other seed: every row is overwritten
+    rows = torch.arange(36, 16, -1)
+    _table_copy_rows(learner, small, big, rows)
+    small[1].step = big[1].step  # the schedules' step count (temperature, rbar)
+    out_big, out_small = _table_run(learner, big, 250), _table_run(learner, small, 250)
+    assert (out_big["rewards"] != 0).float().mean() > 0.1, "the trajectories include contact"
+    for key, value in out_small.items():
+        assert torch.equal(value, out_big[key][rows]), key

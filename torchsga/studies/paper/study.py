@@ -23,7 +23,7 @@ from torchsga._primitives import categorical_sample
 from torchsga.envs.plotting import animate_gait, plot_trajectory
 from torchsga.experiment.config import Config, ConfigError
 from torchsga.experiment.preflight import check_folder
-from torchsga.experiment.runner import Runner
+from torchsga.experiment.runner import Runner, _torch_threads
 from torchsga.experiment.sweep import plot_sensitivity, sweep_table
 from torchsga.plots import plot_learning_curves
 from torchsga.plots.curves import curve_band
@@ -693,5 +693,6 @@ def _claims_table(verdicts: list[Verdict], measured: str) -> list[str]:
 
 def from_command_line(call: StudyCall) -> int:
     """``train.py --experiment paper``: the runs take train.py's settings (``--trials``, ``--steps``, ...)."""
-    run_paper(call.out, base=call.config, log=call.log)
+    with _torch_threads(call.config):  # the threads run() takes for these settings (``--threads``, default 0)
+        run_paper(call.out, base=call.config, log=call.log)
     return 0
