@@ -106,8 +106,8 @@ CASES = [("sga", 4, 1, 0.01), ("sga", 8, 1, "running"), ("sga", "continuous", 1,
          ("q", 4, 1, None), ("q", "continuous", 1, None), ("jsj", 3, 1, None), ("jsj", 8, 1, None)]
 
 
-# SGA runs on the SIMD kernel's widest build (the default) and on its one-lane build (simd=False)
-CASES_KERNELS = [(*case, True) for case in CASES] + [(*case, False) for case in CASES if case[0] == "sga"]
+# every kernel runs on its widest build (the default) and on its one-lane build (simd=False)
+CASES_KERNELS = [(*case, True) for case in CASES] + [(*case, False) for case in CASES]
 
 
 @pytest.mark.parametrize("learner, observation, m, baseline, simd", CASES_KERNELS)
@@ -122,8 +122,8 @@ def test_fused_kernel_equals_the_librarys_learner_on_the_same_draws_in_float64(l
     before = _learned(l_g)
     driven, core = _core(env_g, draws)
     obs_g, rewards_g = _general_path(driven, l_g, o_g, draws)
-    engine = fused_engine(env_f, l_f, **({} if learner != "sga" else {"simd": simd}))
-    assert learner != "sga" or engine.simd == simd and (engine.lanes == 1) == (not simd)
+    engine = fused_engine(env_f, l_f, simd=simd)
+    assert engine.simd == simd and (engine.lanes == 1) == (not simd)
     curve, log_acc = BinnedCurve(50, K), torch.zeros(K, dtype=F64)
     rewards_f = engine.advance(n, o_f, curve, log_acc, draws=draws, return_rewards=True)
     tol = dict(atol=1e-9, rtol=0)
@@ -190,7 +190,7 @@ def _float32_worst(learner, observation, m, baseline, *, wrong=1.0, K=12, n=400,
     draws = _draws(n, K, seed=5, dtype=torch.float32)
     driven, core = _core(env_g, draws)
     l_g.draws = ReplayPolicyUniforms(draws)
-    engine = fused_engine(env_f, l_f, **({} if learner != "sga" else {"simd": simd}))
+    engine = fused_engine(env_f, l_f, simd=simd)
     curve, log_acc = BinnedCurve(50, K), torch.zeros(K, dtype=F64)
     same = torch.ones(K, dtype=torch.bool)  # no differing action yet
     worst, compared = 0.0, 0
@@ -372,9 +372,8 @@ from torchsga.fast import engine as fast_engine
 fast_engine.check_rng_state = lambda *args, **kwargs: None  # the engine's check off: the C kernels alone
 for learner, observation, dtype, simd in (("sga", 4, torch.float32, True), ("sga", "continuous", torch.float64, True),
                                           ("sga", 4, torch.float64, False), ("q", 4, torch.float64, True),
-                                          ("jsj", 3, torch.float32, True)):
-    kw = {"simd": simd} if learner == "sga" else {}
-    env, l, obs, e = t._engine(learner, K=5, observation=observation, dtype=dtype, **kw)
+                                          ("jsj", 3, torch.float32, True), ("q", "continuous", torch.float32, False)):
+    env, l, obs, e = t._engine(learner, K=5, observation=observation, dtype=dtype, simd=simd)
     e.rng.zero_()
     e.advance(300, obs, BinnedCurve(50, 5), torch.zeros(5, dtype=torch.float64))
     assert torch.count_nonzero(e.rng) == 0 and torch.isfinite(env.state.theta).all()
@@ -398,7 +397,7 @@ def _python(code, *args, **kwargs):
 def test_a_zero_generator_state_cannot_hang_the_c_kernels():
     """The C kernels called with all-zero xoshiro256++ states (the engine's own check switched off,
     in a subprocess with a timeout): each returns, its bounded rejection loop giving the documented
-    (0, 0) pair, for the SIMD SGA kernel in both precisions, the one-lane build and Q-learning / JSJ."""
+    (0, 0) pair, for the SGA, Q-learning and JSJ kernels in both precisions and one-lane builds."""
     import subprocess
 
     from torchsga.fast import _build
@@ -412,7 +411,7 @@ def test_a_zero_generator_state_cannot_hang_the_c_kernels():
         out, err = proc.communicate()
         pytest.fail(f"the kernel did not return on an all-zero generator state; it got through: {out!r}")
     assert proc.returncode == 0, err
-    assert out.count("returned") == 5, out
+    assert out.count("returned") == 6, out
 
 
 _LONG_CALL = """
@@ -472,10 +471,9 @@ class _CountingKernel:
 def test_advance_in_many_short_kernel_calls_equals_one_call_bit_for_bit(learner, observation, simd):
     """The same run as one kernel call of 300 steps and as calls of one step (call_seconds tiny):
     torch.equal on every output and every piece of state, in float32 where rounding would show."""
-    kw = {"simd": simd} if learner == "sga" else {}
     outs = []
     for call_seconds in (1e-12, None):
-        env, l, obs, e = _engine(learner, K=7, observation=observation, dtype=torch.float32, **kw)
+        env, l, obs, e = _engine(learner, K=7, observation=observation, dtype=torch.float32, simd=simd)
         e._fn = counting = _CountingKernel(e._fn)
         if call_seconds is None:
             e._chunk = 300  # one call

@@ -58,10 +58,10 @@ BASE_FLAGS = ["-O3", "-std=c11", "-fPIC", "-pthread", "-ffp-contract=off", "-fno
               "-Wno-psabi"]  # psabi: a note that wide vectors change the ABI of calls between objects; these are static
 VARIANTS = {"f32": ["-DREAL=float", "-DREAL_BITS=32"], "f64": ["-DREAL=double", "-DREAL_BITS=64"]}
 #: The builds of each precision: (name, extra flags, lanes per precision, required). "" is the full
-#: build (every kernel, the compiler's default target: SSE2 on x86-64); the others hold only the
-#: SIMD SGA kernel (-DSIMD_ONLY) as sga_simd_crawler_run_f32_<name> etc.: "one" with a single lane
-#: (the SGA kernel of simd=False), "avx2" and "avx512" for wider x86 instruction sets, of which
-#: engine.py takes the widest the CPU runs. Lane counts chosen by measurement on an AVX-512 Xeon:
+#: build (the compiler's default target: SSE2 on x86-64, with the CPU probe and the struct layouts);
+#: the others hold only the kernels (-DSIMD_ONLY) as sga_simd_crawler_run_f32_<name>,
+#: q_crawler_run_f32_<name> etc.: "one" with a single lane (simd=False), "avx2" and "avx512" for
+#: wider x86 instruction sets, of which engine.py takes the widest the CPU runs. Lane counts chosen by measurement on an AVX-512 Xeon:
 #: best where a lane's xoshiro state word sits in one or two registers. Results do not depend on
 #: the choice: lanes never mix and nothing is fused (-ffp-contract=off).
 BUILDS = [("", [], {"f32": 4, "f64": 2}, True), ("one", [], {"f32": 1, "f64": 1}, True)]

@@ -162,6 +162,8 @@ _ARGTYPES = {  # (Params *, K, n, threads, the learner's arrays and counters, Co
     "q": [_P, _I, _I, _I, _P, _I, _P],
     "jsj": [_P, _I, _I, _I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _P],
 }
+#: each kernel's C name, before the build's suffix (_f32, _f64_avx2, ...)
+_SYMBOLS = {"sga": "sga_simd_crawler_run", "q": "q_crawler_run", "jsj": "jsj_crawler_run"}
 
 
 def _asin_bound(ratio: float) -> float:
@@ -206,7 +208,7 @@ SIMD_ISAS = ("generic", "avx2", "avx512")  # narrowest first; "generic": the com
 
 
 def _simd_isa(lib: Any, suffix: str, simd: bool | str) -> str:
-    """Which build of the SGA kernel to call: the widest this CPU runs and the library has
+    """Which build of a kernel to call: the widest this CPU runs and the library has
     (``simd=True``), the one named (one of :data:`SIMD_ISAS`), or the one-lane build
     (``simd=False``: ``"one"``). A named build the CPU or the library lacks is a ValueError."""
     if simd is False:
@@ -259,17 +261,11 @@ class _FusedCrawler:
             raise NotApplicable(_build.load_error or "the fused kernel could not be built")
         suffix = "_f32" if env.dtype == torch.float32 else "_f64"
         self._Params, self._Common = kernel_structs(lib, suffix)
-        if self.kind != "sga" and simd is not True and simd is not False:
-            raise ValueError(f"Invalid simd value: {simd!r} (expected True or False: only the SGA kernel has SIMD builds)")
-        #: the SGA kernel's build ("one", "generic", "avx2", "avx512"); None for the other kernels
-        self.isa = _simd_isa(lib, suffix, simd) if self.kind == "sga" else None
-        self.simd = self.isa not in (None, "one")
-        if self.isa is not None:
-            variant = suffix + ("" if self.isa == "generic" else f"_{self.isa}")
-            self._fn = getattr(lib, f"sga_simd_crawler_run{variant}")
-        else:  # Q-learning and JSJ: the default target's build
-            variant = suffix
-            self._fn = getattr(lib, f"{self.kind}_crawler_run{suffix}")
+        #: the kernel's build: "one" (one lane), "generic" (the compiler's default target), "avx2", "avx512"
+        self.isa = _simd_isa(lib, suffix, simd)
+        self.simd = self.isa != "one"
+        variant = suffix + ("" if self.isa == "generic" else f"_{self.isa}")
+        self._fn = getattr(lib, f"{_SYMBOLS[self.kind]}{variant}")
         lanes = getattr(lib, f"torchsga_lanes{variant}")
         lanes.restype = _I
         #: trials per group of the kernel's build (the crawler runs them side by side in vector lanes)
@@ -501,7 +497,8 @@ class FusedSGACrawler(_FusedCrawler):
 
 class FusedQCrawler(_FusedCrawler):
     """Tabular (cells) or linear (continuous) Q-learning with the paper's Boltzmann schedule on the
-    crawler through the C kernel."""
+    crawler through the C kernel: the crawler and the Boltzmann probabilities in vector lanes, the
+    table's updates lane by lane. Arguments as :class:`FusedSGACrawler`'s."""
 
     kind = "q"
 
@@ -526,7 +523,8 @@ class FusedQCrawler(_FusedCrawler):
 
 
 class FusedJSJCrawler(_FusedCrawler):
-    """The JSJ method on the crawler's cells through the C kernel."""
+    """The JSJ method on the crawler's cells through the C kernel: the crawler and the action draw in
+    vector lanes, the evaluation and improvement lane by lane. Arguments as :class:`FusedSGACrawler`'s."""
 
     kind = "jsj"
 

@@ -711,19 +711,6 @@ int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t 
 /* the lanes of this build: every kernel in it runs groups of LANES trials */
 int64_t FN(torchsga_lanes)(void) { return LANES; }
 
-#ifndef SIMD_ONLY
-/* The widest SIMD build this CPU runs: 2 AVX-512 (F, DQ, VL, BW), 1 AVX2, 0 neither (or not x86). */
-int64_t FN(torchsga_simd_isa)(void) {
-#if defined(__x86_64__) || defined(__i386__)
-    __builtin_cpu_init();
-    if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vl") &&
-        __builtin_cpu_supports("avx512bw"))
-        return 2;
-    if (__builtin_cpu_supports("avx2")) return 1;
-#endif
-    return 0;
-}
-
 /* An action index in every lane from probabilities [A] (in lanes) by inverse CDF:
  * #{j : u >= p_0 + ... + p_j}, at most A - 1. */
 static inline vi vinverse_cdf(const vr *probs, int64_t A, vr u) {
@@ -901,6 +888,19 @@ void FN(jsj_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads
     JsjJob job = {p, K, n, k_xa, k_x, beta_xa, beta_x, q, v, weights, reward_mean, step0, common};
     const int64_t G = (K + LANES - 1) / LANES;
     run_parallel(p, team_size(nthreads, G, (32 + LANES - 1) / LANES), G, jsj_groups, &job);
+}
+
+#ifndef SIMD_ONLY /* once per precision: the CPU probe, the struct layouts, the build key */
+/* The widest SIMD build this CPU runs: 2 AVX-512 (F, DQ, VL, BW), 1 AVX2, 0 neither (or not x86). */
+int64_t FN(torchsga_simd_isa)(void) {
+#if defined(__x86_64__) || defined(__i386__)
+    __builtin_cpu_init();
+    if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vl") &&
+        __builtin_cpu_supports("avx512bw"))
+        return 2;
+    if (__builtin_cpu_supports("avx2")) return 1;
+#endif
+    return 0;
 }
 
 /* The layouts of Params and Common, exported so that torchsga/fast/engine.py builds its ctypes

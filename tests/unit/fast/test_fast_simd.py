@@ -174,14 +174,14 @@ TABLE_LEARNERS = {"q": ("table",), "jsj": ("k_xa", "k_x", "beta_xa", "beta_x", "
 TABLE_SETTINGS = [("q", 4), ("q", "continuous"), ("jsj", 3)]
 
 
-def _table_setup(learner, K, observation, dtype, seed):
+def _table_setup(learner, K, observation, dtype, seed, simd=True):
     cfg = Config.from_flat(learner=learner, observation=observation, trials=K, dtype=str(dtype).split(".")[-1], seed=seed)
     env = Crawler(K, observation=observation, dtype=dtype, seed=seed)
     obs, _ = env.reset()
     l = make_learner(cfg, env, torch.device("cpu"))
     from torchsga.fast import fused_engine
 
-    return env, l, obs, fused_engine(env, l)
+    return env, l, obs, fused_engine(env, l, simd=simd)
 
 
 def _table_run(learner, setup, n):
@@ -223,3 +223,19 @@ def test_q_and_jsj_trials_get_the_same_bits_in_any_lane_group_and_k(learner, obs
     assert (out_big["rewards"] != 0).float().mean() > 0.1, "the trajectories include contact"
     for key, value in out_small.items():
         assert torch.equal(value, out_big[key][rows]), key
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("learner, observation", TABLE_SETTINGS)
+def test_q_and_jsj_give_the_same_bits_in_every_instruction_set_build(learner, observation, dtype):
+    """Q-learning and JSJ on the one-lane, generic, AVX2 and AVX-512 builds (those this CPU runs):
+    identical outputs and tables."""
+    outs = {}
+    for isa in [False, *_isas(dtype)]:
+        setup = _table_setup(learner, 21, observation, dtype, seed=3, simd=isa)
+        assert setup[3].isa == (isa or "one") and (setup[3].lanes == 1) == (isa is False)
+        outs[isa] = _table_run(learner, setup, 280)
+    assert (outs[False]["rewards"] != 0).float().mean() > 0.1, "the trajectories include contact"
+    for isa, out in outs.items():
+        for key, value in out.items():
+            assert torch.equal(value, outs[False][key]), (isa, key)
