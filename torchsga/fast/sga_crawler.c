@@ -5,20 +5,25 @@
  * types); groups are spread over threads (run_parallel). The crawler step (pose, substeps, contact,
  * displacement reward, observation with noise and quantization) is written once, in lanes (the
  * group_* and vcrawler_* functions below), and every kernel steps the crawler with it:
- *   sga_simd_crawler_run  SGA, the learner in lanes too; built by _build.py for the compiler's
- *                         default target, with one lane (simd=False), and for AVX2 and AVX-512;
- *   q_crawler_run, jsj_crawler_run
- *                         Q-learning and JSJ, the crawler in lanes and the table learners lane by
- *                         lane; built for the default target only.
- * Every build and lane count gives the same bits. The arithmetic is the general path's
- * (envs/_crawler_core.py, torchsga.optim.SGAOptimizer with the closed-form eligibility
- * e_ij = x_i (y_j - f_j), torchsga.learners.qlearning, torchsga.learners.JSJLearner) with the same
- * operations in the same order, except these, which round differently from libm's (and torch's):
- * exp (the policy's sigmoid, Q-learning's Boltzmann probabilities), log (the polar method's normal
- * draws), sin and cos (the arm's pose, and per-substep rotations of 0.1 rad or more) are vector
- * polynomials (vexp, vlog, vsincos below, within a few units in the last place of libm's); the
- * square root is IEEE, as libm's. Random numbers come from a per-trial xoshiro256++ stream, or from
- * caller-supplied draws (tests compare both paths on the same draws).
+ *   sga_simd_crawler_run  SGA, its update in lanes too;
+ *   q_crawler_run         Q-learning, its Boltzmann probabilities in lanes, the table lane by lane;
+ *   jsj_crawler_run       JSJ, its action draw in lanes, evaluation and improvement lane by lane.
+ * _build.py builds them all for the compiler's default target, with one lane (simd=False), and for
+ * AVX2 and AVX-512; every build and lane count gives the same bits.
+ *
+ * The arithmetic is the general path's (envs/_crawler_core.py, torchsga.optim.SGAOptimizer with the
+ * closed-form eligibility e_ij = x_i (y_j - f_j), torchsga.learners.qlearning,
+ * torchsga.learners.JSJLearner) with the same operations in the same order, except these, which
+ * round differently from libm's (and torch's): exp (the policy's sigmoid, Q-learning's Boltzmann
+ * probabilities), log (the polar method's normal draws), sin and cos (the arm's pose, and
+ * per-substep rotations of 0.1 rad or more) are vector polynomials (vexp, vlog, vsincos below,
+ * within a few units in the last place of libm's); the square root is IEEE, as libm's. A scalar
+ * port of the same steps with libm's functions differs from these kernels in those four functions
+ * only: rewards and learned values by rounding, and now and then a whole trajectory, where a
+ * rounding moves a sensor reading across a cell boundary or a draw across an action's cumulative
+ * probability (benchmarks/kernel_bits.py counts such trials in the paper's runs). Random numbers
+ * come from a per-trial xoshiro256++ stream, or from caller-supplied draws (tests compare both
+ * paths on the same draws).
  *
  * Compiled twice by torchsga/fast/_build.py: REAL=float (suffix _f32) and REAL=double (_f64); all
  * arithmetic and random numbers are in that precision, like the general path's.
@@ -647,7 +652,9 @@ static void sga_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker
             if (k > 0) {
                 for (int l = 0; l < LANES; ++l) {
                     real a0 = wl[2 * G.rows[0][l]][l], a1 = wl[2 * G.rows[0][l] + 1][l];
-                    for (int64_t h = 1; h < m; ++h) { a0 += wl[2 * G.rows[h][l]][l]; a1 += wl[2 * G.rows[h][l] + 1][l]; }
+                    for (int64_t h = 1; h < m; ++h) {
+                        a0 += wl[2 * G.rows[h][l]][l]; a1 += wl[2 * G.rows[h][l] + 1][l];
+                    }
                     l0[l] = a0; l1[l] = a1;
                 }
             } else {
@@ -869,7 +876,10 @@ static void jsj_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker
                 /* improvement at X_t: the first argmax of Q(X_t, a) - V(X_t) gains inc, the row renormalizes */
                 int64_t best = 0;
                 real bestv = qq[c * A] - vv[c];
-                for (int64_t b = 1; b < A; ++b) { real adv = qq[c * A + b] - vv[c]; if (adv > bestv) { bestv = adv; best = b; } }
+                for (int64_t b = 1; b < A; ++b) {
+                    real adv = qq[c * A + b] - vv[c];
+                    if (adv > bestv) { bestv = adv; best = b; }
+                }
                 row[best] += inc[l];
                 real sum = 0;
                 for (int64_t b = 0; b < A; ++b) sum += row[b];

@@ -175,7 +175,8 @@ TABLE_SETTINGS = [("q", 4), ("q", "continuous"), ("jsj", 3)]
 
 
 def _table_setup(learner, K, observation, dtype, seed, simd=True):
-    cfg = Config.from_flat(learner=learner, observation=observation, trials=K, dtype=str(dtype).split(".")[-1], seed=seed)
+    cfg = Config.from_flat(learner=learner, observation=observation, trials=K, dtype=str(dtype).split(".")[-1],
+                           seed=seed)
     env = Crawler(K, observation=observation, dtype=dtype, seed=seed)
     obs, _ = env.reset()
     l = make_learner(cfg, env, torch.device("cpu"))
