@@ -455,6 +455,10 @@ typedef struct {
     vd cacc, lacc;               /* the curve bin's and the logging interval's reward sums */
     int64_t ccount, nbin;
     vu s[4];                     /* xoshiro256++ states */
+    const real *draws;           /* Common's, copied here: locals that no store through a pointer can change */
+    real *rewards;
+    double *bins_out;
+    int64_t bin_size;
 } Group;
 
 /* group g's trials from the arrays */
@@ -487,6 +491,7 @@ static inline void group_load(const Body *b, const Common *c, int64_t g, int64_t
     memcpy(G->s, words, sizeof G->s);
     G->ccount = c->curve_count;
     G->nbin = 0;
+    G->draws = c->draws; G->rewards = c->rewards; G->bins_out = c->bins_out; G->bin_size = c->bin_size;
 }
 
 /* the group's real trials back to the arrays, after n steps */
@@ -553,21 +558,21 @@ static inline vr vcrawler_move(const Body *b, Group *G, vr y0, vr y1, vr mu0, vr
 }
 
 /* Step t's rewards into the float64 sums, in step order (as BinnedCurve.add does), and out. */
-static inline void group_record(const Common *c, Group *G, vr r, int64_t t, int64_t K) {
-    if (c->rewards) for (int64_t l = 0; l < G->nl; ++l) c->rewards[t * K + G->i0 + l] = r[l];
+static inline void group_record(Group *G, vr r, int64_t t, int64_t K) {
+    if (G->rewards) for (int64_t l = 0; l < G->nl; ++l) G->rewards[t * K + G->i0 + l] = r[l];
     vd rd = __builtin_convertvector(r, vd);
     G->cacc += rd; G->lacc += rd;
-    if (++G->ccount == c->bin_size) {
-        for (int64_t l = 0; l < G->nl; ++l) c->bins_out[G->nbin * K + G->i0 + l] = G->cacc[l];
+    if (++G->ccount == G->bin_size) {
+        for (int64_t l = 0; l < G->nl; ++l) G->bins_out[G->nbin * K + G->i0 + l] = G->cacc[l];
         ++G->nbin; G->cacc = (vd){0}; G->ccount = 0;
     }
 }
 
 /* The observation of the current angles through sensor draws (step t's, or the streams' normal
  * pair): the cell, pushed on the history's newest block (grid), or the normalized readings. */
-static inline void group_observe(const Body *b, const Common *c, Group *G, int64_t t, int64_t K) {
+static inline void group_observe(const Body *b, Group *G, int64_t t, int64_t K) {
     vr z0, z1;
-    if (c->draws) { z0 = vcolumn(c->draws, t, K, G, 4); z1 = vcolumn(c->draws, t, K, G, 5); }
+    if (G->draws) { z0 = vcolumn(G->draws, t, K, G, 4); z1 = vcolumn(G->draws, t, K, G, 5); }
     else vnormal_pair(G->s, &z0, &z1);
     vr u0 = vclamp((G->t1 + b->sd * z0 - b->lo1) / (b->hi1 - b->lo1), 0, 1);
     vr u1 = vclamp((G->t2 + b->sd * z1 - b->lo2) / (b->hi2 - b->lo2), 0, 1);
@@ -587,13 +592,12 @@ static inline void group_observe(const Body *b, const Common *c, Group *G, int64
 /* The policy and motor draws of step t: columns 0..3 of the caller's draws, or the next nu uniforms
  * of each lane's stream (SGA: policy u1, u2, motor u1, u2; Q-learning and JSJ: policy u, motor u1, u2,
  * drawn in that order). */
-static inline void step_draws(const Common *c, Group *G, int64_t t, int64_t K, int nu, vr *pu0, vr *pu1, vr *mu0,
-                              vr *mu1) {
-    if (c->draws) {
-        *pu0 = vcolumn(c->draws, t, K, G, 0);
-        *pu1 = nu == 4 ? vcolumn(c->draws, t, K, G, 1) : VS(0);
-        *mu0 = vcolumn(c->draws, t, K, G, 2);
-        *mu1 = vcolumn(c->draws, t, K, G, 3);
+static inline void step_draws(Group *G, int64_t t, int64_t K, int nu, vr *pu0, vr *pu1, vr *mu0, vr *mu1) {
+    if (G->draws) {
+        *pu0 = vcolumn(G->draws, t, K, G, 0);
+        *pu1 = nu == 4 ? vcolumn(G->draws, t, K, G, 1) : VS(0);
+        *mu0 = vcolumn(G->draws, t, K, G, 2);
+        *mu1 = vcolumn(G->draws, t, K, G, 3);
     } else {
         *pu0 = vuniform(G->s);
         *pu1 = nu == 4 ? vuniform(G->s) : VS(0);
@@ -646,7 +650,7 @@ static void sga_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker
         }
         for (int64_t t = 0; t < n; ++t) {
             vr pu0, pu1, mu0, mu1;
-            step_draws(common, &G, t, K, 4, &pu0, &pu1, &mu0, &mu1);
+            step_draws(&G, t, K, 4, &pu0, &pu1, &mu0, &mu1);
             /* policy: f_j = sigmoid(sum_i x_i w_ij), y_j = [u_j < f_j] */
             vr l0, l1;
             if (k > 0) {
@@ -688,8 +692,8 @@ static void sga_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker
                 vr e[6] = {G.x0 * e0, G.x0 * e1, G.x1 * e0, G.x1 * e1, e0, e1};
                 for (int q = 0; q < 6; ++q) { dl[q] = dl[q] * gam + e[q]; wl[q] += c * dl[q]; }
             }
-            group_record(common, &G, r, t, K);
-            group_observe(&B, common, &G, t, K);
+            group_record(&G, r, t, K);
+            group_observe(&B, &G, t, K);
         }
         group_store(&B, common, &G, n);
         for (int64_t l = 0; l < G.nl; ++l) {  /* the group's real trials' learner back to the arrays */
@@ -770,7 +774,7 @@ static void q_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker) 
         }
         for (int64_t t = 0; t < n; ++t) {
             vr u, unused, mu0, mu1;
-            step_draws(common, &G, t, K, 3, &u, &unused, &mu0, &mu1);
+            step_draws(&G, t, K, 3, &u, &unused, &mu0, &mu1);
             const vr fx0 = G.x0, fx1 = G.x1;  /* X_t: its features (continuous) and cells */
             const vi cx = G.rows[0];
             vr temp = VS(1), m = VS(0), qx[MAX_ACTIONS], probs[MAX_ACTIONS];
@@ -788,8 +792,8 @@ static void q_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker) 
             vr y0, y1;
             action_bits(act, &y0, &y1);
             const vr r = vcrawler_move(&B, &G, y0, y1, mu0, mu1);
-            group_record(common, &G, r, t, K);
-            group_observe(&B, common, &G, t, K);
+            group_record(&G, r, t, K);
+            group_observe(&B, &G, t, K);
             for (int64_t l = 0; l < G.nl; ++l) {  /* learn: the real lanes' tables */
                 real q[MAX_ACTIONS];
                 const real next_max = q_values(tab[l], k, G.rows[0][l], G.x0[l], G.x1[l], A, q);
@@ -852,7 +856,7 @@ static void jsj_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker
         }
         for (int64_t t = 0; t < n; ++t) {
             vr u, unused, mu0, mu1;
-            step_draws(common, &G, t, K, 3, &u, &unused, &mu0, &mu1);
+            step_draws(&G, t, K, 3, &u, &unused, &mu0, &mu1);
             const vi cx = G.rows[0];  /* X_t's cell */
             vr probs[MAX_ACTIONS];
             for (int64_t a = 0; a < A; ++a) {
@@ -863,7 +867,7 @@ static void jsj_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker
             vr y0, y1;
             action_bits(act, &y0, &y1);
             const vr r = vcrawler_move(&B, &G, y0, y1, mu0, mu1);
-            group_record(common, &G, r, t, K);
+            group_record(&G, r, t, K);
             for (int64_t l = 0; l < G.nl; ++l) {  /* learn: the real lanes' tables */
                 const int64_t i = G.i0 + l, c = cx[l], a = act[l];
                 int64_t *kxa = job->k_xa + i * X * A, *kx = job->k_x + i * X;
@@ -885,7 +889,7 @@ static void jsj_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker
                 for (int64_t b = 0; b < A; ++b) sum += row[b];
                 for (int64_t b = 0; b < A; ++b) row[b] /= sum;
             }
-            group_observe(&B, common, &G, t, K);
+            group_observe(&B, &G, t, K);
         }
         for (int64_t l = 0; l < G.nl; ++l) job->reward_mean[G.i0 + l] = mean[l];
         group_store(&B, common, &G, n);
