@@ -82,8 +82,8 @@ class ACLearner(Learner):
             :class:`~torchsga.learners.SGALearner`.
     """
 
-    def __init__(self, policy: nn.Module, critic: AgentLinear, n_trials: int, *, actor_lr: PerAgent = 0.1,
-                 critic_lr: PerAgent = 0.1, gamma: PerAgent = 0.95, actor_lambda: PerAgent = 1.0,
+    def __init__(self, policy: nn.Module, critic: AgentLinear, n_trials: int, *, actor_lr: PerAgent = 0.02,
+                 critic_lr: PerAgent = 0.03, gamma: PerAgent = 0.95, actor_lambda: PerAgent = 1.0,
                  critic_lambda: PerAgent = 0.9, kappa: PerAgent | None = None, seed: int | None = None,
                  draws: DrawSource | None = None, first_index: int = 0, streams: TrialStreams | None = None) -> None:
         n_trials = check_positive_int(n_trials, "n_trials")
@@ -211,9 +211,11 @@ def zero_critic(obs_dim: int, n_trials: int, *, device: torch.device | str | Non
 class ACConfig:
     """[ac]: actor-critic with eligibility traces (Kimura & Kobayashi 1998); applies to learner 'ac'."""
 
-    actor_lr: float = setting(0.1, "the actor's step size alpha_a (times the TD error and the actor's trace)",
+    # the step sizes: the best mean over 4, 16 and 64 cells and continuous input of the final level relative to
+    # each condition's best, in sweeps on the paper study's tuning seed 1001 (docs/guides/actor_critic.md)
+    actor_lr: float = setting(0.02, "the actor's step size alpha_a (times the TD error and the actor's trace)",
                               number_range(0, None))
-    critic_lr: float = setting(0.1, "the linear critic's step size alpha_c", number_range(0, None))
+    critic_lr: float = setting(0.03, "the linear critic's step size alpha_c", number_range(0, None))
     gamma: float = setting(0.95, "discount gamma of the TD error (and of both traces' decay)", number_range(0, 1))
     actor_lambda: float = setting(1.0, "the actor's trace parameter lambda: its trace decays by gamma * lambda",
                                   number_range(0, 1))

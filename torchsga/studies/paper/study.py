@@ -3,7 +3,8 @@
 ``python train.py --experiment paper`` runs every curve of Figures 10 and 12-16 with 100 trials
 each, draws Figure 17, and writes ``reports/paper/``: one PNG per figure, the curves as CSV, and
 ``REPORT.md`` with the paper's claims, the criterion fixed in advance for each, the measured
-numbers and a verdict.
+numbers and a verdict; then the paper's future work (history windows), a tuned comparison, and
+the authors' next step: actor-critic (Kimura & Kobayashi 1998) against SGA, with its own criteria.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from torchsga.stats import mean_ci, welch_ci
 from torchsga.studies.registry import StudyCall
 from torchsga.studies.writing import markdown_table, write_csv, write_markdown
 
-__all__ = ["PaperRun", "paper_runs", "run_paper", "CLAIMS"]
+__all__ = ["PaperRun", "paper_runs", "ac_runs", "ac_verdicts", "run_paper", "CLAIMS"]
 
 EARLY_STEPS = 2_000  # "early performance" window (claim 3)
 FINAL_STEPS = 1_000  # "final performance" window (every claim on final levels)
@@ -59,6 +60,7 @@ def paper_runs(discrete_steps: int = 10_000, continuous_steps: int = 30_000) -> 
     runs.append(PaperRun("q_cont_t2", "linear Q, temp 10000/(1000+t)", "q", "continuous", continuous_steps,
                          {"q_temp_numerator": 10_000.0, "q_temp_offset": 1_000.0}))
     runs += history_runs(discrete_steps)
+    runs += ac_runs(discrete_steps, continuous_steps)
     return runs
 
 
@@ -73,6 +75,20 @@ def history_runs(discrete_steps: int = 10_000) -> list[PaperRun]:
             for k in HISTORY_CELLS for m in HISTORY_LENGTHS]
 
 
+#: the authors' next step (Kimura & Kobayashi 1998): actor-critic against SGA at these cells per joint
+#: (4, 16 and 64 cells) and with continuous input, at ac's defaults
+AC_CELLS = (2, 4, 8)
+#: (condition key, words): the runs ``ac_<key>`` and ``sga_<key>`` compared
+AC_CONDITIONS = (("c4", "4 cells"), ("c16", "16 cells"), ("c64", "64 cells"), ("cont", "continuous input"))
+
+
+def ac_runs(discrete_steps: int = 10_000, continuous_steps: int = 30_000) -> list[PaperRun]:
+    """Actor-critic (``--learner ac`` at its defaults) beside the SGA runs of :func:`paper_runs`."""
+    runs = [PaperRun(f"ac_c{k * k}", f"actor-critic, {k * k} cells", "ac", k, discrete_steps) for k in AC_CELLS]
+    runs.append(PaperRun("ac_cont", "actor-critic, continuous", "ac", "continuous", continuous_steps))
+    return runs
+
+
 FIGURES: dict[str, tuple[str, list[str]]] = {
     "fig10": ("Figure 10: SGA, discrete input", ["sga_c4", "sga_c9", "sga_c16", "sga_c49"]),
     "fig12": ("Figure 12: 4 cells", ["sga_c4", "q_c4", "jsj_c4"]),
@@ -84,6 +100,8 @@ FIGURES: dict[str, tuple[str, list[str]]] = {
                  ["sga_c4", "sga_c4_h2", "sga_c4_h3"]),
     "history9": ("History windows, 9 cells: SGA on the last m observations",
                  ["sga_c9", "sga_c9_h2", "sga_c9_h3"]),
+    **{f"ac_{key}": (f"Actor-critic against SGA, {words}", [f"sga_{key}", f"ac_{key}"])
+       for key, words in AC_CONDITIONS},
 }
 
 
@@ -347,6 +365,53 @@ CLAIMS = 10
 
 
 # ---------------------------------------------------------------------------------------------
+# The authors' next step: actor-critic (Kimura & Kobayashi 1998) against SGA, criteria fixed before the runs.
+
+
+def ac_verdicts(r: dict[str, RunCurves], tuned: dict[str, Tuned] | None = None) -> list[Verdict]:
+    """Per condition of :data:`AC_CONDITIONS` whose ``ac_`` and ``sga_`` runs are in ``r``: ac's final
+    level against SGA's (the paper's setting), its whole-run mean against SGA's, and, where ``tuned``
+    has SGA tuned at that resolution, its final level against tuned SGA's. Each holds if the Welch 95%
+    interval of ac - SGA lies above 0, does not hold if it lies below 0, and is inconclusive
+    otherwise."""
+    out: list[Verdict] = []
+    for key, words in AC_CONDITIONS:
+        ac, sga = r.get(f"ac_{key}"), r.get(f"sga_{key}")
+        if ac is None or sga is None:
+            continue
+        s, d, h = _signed(ac.final, sga.final)
+        out.append(Verdict(
+            f"ac's final level is above SGA's ({words}).",
+            f"Final mean reward per step (last {FINAL_STEPS:,} steps), ac at its defaults against SGA at the paper's "
+            "setting: holds if the Welch 95% CI of ac - SGA lies above 0; does not hold if it lies below 0; "
+            "inconclusive otherwise.",
+            f"ac {_fmt(*mean_ci(ac.final))}, SGA {_fmt(*mean_ci(sga.final))}; ac - SGA {s}",
+            _greater(d, h),
+        ))
+        s, d, h = _signed(ac.auc, sga.auc)
+        out.append(Verdict(
+            f"ac learns faster than SGA ({words}).",
+            f"Mean reward per step over the whole run ({ac.run.steps:,} steps; the area under the learning curve): "
+            "holds if the Welch 95% CI of ac - SGA lies above 0; does not hold if it lies below 0; inconclusive "
+            "otherwise.",
+            f"ac {_fmt(*mean_ci(ac.auc))}, SGA {_fmt(*mean_ci(sga.auc))}; ac - SGA {s}",
+            _greater(d, h),
+        ))
+        t = (tuned or {}).get(f"sga_{key}")
+        if t is not None:
+            s, d, h = _signed(ac.final, t.rerun.final)
+            out.append(Verdict(
+                f"ac's final level is above tuned SGA's ({words}).",
+                f"As the first criterion, against SGA at its best setting of the tuned comparison (tuned on seed "
+                f"{TUNING_SEED}, rerun on the report's seed).",
+                f"ac {_fmt(*mean_ci(ac.final))}, tuned SGA `{t.table.label(t.table.best)}` "
+                f"{_fmt(*mean_ci(t.rerun.final))}; ac - SGA {s}",
+                _greater(d, h),
+            ))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
 # The tuned comparison: every method swept on tuning seeds, its best setting rerun on others.
 
 #: cells per joint of the tuned comparison (4, 16 and 64 cells)
@@ -562,7 +627,7 @@ def run_paper(
     files["report"] = _write_report(out / "REPORT.md", base, trials, results, verdicts, wall, files, tuned_runs)
     log(f"paper experiment: {len(runs)} runs x {trials} trials in {wall:.1f} s; report: {files['report']}")
     return {"results": results, "verdicts": verdicts, "wall_time": wall, "files": files, "tuned": tuned_runs,
-            "tuned_verdicts": tuned_verdicts(tuned_runs)}
+            "tuned_verdicts": tuned_verdicts(tuned_runs), "ac_verdicts": ac_verdicts(results, tuned_runs)}
 
 
 def _has_all(results: dict[str, RunCurves]) -> bool:
@@ -638,6 +703,53 @@ def _history_section(results: dict[str, RunCurves], files: dict[str, Path]) -> l
     return lines
 
 
+def _ac_section(results: dict[str, RunCurves], files: dict[str, Path], verdicts: list[Verdict],
+                tuned: dict[str, Tuned], base: Config) -> list[str]:
+    """The authors' next step: ac against SGA per condition (a table), the verdicts of
+    ``ac_verdicts`` and where ac loses, in words."""
+    have = [(key, words) for key, words in AC_CONDITIONS if f"ac_{key}" in results and f"sga_{key}" in results]
+    if not have:
+        return []
+    c = base.adapted(learner="ac").ac
+    lines = ["", "## The authors' next step: actor-critic (Kimura & Kobayashi 1998)", "",
+             "H. Kimura and S. Kobayashi, \"An analysis of actor/critic algorithms using eligibility traces: "
+             "reinforcement learning with imperfect value functions\" (ICML 1998), keep the SGA actor with its "
+             "eligibility trace and replace r - b by the TD error of a critic learned by TD(lambda). Here: "
+             "`--learner ac` (torchsga.learners.ACLearner, docs/guides/actor_critic.md), the paper's Bernoulli actor "
+             "and a linear critic on the same input, at its defaults: "
+             f"actor_lr {c.actor_lr:g}, critic_lr {c.critic_lr:g}, gamma {c.gamma:g}, actor_lambda {c.actor_lambda:g}, "
+             f"critic_lambda {c.critic_lambda:g}, actor weights uniform in ±{c.init_scale:g}. Same protocol as the runs "
+             f"above (seed {base.run.seed}, the same trials), against SGA at the paper's setting (the runs above) and, "
+             "with cells, SGA at its tuned setting (the tuned comparison). The defaults were chosen on the tuning "
+             f"seed {TUNING_SEED}, never on seed {base.run.seed} (docs/guides/actor_critic.md gives the sweeps).", ""]
+    rows = []
+    for key, words in have:
+        ac, sga = results[f"ac_{key}"], results[f"sga_{key}"]
+        t = tuned.get(f"sga_{key}")
+        rows.append([words, f"{ac.run.steps:,}", _fmt(*mean_ci(ac.final)), _fmt(*mean_ci(sga.final)),
+                     _fmt(*mean_ci(t.rerun.final)) if t is not None else "—", _signed(ac.final, sga.final)[0],
+                     _fmt(*mean_ci(ac.auc)), _fmt(*mean_ci(sga.auc)), f"{ac.wall_time:.1f}"])
+    lines += markdown_table(["input", "steps", "ac final (95% CI)", "SGA final", "SGA tuned final", "ac - SGA final",
+                             "ac whole-run mean", "SGA whole-run mean", "ac wall time (s)"], "lrrrrrrrr", rows)
+    lines += ["", "Criteria were fixed in the code before the runs (torchsga.studies.paper.study.ac_verdicts); "
+                  "verdicts are what the runs show.", ""]
+    lines += _claims_table(verdicts, "measured")
+    lost = [v for v in verdicts if v.verdict == "does not hold"]
+    open_ = [v for v in verdicts if v.verdict == "inconclusive"]
+    lines += [""]
+    if lost:
+        lines += ["Where ac loses (the criterion's interval lies below 0): " + "; ".join(
+            f"{v.claim.rstrip('.')} does not hold: {v.measured}" for v in lost) + "."]
+    else:
+        lines += ["By these criteria ac loses to SGA nowhere (no interval lies below 0)."]
+    if open_:
+        lines += ["", "Not told apart (the interval includes 0): " + "; ".join(v.claim.rstrip(".") for v in open_) + "."]
+    for key, _ in have:
+        if f"ac_{key}" in files:
+            lines += ["", f"![ac_{key}]({files[f'ac_{key}'].name})"]
+    return lines
+
+
 def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunCurves], verdicts: list[Verdict],
                   wall: float, files: dict[str, Path], tuned: dict[str, Tuned] | None = None) -> Path:
     lines = [
@@ -673,6 +785,7 @@ def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunC
     lines += _claims_table(verdicts, "measured")
     lines += _history_section(results, files)
     lines += _tuned_section(tuned or {}, results, files, trials, base)
+    lines += _ac_section(results, files, ac_verdicts(results, tuned), tuned or {}, base)
     lines += ["", "## Figures", ""]
     for name in ("fig10", "fig12", "fig13", "fig14", "fig15", "fig16", "fig17"):
         if name in files:
