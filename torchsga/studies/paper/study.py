@@ -10,6 +10,7 @@ the authors' next step: actor-critic (Kimura & Kobayashi 1998) against SGA, with
 from __future__ import annotations
 
 import math
+import os
 import platform
 import time
 from dataclasses import dataclass, field
@@ -738,16 +739,25 @@ def _ac_section(results: dict[str, RunCurves], files: dict[str, Path], verdicts:
     open_ = [v for v in verdicts if v.verdict == "inconclusive"]
     lines += [""]
     if lost:
-        lines += ["Where ac loses (the criterion's interval lies below 0): " + "; ".join(
-            f"{v.claim.rstrip('.')} does not hold: {v.measured}" for v in lost) + "."]
+        lines += ["Where ac loses (the criterion does not hold: the interval of ac - SGA lies below 0):", ""]
+        lines += [f"- {v.claim.rstrip('.')}: does not hold ({v.measured})." for v in lost]
     else:
-        lines += ["By these criteria ac loses to SGA nowhere (no interval lies below 0)."]
+        lines += ["By these criteria ac loses to SGA nowhere (no interval of ac - SGA lies below 0)."]
     if open_:
-        lines += ["", "Not told apart (the interval includes 0): " + "; ".join(v.claim.rstrip(".") for v in open_) + "."]
+        lines += ["", "Not told apart (the interval includes 0):", ""]
+        lines += [f"- {v.claim.rstrip('.')} ({v.measured})." for v in open_]
+    lines += ["", "The defaults are one setting for every input: in the tuning sweeps larger step sizes did better at "
+                  "16 and 64 cells and stood still with continuous input (docs/guides/actor_critic.md)."]
     for key, _ in have:
         if f"ac_{key}" in files:
             lines += ["", f"![ac_{key}]({files[f'ac_{key}'].name})"]
     return lines
+
+
+def _ac_time(results: dict[str, RunCurves]) -> str:
+    """'' or ', of which the actor-critic runs (general path) took T s'."""
+    ac = [rc.wall_time for key, rc in results.items() if rc.run.learner == "ac"]
+    return f", of which the actor-critic runs (general path, no fused kernel) took {sum(ac):.1f} s" if ac else ""
 
 
 def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunCurves], verdicts: list[Verdict],
@@ -771,7 +781,8 @@ def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunC
         f"- Curves: mean reward per step in {base.log.curve_bin}-step bins, mean across trials with a 95% "
         "t-interval band. \"Final\" = the last 1,000 steps; \"early\" = the first 2,000.",
         f"- Wall time of the whole experiment: {wall:.1f} s on {platform.machine()} with "
-        f"{torch.get_num_threads()} torch threads ({platform.processor() or platform.platform()}).",
+        f"{torch.get_num_threads()} torch threads ({platform.processor() or platform.platform()}){_ac_time(results)}; "
+        f"one-minute load average {os.getloadavg()[0]:.1f} at the end (other jobs on the machine slow it).",
         "",
         "## Runs",
         "",
