@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -89,3 +90,19 @@ def test_ac_section_smoke_run(tmp_path) -> None:
     assert (tmp_path / "ac_c4.png").is_file() and "![ac_c4](ac_c4.png)" in section
     c = Config().ac
     assert f"actor_lr {c.actor_lr:g}, critic_lr {c.critic_lr:g}, gamma {c.gamma:g}" in section  # the defaults run
+
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_the_actor_critic_guide_quotes_the_committed_report_and_the_defaults() -> None:
+    guide = (ROOT / "docs" / "guides" / "actor_critic.md").read_text()
+    report = (ROOT / "reports" / "paper" / "REPORT.md").read_text()
+    section = report.split("## The authors' next step")[1].split("\n## ")[0]
+    rows = [line for line in guide.splitlines() if re.match(r"\| (4 cells|16 cells|64 cells|continuous input) \|", line)]
+    assert len(rows) == len(AC_CONDITIONS)
+    for row in rows:  # every column but the wall time, which changes from run to run
+        assert row.rsplit("|", 2)[0] in section, row
+    c = Config().ac
+    for name in ("actor_lr", "critic_lr", "gamma", "actor_lambda", "critic_lambda"):
+        assert re.search(rf"^\| `ac\.{name}` \| {getattr(c, name):g}(\.0)? \|", guide, flags=re.M), name
