@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -24,16 +25,25 @@ def parse_args(description: str, seeds: list[int], figure: str, **extra: dict[st
     p.add_argument("--out", default=str(ROOT / "docs" / "img" / figure))
     p.add_argument("--threads", type=int, default=0, help="torch threads of this process (0: torch's default)")
     p.add_argument("--set", default="", metavar="KEY=VALUE,...",
-                   help="change settings of the defaults, e.g. \"num_envs=16, lr=0.01\" (no figure is drawn)")
+                   help="change settings of the defaults, e.g. \"num_envs=16, lr=0.01\" or, by their dotted names, "
+                        "\"stream_ac.actor_lr=2.0\" (no figure is drawn)")
     a = p.parse_args()
     if a.threads:
         import torch
 
         torch.set_num_threads(a.threads)
-    a.overrides = parse_kwargs(a.set, "--set")
+    a.overrides = parse_set(a.set)
     if a.overrides:
         print(f"defaults changed: {a.overrides}")
     return a
+
+
+def parse_set(text: str) -> dict[str, Any]:
+    """``--set``'s ``KEY=VALUE,...`` as a dict: Python literals (:func:`parse_kwargs`), keys short
+    (``num_envs``) or dotted (``stream_ac.actor_lr``, the only names of a learner's own settings)."""
+    dot = "__dot__"
+    masked = re.sub(r"\b([A-Za-z_]\w*)\.(?=[A-Za-z_]\w*\s*=)", rf"\1{dot}", text)
+    return {k.replace(dot, "."): v for k, v in parse_kwargs(masked, "--set").items()}
 
 
 def train(env: str, seed: int, overrides: dict[str, Any], **settings: Any) -> tuple[RunResult, float]:

@@ -32,6 +32,8 @@ cartpole_tuning_seeds_stream_ac.png), leaving sga's untouched.
 
 from __future__ import annotations
 
+import time
+
 from _gym_seeds import ROOT, figure, parse_args, save, train
 
 from torchsga.experiment.episodes import first_step_reaching, moving_mean
@@ -43,7 +45,8 @@ LEARNERS = ["sga", "stream_ac"]  # learners with a CartPole-v1 shared-mode run t
 
 def main() -> None:
     a = parse_args(__doc__.splitlines()[0], HELD_OUT, "cartpole_seeds.png",
-                   **{"--tuning": dict(action="store_true", help="run the tuning seeds 1-20 instead"),
+                   **{"--tuning": dict(action="store_true", help="run the tuning seeds 1-20 instead (or those of "
+                                                                 "them --seeds names)"),
                       "--learner": dict(choices=LEARNERS, default="sga",
                                         help="the learner whose train.py defaults are run (default: sga)"),
                       "--stop-at-target": dict(action="store_true",
@@ -52,17 +55,21 @@ def main() -> None:
     suffix = "" if a.learner == "sga" else f"_{a.learner}"
     if a.out == str(ROOT / "docs" / "img" / "cartpole_seeds.png"):
         a.out = str(ROOT / "docs" / "img" / f"cartpole{'_tuning' if a.tuning else ''}_seeds{suffix}.png")
-    if a.tuning:
+    if a.tuning and a.seeds == HELD_OUT:  # --tuning with --seeds: those seeds (they must be tuning seeds)
         a.seeds = TUNING
+    if a.tuning and not set(a.seeds) <= set(TUNING):
+        raise SystemExit(f"--tuning takes tuning seeds (1-20) only: got {a.seeds}")
     stop = a.stop_at_target or a.learner != "sga"
     settings = {"learner": a.learner, "log.stop_at_target": stop}
-    which = "tuning" if a.seeds == TUNING else "held-out" if a.seeds == HELD_OUT else "given"
+    which = "tuning" if set(a.seeds) <= set(TUNING) else "held-out" if set(a.seeds) <= set(HELD_OUT) else "given"
     curves, hits, finals = {}, {}, []
     print(f"learner {a.learner}, {which} seeds: {a.seeds}" + (", each run stopped once it reaches 475" if stop else ""))
     print(f"{'seed':>5} {'env steps to 475':>17} {'final mean of 100':>18} {'env steps run':>14} {'episodes':>9} "
-          f"{'wall (s)':>9}", flush=True)
+          f"{'wall (s)':>9} {'CPU (s)':>8}", flush=True)
     for seed in a.seeds:
+        cpu = time.process_time()
         result, wall = train("CartPole-v1", seed, a.overrides, **settings)
+        cpu = time.process_time() - cpu
         eps = result.runner.episodes.episodes
         hit = first_step_reaching(eps, 475.0, column="length")
         done = result.runner.steps_done
@@ -72,7 +79,7 @@ def main() -> None:
         finals.append(result.final_mean)
         curves[seed] = [t.numpy() for t in moving_mean(eps, "length")]
         print(f"{seed:>5} {hit if hit is not None else 'not reached':>17} {result.final_mean:>18.1f} {done:>14,} "
-              f"{len(eps):>9,} {wall:>9.1f}", flush=True)
+              f"{len(eps):>9,} {wall:>9.1f} {cpu:>8.1f}", flush=True)
     reached = sum(h is not None and h <= 300_000 for h in hits.values())
     print(f"\n{reached} of {len(a.seeds)} {which} seeds reached a mean of 475 over 100 episodes within 300,000 env steps")
     if len(a.seeds) > 1:  # the peers report's statistics: IQM and mean with 95% bootstrap intervals (SciPy)

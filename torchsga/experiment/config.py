@@ -61,8 +61,8 @@ except ModuleNotFoundError:  # Python 3.10
 
 __all__ = [
     "Config", "ConfigError", "EnvConfig", "CrawlerConfig", "RunConfig", "SGAConfig", "PolicyConfig",
-    "SharedConfig", "QConfig", "JSJConfig", "LogConfig", "EvalConfig", "PRESETS", "RESUMABLE", "load_toml", "read_toml",
-    "canonical", "settings_table", "applies",
+    "SharedConfig", "QConfig", "JSJConfig", "LogConfig", "EvalConfig", "PRESETS", "LEARNER_PRESETS", "RESUMABLE",
+    "load_toml", "read_toml", "canonical", "settings_table", "applies",
 ]
 
 
@@ -530,7 +530,9 @@ def applies(config: Config, key: str) -> bool:
 
 
 #: defaults that ``train.py --env ID`` uses for these ids, per mode (any flag or file setting overrides
-#: them); chosen by benchmarks/cartpole.py and benchmarks/pendulum.py, documented in docs/guides/gymnasium.md
+#: them), tuned for SGA, the default learner (another learner takes the values that apply to it, unless
+#: :data:`LEARNER_PRESETS` has its own); chosen by benchmarks/cartpole.py and benchmarks/pendulum.py,
+#: documented in docs/guides/gymnasium.md
 PRESETS: dict[tuple[str, str], dict[str, Any]] = {
     # Adam's eps 3e-4 (not torch's 1e-8) chosen on tuning seeds 1-20 against a collapse of the policy late in
     # training (benchmarks/cartpole_collapse.py); reported on held-out seeds 2001-2020 (benchmarks/cartpole.py)
@@ -549,17 +551,36 @@ PRESETS: dict[tuple[str, str], dict[str, Any]] = {
         "log.log_interval": 4_000},
 }
 
+#: a learner's own defaults for an env and mode, keyed ``(env, mode, learner)``: where an entry is here,
+#: ``train.py --env ENV --learner LEARNER`` uses it instead of ``PRESETS[(env, mode)]`` (whole, not merged
+#: with it, so that retuning SGA's preset leaves this learner's unchanged); chosen on tuning seeds by the
+#: benchmarks named beside each entry, documented in the learner's guide
+LEARNER_PRESETS: dict[tuple[str, str, str], dict[str, Any]] = {
+    # benchmarks/cartpole.py --learner stream_ac (docs/guides/stream_ac.md)
+    ("CartPole-v1", "shared", "stream_ac"): {
+        "shared.num_envs": 32, "env.kwargs": "sutton_barto_reward=True", "run.steps": 300_000,
+        "log.target_return": 475.0, "log.report": "length", "log.log_interval": 2_000},
+}
+
 #: a preset's value of a key here is dropped when the user sets one of the settings it goes with
 #: (the preset's Adam options do not apply to the optimizer the user chose)
 COMPANIONS: dict[str, tuple[str, ...]] = {"shared.optim_kwargs": ("shared.optimizer",)}
 
 
+def preset_for(env: str, mode: str, learner: str = RunConfig.learner) -> dict[str, Any]:
+    """The preset of ``env`` in ``mode`` (resolved: ``trials`` or ``shared``) for ``learner``: its own
+    (:data:`LEARNER_PRESETS`) where it has one, else the env's (:data:`PRESETS`; empty where none).
+    A copy: changing it changes no preset."""
+    own = LEARNER_PRESETS.get((env, mode, learner))
+    return dict(own if own is not None else PRESETS.get((env, mode), {}))
+
+
 def preset_of(settings: dict[str, Any]) -> tuple[str, str, dict[str, Any]]:
-    """``(env, mode, preset)``: the env and resolved mode of ``settings`` (dotted names) and its
-    :data:`PRESETS` entry (empty where it has none)."""
+    """``(env, mode, preset)``: the env and resolved mode of ``settings`` (dotted names) and the
+    preset of that env and mode for the learner of ``settings`` (:func:`preset_for`)."""
     env = settings.get("env.id", EnvConfig.id)
     mode = resolve_mode(env, settings.get("run.mode", RunConfig.mode))
-    return env, mode, PRESETS.get((env, mode), {})
+    return env, mode, preset_for(env, mode, settings.get("run.learner", RunConfig.learner))
 
 
 def preset_settings(settings: dict[str, Any]) -> dict[str, Any]:
@@ -591,10 +612,13 @@ def blame_preset(error: ConfigError, preset: dict[str, Any], settings: dict[str,
     if not keys:
         return error
     env, mode, _ = preset_of(settings)
+    learner = settings.get("run.learner", RunConfig.learner)
+    own = (env, mode, learner) in LEARNER_PRESETS
+    whose, also = (f" for learner {learner}", f" --learner {learner}") if own else ("", "")
     values = ", ".join(f"{k}={preset[k]!r}" for k in keys)
     flags = " or ".join(f"--{k.replace('_', '-')}" for k in keys)
-    return ConfigError(f"{text} [{values}: the {env} preset's value in {mode} mode; set {flags} yourself to override "
-                       f"it (train.py --help --env {env} lists the preset's values)]")
+    return ConfigError(f"{text} [{values}: the {env} preset's value{whose} in {mode} mode; set {flags} yourself to "
+                       f"override it (train.py --help --env {env}{also} lists the preset's values)]")
 
 
 #: settings that may differ between a checkpoint and the run resuming it (they do not change the numbers)
