@@ -1,0 +1,62 @@
+"""A Gymnasium task at a fixed env-step budget with ``train.py --env ENV --learner LEARNER``'s defaults,
+on several seeds: each seed's mean return of its last 100 episodes, their IQM and mean.
+
+Prints, per seed, the mean return of the last 100 episodes at the end of the budget, the episodes
+run, the wall and CPU time, then the IQM and the mean over seeds with 95% bootstrap intervals (the
+peers report's statistics, :func:`torchsga.studies.peers.stats.iqm_and_mean`). The budget is the
+preset's ``run.steps``: 100,000 env steps for ``--env Acrobot-v1``, 200,000 for ``Pendulum-v1``
+with ``--learner stream_ac`` (``LEARNER_PRESETS`` in torchsga/experiment/config.py).
+
+Seeds: a preset's values are chosen on TUNING seeds (``--tuning``: 1-5, or those of them
+``--seeds`` names) and reported on the HELD-OUT seeds 2001-2010 (the default; the peers study's
+reported seeds), which play no part in choosing them.
+
+    python benchmarks/gym_returns.py --env Acrobot-v1 --learner stream_ac --tuning --threads 1
+    python benchmarks/gym_returns.py --env Pendulum-v1 --learner stream_ac --threads 1
+    python benchmarks/gym_returns.py --env Acrobot-v1 --learner stream_ac --tuning --set "stream_ac.gamma=0.995"
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from _gym_seeds import parse_args, train
+
+TUNING = list(range(1, 6))
+HELD_OUT = list(range(2001, 2011))
+
+
+def main() -> None:
+    a = parse_args(__doc__.splitlines()[0], HELD_OUT, "unused.png",
+                   **{"--env": dict(required=True, help="a Gymnasium id, e.g. Acrobot-v1 or Pendulum-v1"),
+                      "--learner": dict(default="stream_ac", help="the learner whose train.py defaults are run "
+                                                                   "(default: stream_ac)"),
+                      "--tuning": dict(action="store_true", help="run the tuning seeds 1-5 instead (or those of "
+                                                                  "them --seeds names)")})
+    if a.tuning and a.seeds == HELD_OUT:
+        a.seeds = TUNING
+    if a.tuning and not set(a.seeds) <= set(TUNING):
+        raise SystemExit(f"--tuning takes tuning seeds ({TUNING[0]}-{TUNING[-1]}) only: got {a.seeds}")
+    which = "tuning" if set(a.seeds) <= set(TUNING) else "held-out" if set(a.seeds) <= set(HELD_OUT) else "given"
+    print(f"{a.env}, learner {a.learner}, {which} seeds: {a.seeds}")
+    print(f"{'seed':>5} {'final mean of 100':>18} {'env steps run':>14} {'episodes':>9} {'wall (s)':>9} "
+          f"{'CPU (s)':>8} {'CPU per env step (ms)':>22}", flush=True)
+    finals = []
+    for seed in a.seeds:
+        cpu = time.process_time()
+        result, wall = train(a.env, seed, a.overrides, learner=a.learner)
+        cpu = time.process_time() - cpu
+        done = result.runner.steps_done
+        finals.append(result.final_mean)
+        print(f"{seed:>5} {result.final_mean:>18.1f} {done:>14,} {len(result.runner.episodes.episodes):>9,} "
+              f"{wall:>9.1f} {cpu:>8.1f} {1e3 * cpu / done:>22.3f}", flush=True)
+    if len(finals) > 1:
+        from torchsga.studies.peers.stats import iqm_and_mean
+
+        q, m = iqm_and_mean(np.array(finals, dtype=float))
+        print(f"\nmean return of the last 100 episodes, over {len(finals)} {which} seeds: IQM {q}, mean {m}")
+
+
+if __name__ == "__main__":
+    main()
