@@ -560,9 +560,10 @@ LEARNER_PRESETS: dict[tuple[str, str, str], dict[str, Any]] = {
     ("CartPole-v1", "shared", "stream_ac"): {
         "shared.num_envs": 32, "env.kwargs": "sutton_barto_reward=True", "run.steps": 300_000,
         "log.target_return": 475.0, "log.report": "length", "log.log_interval": 2_000},
-    # benchmarks/gym_returns.py --env Acrobot-v1 --tuning (docs/guides/stream_ac.md)
+    # no reward scaling: with it, 1 of tuning seeds 1-3 ever reaches the goal (its policy stays near uniform), without
+    # it 2 do; benchmarks/gym_returns.py --env Acrobot-v1 --tuning --seeds 1 2 3 (docs/guides/stream_ac.md)
     ("Acrobot-v1", "shared", "stream_ac"): {
-        "shared.num_envs": 16, "run.steps": 100_000, "log.log_interval": 2_000},
+        "shared.num_envs": 16, "stream_ac.reward_scale": False, "run.steps": 100_000, "log.log_interval": 2_000},
     # benchmarks/gym_returns.py --env Pendulum-v1 --tuning (docs/guides/stream_ac.md)
     ("Pendulum-v1", "shared", "stream_ac"): {
         "shared.num_envs": 16, "run.steps": 200_000, "log.log_interval": 4_000},
