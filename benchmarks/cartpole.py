@@ -19,13 +19,14 @@ rather than torch's 1e-8: benchmarks/cartpole_collapse.py.
     python benchmarks/cartpole.py --tuning      # tuning seeds 1-20 (figure: docs/img/cartpole_tuning_seeds.png)
 
 ``--learner stream_ac`` runs ``train.py --env CartPole-v1 --learner stream_ac``'s defaults instead
-(the preset's 32 environments, reward and target, with Stream AC(lambda)'s own settings; chosen on
-tuning seeds 1-3: docs/guides/stream_ac.md) on the same seeds, each run stopped at the end of the
-logging interval in which the 100-episode mean first reaches 475 (``log.stop_at_target``;
-``--stop-at-target`` does that for sga too). The steps to 475 are read from the episodes
-themselves, so stopping does not change them; a stopped run's "final mean" is its mean when it
-stopped. The figure goes to docs/img/cartpole_seeds_stream_ac.png (tuning seeds:
-cartpole_tuning_seeds_stream_ac.png), leaving sga's untouched.
+(its own preset, ``LEARNER_PRESETS[("CartPole-v1", "shared", "stream_ac")]``: 32 environments, the
+same reward and target, with Stream AC(lambda)'s own settings; chosen on tuning seeds, e.g.
+``--tuning --seeds 1 2 3 --set "stream_ac.lambda_=0.9"``: docs/guides/stream_ac.md) on the same
+seeds, each run stopped at the end of the logging interval in which the 100-episode mean first
+reaches 475 (``log.stop_at_target``; ``--stop-at-target`` does that for sga too). The steps to 475
+are read from the episodes themselves, so stopping does not change them; a stopped run's "final
+mean" is its mean when it stopped. The figure goes to docs/img/cartpole_seeds_stream_ac.png (tuning
+seeds: cartpole_tuning_seeds_stream_ac.png), leaving sga's untouched.
 
     python benchmarks/cartpole.py --learner stream_ac --threads 1
 """

@@ -556,7 +556,8 @@ PRESETS: dict[tuple[str, str], dict[str, Any]] = {
 #: with it, so that retuning SGA's preset leaves this learner's unchanged); chosen on tuning seeds by the
 #: benchmarks named beside each entry, documented in the learner's guide
 LEARNER_PRESETS: dict[tuple[str, str, str], dict[str, Any]] = {
-    # benchmarks/cartpole.py --learner stream_ac (docs/guides/stream_ac.md)
+    # the learner's defaults (32 envs, the SGA preset's reward and target): no change screened on tuning seeds 1-3
+    # was clearly faster to 475 (benchmarks/cartpole.py --learner stream_ac --tuning; docs/guides/stream_ac.md)
     ("CartPole-v1", "shared", "stream_ac"): {
         "shared.num_envs": 32, "env.kwargs": "sutton_barto_reward=True", "run.steps": 300_000,
         "log.target_return": 475.0, "log.report": "length", "log.log_interval": 2_000},
@@ -564,7 +565,8 @@ LEARNER_PRESETS: dict[tuple[str, str, str], dict[str, Any]] = {
     # it 2 do; benchmarks/gym_returns.py --env Acrobot-v1 --tuning --seeds 1 2 3 (docs/guides/stream_ac.md)
     ("Acrobot-v1", "shared", "stream_ac"): {
         "shared.num_envs": 16, "stream_ac.reward_scale": False, "run.steps": 100_000, "log.log_interval": 2_000},
-    # benchmarks/gym_returns.py --env Pendulum-v1 --tuning (docs/guides/stream_ac.md)
+    # the learner's defaults: -265.0, -230.4, -232.4 on tuning seeds 1-3 at 200,000 env steps (gamma 0.9: -427.7 on
+    # seed 1); benchmarks/gym_returns.py --env Pendulum-v1 --tuning --seeds 1 2 3 (docs/guides/stream_ac.md)
     ("Pendulum-v1", "shared", "stream_ac"): {
         "shared.num_envs": 16, "run.steps": 200_000, "log.log_interval": 4_000},
 }
