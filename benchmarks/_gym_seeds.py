@@ -15,14 +15,15 @@ from torchsga.experiment.factory import parse_kwargs
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def parse_args(description: str, seeds: list[int], figure: str, **extra: dict[str, Any]) -> argparse.Namespace:
+def parse_args(description: str, seeds: list[int], figure: str | None, **extra: dict[str, Any]) -> argparse.Namespace:
     """``--seeds``, ``--out`` (default ``docs/img/<figure>``), ``--set`` and ``extra`` options; the
     ``--set`` overrides come back parsed as ``overrides`` (and are printed when there are any)."""
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--seeds", type=int, nargs="+", default=seeds)
     for name, kwargs in extra.items():
         p.add_argument(name, **kwargs)
-    p.add_argument("--out", default=str(ROOT / "docs" / "img" / figure))
+    if figure is not None:  # None: the script draws no figure
+        p.add_argument("--out", default=str(ROOT / "docs" / "img" / figure))
     p.add_argument("--threads", type=int, default=0, help="torch threads of this process (0: torch's default)")
     p.add_argument("--set", default="", metavar="KEY=VALUE,...",
                    help="change settings of the defaults, e.g. \"num_envs=16, lr=0.01\" or, by their dotted names, "

@@ -1,5 +1,6 @@
-"""A Gymnasium task at a fixed env-step budget with ``train.py --env ENV --learner LEARNER``'s defaults,
-on several seeds: each seed's mean return of its last 100 episodes, their IQM and mean.
+"""Each seed's mean return of its last 100 episodes on a Gymnasium task, with their IQM and mean.
+
+The runs use ``train.py --env ENV --learner LEARNER``'s defaults, at the preset's env-step budget.
 
 Prints, per seed, the mean return of the last 100 episodes at the end of the budget, the episodes
 run, the wall and CPU time, then the IQM and the mean over seeds with 95% bootstrap intervals (the
@@ -28,7 +29,7 @@ HELD_OUT = list(range(2001, 2011))
 
 
 def main() -> None:
-    a = parse_args(__doc__.splitlines()[0], HELD_OUT, "unused.png",
+    a = parse_args(__doc__.splitlines()[0], HELD_OUT, None,
                    **{"--env": dict(required=True, help="a Gymnasium id, e.g. Acrobot-v1 or Pendulum-v1"),
                       "--learner": dict(default="stream_ac", help="the learner whose train.py defaults are run "
                                                                    "(default: stream_ac)"),
