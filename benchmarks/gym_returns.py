@@ -49,8 +49,12 @@ def main() -> None:
         result, wall = train(a.env, seed, a.overrides, learner=a.learner)
         cpu = time.process_time() - cpu
         done = result.runner.steps_done
+        episodes = len(result.runner.episodes.episodes)
+        if not episodes:  # the run's figure is then a reward per step, not a return: none is reported
+            print(f"{seed:>5} {'no episode ended':>18} {done:>14,} {episodes:>9,} {wall:>9.1f} {cpu:>8.1f}")
+            continue
         finals.append(result.final_mean)
-        print(f"{seed:>5} {result.final_mean:>18.1f} {done:>14,} {len(result.runner.episodes.episodes):>9,} "
+        print(f"{seed:>5} {result.final_mean:>18.1f} {done:>14,} {episodes:>9,} "
               f"{wall:>9.1f} {cpu:>8.1f} {1e3 * cpu / done:>22.3f}", flush=True)
     if len(finals) > 1:
         from torchsga.studies.peers.stats import iqm_and_mean
