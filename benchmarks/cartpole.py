@@ -19,18 +19,21 @@ rather than torch's 1e-8: benchmarks/cartpole_collapse.py.
     python benchmarks/cartpole.py --tuning      # tuning seeds 1-20 (figure: docs/img/cartpole_tuning_seeds.png)
 
 ``--learner stream_ac`` runs ``train.py --env CartPole-v1 --learner stream_ac``'s defaults instead
-(the preset's 32 environments, reward and target, with Stream AC(lambda)'s own settings; chosen on
-tuning seeds 1-3: docs/guides/stream_ac.md) on the same seeds, each run stopped at the end of the
-logging interval in which the 100-episode mean first reaches 475 (``log.stop_at_target``;
-``--stop-at-target`` does that for sga too). The steps to 475 are read from the episodes
-themselves, so stopping does not change them; a stopped run's "final mean" is its mean when it
-stopped. The figure goes to docs/img/cartpole_seeds_stream_ac.png (tuning seeds:
-cartpole_tuning_seeds_stream_ac.png), leaving sga's untouched.
+(its own preset, ``LEARNER_PRESETS[("CartPole-v1", "shared", "stream_ac")]``: 32 environments, the
+same reward and target, with Stream AC(lambda)'s own settings; chosen on tuning seeds, e.g.
+``--tuning --seeds 1 2 3 --set "stream_ac.lambda_=0.9"``: docs/guides/stream_ac.md) on the same
+seeds, each run stopped at the end of the logging interval in which the 100-episode mean first
+reaches 475 (``log.stop_at_target``; ``--stop-at-target`` does that for sga too). The steps to 475
+are read from the episodes themselves, so stopping does not change them; a stopped run's "final
+mean" is its mean when it stopped. The figure goes to docs/img/cartpole_seeds_stream_ac.png (tuning
+seeds: cartpole_tuning_seeds_stream_ac.png), leaving sga's untouched.
 
     python benchmarks/cartpole.py --learner stream_ac --threads 1
 """
 
 from __future__ import annotations
+
+import time
 
 from _gym_seeds import ROOT, figure, parse_args, save, train
 
@@ -43,7 +46,8 @@ LEARNERS = ["sga", "stream_ac"]  # learners with a CartPole-v1 shared-mode run t
 
 def main() -> None:
     a = parse_args(__doc__.splitlines()[0], HELD_OUT, "cartpole_seeds.png",
-                   **{"--tuning": dict(action="store_true", help="run the tuning seeds 1-20 instead"),
+                   **{"--tuning": dict(action="store_true", help="run the tuning seeds 1-20 instead (or those of "
+                                                                 "them --seeds names)"),
                       "--learner": dict(choices=LEARNERS, default="sga",
                                         help="the learner whose train.py defaults are run (default: sga)"),
                       "--stop-at-target": dict(action="store_true",
@@ -52,17 +56,21 @@ def main() -> None:
     suffix = "" if a.learner == "sga" else f"_{a.learner}"
     if a.out == str(ROOT / "docs" / "img" / "cartpole_seeds.png"):
         a.out = str(ROOT / "docs" / "img" / f"cartpole{'_tuning' if a.tuning else ''}_seeds{suffix}.png")
-    if a.tuning:
+    if a.tuning and a.seeds == HELD_OUT:  # --tuning with --seeds: those seeds (they must be tuning seeds)
         a.seeds = TUNING
+    if a.tuning and not set(a.seeds) <= set(TUNING):
+        raise SystemExit(f"--tuning takes tuning seeds (1-20) only: got {a.seeds}")
     stop = a.stop_at_target or a.learner != "sga"
     settings = {"learner": a.learner, "log.stop_at_target": stop}
-    which = "tuning" if a.seeds == TUNING else "held-out" if a.seeds == HELD_OUT else "given"
+    which = "tuning" if set(a.seeds) <= set(TUNING) else "held-out" if set(a.seeds) <= set(HELD_OUT) else "given"
     curves, hits, finals = {}, {}, []
     print(f"learner {a.learner}, {which} seeds: {a.seeds}" + (", each run stopped once it reaches 475" if stop else ""))
     print(f"{'seed':>5} {'env steps to 475':>17} {'final mean of 100':>18} {'env steps run':>14} {'episodes':>9} "
-          f"{'wall (s)':>9}", flush=True)
+          f"{'wall (s)':>9} {'CPU (s)':>8}", flush=True)
     for seed in a.seeds:
+        cpu = time.process_time()
         result, wall = train("CartPole-v1", seed, a.overrides, **settings)
+        cpu = time.process_time() - cpu
         eps = result.runner.episodes.episodes
         hit = first_step_reaching(eps, 475.0, column="length")
         done = result.runner.steps_done
@@ -72,7 +80,7 @@ def main() -> None:
         finals.append(result.final_mean)
         curves[seed] = [t.numpy() for t in moving_mean(eps, "length")]
         print(f"{seed:>5} {hit if hit is not None else 'not reached':>17} {result.final_mean:>18.1f} {done:>14,} "
-              f"{len(eps):>9,} {wall:>9.1f}", flush=True)
+              f"{len(eps):>9,} {wall:>9.1f} {cpu:>8.1f}", flush=True)
     reached = sum(h is not None and h <= 300_000 for h in hits.values())
     print(f"\n{reached} of {len(a.seeds)} {which} seeds reached a mean of 475 over 100 episodes within 300,000 env steps")
     if len(a.seeds) > 1:  # the peers report's statistics: IQM and mean with 95% bootstrap intervals (SciPy)
