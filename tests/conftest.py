@@ -1,10 +1,16 @@
 """Fixtures shared by the test modules, and the ``slow`` marks of the tests listed in :data:`SLOW`."""
 
+import os
 import warnings
 
-import pytest
-import torch
-from _helpers import kernel_for_session
+# OpenMP threads that wait for work sleep instead of spinning (as train.py sets for itself): read once,
+# when torch loads its runtime, so before the import below; the processes the tests start inherit it.
+# A policy set by the caller is kept.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+from _helpers import kernel_for_session  # noqa: E402
 
 #: Tests marked ``slow`` here (a file: all its tests; ``file::function``: every case of it): those
 #: that take about 3 s or more (``pytest --durations=0``), or that share a module fixture of that cost. A new slow test takes ``@pytest.mark.slow`` (or a module's
@@ -67,12 +73,25 @@ def pytest_collection_modifyitems(config, items):
             warnings.warn(pytest.PytestWarning(f"tests/conftest.py SLOW names {entry}, which {path} does not define"))
 
 
-@pytest.fixture
-def one_intra_op_thread():
+@pytest.fixture(scope="session", autouse=True)
+def one_intra_op_thread_per_session():
     """Transcendental kernels (exp, log, softmax, logsigmoid) enter torch's OpenMP pool even for
     ``[K, 4]`` inputs; on a loaded machine with few cores each call can then wait a scheduler slice
-    (~16 ms) for a descheduled worker. One intra-op thread keeps these tests fast; restored after.
-    Modules use it with ``pytestmark = pytest.mark.usefixtures("one_intra_op_thread")``."""
+    (~16 ms) for a descheduled worker, and a 3,000-env POMDP step takes 16 ms instead of 0.5 ms. So
+    every test runs with one intra-op thread (restored at the end of the session); a test of
+    several threads sets them itself (``torch.set_num_threads``, or ``threads=`` of the fused kernel),
+    and the processes the tests start keep torch's default unless their test sets
+    ``OMP_NUM_THREADS``."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture
+def one_intra_op_thread():
+    """One intra-op thread for a test that sets other counts meanwhile: restored to the session's one
+    after it. Modules use it with ``pytestmark = pytest.mark.usefixtures("one_intra_op_thread")``."""
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
