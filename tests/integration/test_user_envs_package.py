@@ -1,12 +1,14 @@
 """A user's project with its own ``envs`` package first on ``sys.path``: torchsga's imports never resolve
 to it (the environments are ``torchsga.envs``), and the user's ``import envs`` still gets theirs.
 
-Each check runs in a fresh interpreter whose working folder is that project, with the project on
-``PYTHONPATH``, and compares what it computed there with the same computation in this process.
+The checks run in fresh interpreters whose working folder is that project, with the project on
+``PYTHONPATH`` (one interpreter for the run, CLI, paper and peers parts), and compare what they
+computed there with the same computation in this process.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -55,10 +57,6 @@ def _python(cwd: Path, code: str, *args: str, timeout: int = 240) -> subprocess.
     return proc
 
 
-def _last_json(proc: subprocess.CompletedProcess) -> dict:
-    return json.loads(proc.stdout.strip().splitlines()[-1])
-
-
 USER_ENVS_CHECK = f'''
     import sys
 
@@ -75,7 +73,14 @@ def _summary_head(summary: str) -> str:
     return summary.split(" | ")[0]
 
 
-def test_run_make_and_the_cli_work_beside_a_users_envs_package(project, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def there(project, tmp_path_factory):
+    """One fresh interpreter in the project folder runs, in order, a run, ``make`` and the CLI, the paper
+    study and the peers study, checking after each that the user's ``envs`` is still theirs: what it
+    computed (one JSON line per part) and its output. One process for the three parts (rather than one
+    each) saves two starts of torch; each part's check runs again after the later parts."""
+    tmp = tmp_path_factory.mktemp("beside_user_envs")
+    peers = importlib.util.find_spec("stable_baselines3") is not None and importlib.util.find_spec("scipy") is not None
     proc = _python(project, USER_ENVS_CHECK + f'''
     import json
     user_envs_is_theirs()
@@ -91,67 +96,71 @@ def test_run_make_and_the_cli_work_beside_a_users_envs_package(project, tmp_path
     obs, _ = env.reset(seed=7)
     step = env.step(torch.tensor([[0, 1], [1, 1], [1, 0]]))
     user_envs_is_theirs()
-    assert main({FLAGS + ["--logdir", str(tmp_path / "cli")]!r}) == 0
+    assert main({FLAGS + ["--logdir", str(tmp / "cli")]!r}) == 0
     user_envs_is_theirs()
-    print(json.dumps(dict(curve=result.curve.tolist(), summary=result.summary(), env=type(env).__module__,
+    print("JSON", json.dumps(dict(curve=result.curve.tolist(), summary=result.summary(), env=type(env).__module__,
                           obs=obs.tolist(),
                           step=[t.tolist() for t in step if isinstance(t, torch.Tensor)])))
-    ''')
-    there = _last_json(proc)
-    here = run(Config.from_flat(**RUN), log=False)
-    assert there["curve"] == here.curve.tolist()
-    assert _summary_head(there["summary"]) == _summary_head(here.summary())
-    assert there["env"] == "torchsga.envs.crawler"
-    env = torchsga.envs.make("crawler", 3, seed=7)
-    obs, _ = env.reset(seed=7)
-    step = env.step(torch.tensor([[0, 1], [1, 1], [1, 0]]))
-    assert there["obs"] == obs.tolist()
-    assert there["step"] == [t.tolist() for t in step if isinstance(t, torch.Tensor)]
-    # the command line (train.py's main), run where the user's folder is first on sys.path: its summary is the run's
-    cli_lines = [line for line in proc.stdout.splitlines()[:-1] if "final mean reward per step" in line]
-    assert [_summary_head(line) for line in cli_lines] == [_summary_head(here.summary())]
 
-
-def test_the_paper_study_runs_beside_a_users_envs_package(project, tmp_path):
-    out = tmp_path / "paper"
-    _python(project, USER_ENVS_CHECK + f'''
-    import json
-    from torchsga.experiment import Config
     from torchsga.studies.paper.study import paper_runs, run_paper
 
     user_envs_is_theirs()
     runs = [r for r in paper_runs(200, 200) if r.key in {PAPER_RUNS!r}]
-    res = run_paper({str(out)!r}, base=Config.from_flat(progress=False), trials=2, runs=runs, tuned=False,
+    res = run_paper({str(tmp / "paper")!r}, base=Config.from_flat(progress=False), trials=2, runs=runs, tuned=False,
                     log=lambda s: None)
     user_envs_is_theirs()
-    print(json.dumps({{k: rc.curve.tolist() for k, rc in res["results"].items()}}))
+    print("JSON", json.dumps({{k: rc.curve.tolist() for k, rc in res["results"].items()}}))
+
+    if {peers!r}:
+        from torchsga.studies.peers.study import run_peers
+
+        user_envs_is_theirs()
+        res = run_peers({str(tmp / "out")!r}, seeds=(2001, 2002), budgets={{"crawler16": 200}}, tasks=("crawler16",),
+                        methods=("sga", "ppo"), workers=0, cache={str(tmp / "cache")!r},
+                        settings={{"ppo": {{"n_steps": 64, "batch_size": 64, "n_epochs": 1}}}}, report=False,
+                        log=lambda s: None)
+        user_envs_is_theirs()
+        print("JSON", json.dumps(sorted([r["method"], r["seed"], r["final_200"]] for r in res["records"])))
     ''')
+    lines = proc.stdout.strip().splitlines()
+    parts = [json.loads(line.removeprefix("JSON ")) for line in lines if line.startswith("JSON ")]
+    assert len(parts) == (3 if peers else 2), proc.stdout[-3000:]
+    return tmp, parts, [line for line in lines if not line.startswith("JSON ")]
+
+
+def test_run_make_and_the_cli_work_beside_a_users_envs_package(there):
+    _, (first, *_), printed = there
+    here = run(Config.from_flat(**RUN), log=False)
+    assert first["curve"] == here.curve.tolist()
+    assert _summary_head(first["summary"]) == _summary_head(here.summary())
+    assert first["env"] == "torchsga.envs.crawler"
+    env = torchsga.envs.make("crawler", 3, seed=7)
+    obs, _ = env.reset(seed=7)
+    step = env.step(torch.tensor([[0, 1], [1, 1], [1, 0]]))
+    assert first["obs"] == obs.tolist()
+    assert first["step"] == [t.tolist() for t in step if isinstance(t, torch.Tensor)]
+    # the command line (train.py's main), run where the user's folder is first on sys.path: its summary is the run's
+    cli_lines = [line for line in printed if "final mean reward per step" in line]
+    assert [_summary_head(line) for line in cli_lines] == [_summary_head(here.summary())]
+
+
+def test_the_paper_study_runs_beside_a_users_envs_package(there, tmp_path):
+    tmp, (_, curves, *_), _ = there
+    out = tmp / "paper"
     assert (out / "REPORT.md").is_file() and (out / "curves.csv").is_file()
     from torchsga.studies.paper.study import paper_runs, run_paper
 
     runs = [r for r in paper_runs(200, 200) if r.key in PAPER_RUNS]
     here = run_paper(tmp_path / "here", base=Config.from_flat(progress=False), trials=2, runs=runs, tuned=False,
                      log=lambda s: None)
-    assert sorted(here["results"]) == sorted(PAPER_RUNS)
+    assert sorted(here["results"]) == sorted(PAPER_RUNS) == sorted(curves)
     assert (out / "curves.csv").read_bytes() == (tmp_path / "here" / "curves.csv").read_bytes()
 
 
-def test_the_peers_study_runs_beside_a_users_envs_package(project, tmp_path):
+def test_the_peers_study_runs_beside_a_users_envs_package(there):
     pytest.importorskip("stable_baselines3")
     pytest.importorskip("scipy")
-    proc = _python(project, USER_ENVS_CHECK + f'''
-    import json
-    from torchsga.studies.peers.study import run_peers
-
-    user_envs_is_theirs()
-    res = run_peers({str(tmp_path / "out")!r}, seeds=(2001, 2002), budgets={{"crawler16": 200}}, tasks=("crawler16",),
-                    methods=("sga", "ppo"), workers=0, cache={str(tmp_path / "cache")!r},
-                    settings={{"ppo": {{"n_steps": 64, "batch_size": 64, "n_epochs": 1}}}}, report=False,
-                    log=lambda s: None)
-    user_envs_is_theirs()
-    print(json.dumps(sorted([r["method"], r["seed"], r["final_200"]] for r in res["records"])))
-    ''')
-    records = _last_json(proc)
+    records = there[1][2]
     assert [(m, s) for m, s, _ in records] == [("ppo", 2001), ("ppo", 2002), ("sga", 2001), ("sga", 2002)]
     assert all(isinstance(v, float) and v == v for _, _, v in records)
 
