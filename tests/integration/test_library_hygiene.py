@@ -100,6 +100,21 @@ def test_a_figure_on_another_canvas_gets_it_back():
     assert fig.canvas is canvas
 
 
+#: ``import torchsga.envs`` first, in a fresh interpreter where ``import gymnasium`` fails (matplotlib
+#: importable, so that a guarded import of it would be seen): neither is loaded, nor any torchsga module
+#: beyond the torch-only leaves (torchsga/__init__: optim and policies)
+ENVS_FIRST = r"""
+    import sys
+    sys.modules["gymnasium"] = None  # makes `import gymnasium` fail
+    import torchsga.envs as envs, torchsga.envs.plotting, torch
+    assert "torchsga.envs.gym_adapters" not in sys.modules
+    assert not [m for m in sys.modules if m.split(".")[0] == "matplotlib"]
+    heavy = ("torchsga.experiment", "torchsga.learners", "torchsga.fast", "torchsga.plots", "torchsga.logging")
+    assert not [m for m in sys.modules if m.startswith(heavy)], sorted(m for m in sys.modules if m.startswith("torchsga"))
+    env = envs.Crawler(2, seed=0); env.reset(); env.step(torch.zeros(2, dtype=torch.long))
+    print("envs alone")
+"""
+
 BLOCKER = r"""
     import importlib.abc, sys
 
@@ -115,8 +130,31 @@ BLOCKER = r"""
 """
 
 
+def test_envs_imports_only_the_torch_only_part_of_torchsga():
+    """envs imports three modules of torchsga, the leaves torchsga.checks, torchsga._primitives (which
+    import torch and the standard library) and torchsga._atomic (the standard library only); importing
+    it runs torchsga/__init__ (optim and policies, torch only), nothing of experiment, learners, fast,
+    plots or logging (that part is checked in a fresh interpreter by the test below)."""
+    import ast
+
+    stdlib = ("numbers", "operator", "collections", "typing", "math", "os", "__future__")
+    leaves = {"checks.py": ("torch", "importlib", *stdlib), "_primitives.py": ("torch", *stdlib, "torchsga.checks"),
+              "_atomic.py": ("__future__", "contextlib", "errno", "os", "uuid", "pathlib", "typing")}
+    for path in [*(ROOT / "envs").glob("*.py"), *(ROOT / "torchsga" / leaf for leaf in leaves)]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
+            for name in names:
+                if path.name in leaves and path.parent.name == "torchsga":
+                    assert name.split(".")[0] in leaves[path.name] or name in leaves[path.name], (path, name)
+                elif name.split(".")[0] == "torchsga" and not name.startswith("torchsga.envs"):
+                    assert name in ("torchsga.checks", "torchsga._primitives", "torchsga._atomic"), (path, name)
+
+
 def test_torchsga_and_envs_import_without_matplotlib_and_gymnasium(tmp_path):
-    out = _python(BLOCKER + r"""
+    """One fresh interpreter: ``import torchsga.envs`` alone first (ENVS_FIRST), then every package with
+    matplotlib and gymnasium missing (BLOCKER)."""
+    out = _python(ENVS_FIRST + BLOCKER + r"""
     import importlib
     modules = ["torchsga", "torchsga.optim", "torchsga.policies", "torchsga.learners", "torchsga.experiment",
                "torchsga.fast", "torchsga.plots", "torchsga.logging", "torchsga.stats", "envs", "torchsga.envs.history",
@@ -134,4 +172,4 @@ def test_torchsga_and_envs_import_without_matplotlib_and_gymnasium(tmp_path):
     print("imported", len(modules))
     """, tmp_path)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.strip() == "imported 13"
+    assert out.stdout.split() == ["envs", "alone", "imported", "13"]
