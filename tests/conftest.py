@@ -33,7 +33,6 @@ SLOW = frozenset({
     "tests/integration/test_library_hygiene.py::test_plotting_and_logging_leave_the_backend_and_pyplot_alone",
     "tests/integration/test_library_hygiene.py::test_torchsga_and_envs_import_without_matplotlib_and_gymnasium",
     "tests/integration/test_train.py::test_ctrl_c_saves_a_checkpoint_and_exits_cleanly",
-    "tests/integration/test_train.py::test_help_lists_every_option",
     "tests/integration/test_train.py::test_resume_is_bit_identical_to_the_uninterrupted_run",
     "tests/integration/test_train.py::test_train_script_entry_point_runs",
     "tests/unit/envs/test_crawler_env.py::test_start_state_uniform_within_limits_body_at_zero",

@@ -63,13 +63,17 @@ def test_train_script_entry_point_runs(tmp_path):
     assert (_only_run_dir(tmp_path) / "checkpoint.pt").is_file()
 
 
-def test_help_lists_every_option():
-    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--help"], capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0
+def test_help_lists_every_option(capsys):
+    """train.py's --help is torchsga.cli.main's (train.py is the glue test_train_script_entry_point_runs
+    runs as a script): read in this process, with no start of its own."""
+    with pytest.raises(SystemExit) as info:
+        main(["--help"])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
     for flag in ["--learner", "--observation", "--trials", "--steps", "--seed", "--lr", "--gamma", "--baseline",
                  "--q-alpha", "--q-temp-numerator", "--jsj-gamma", "--noise-std", "--substeps", "--device",
                  "--logdir", "--log-interval", "--checkpoint-interval", "--resume", "--config", "--experiment"]:
-        assert flag in proc.stdout
+        assert flag in out, flag
 
 
 def test_event_file_scalars_match_the_runners_numbers(tmp_path, monkeypatch):
