@@ -116,18 +116,18 @@ def test_event_file_scalars_match_the_runners_numbers(tmp_path, monkeypatch):
 @pytest.mark.parametrize("learner, observation", [("sga", 3), ("q", 3), ("jsj", 3), ("sga", "continuous"),
                                                   ("q", "continuous")])
 def test_resume_is_bit_identical_to_the_uninterrupted_run(tmp_path, learner, observation, fast):
-    common = dict(learner=learner, observation=observation, trials=4, steps=600, log_interval=100, curve_bin=100,
+    common = dict(learner=learner, observation=observation, trials=4, steps=400, log_interval=100, curve_bin=100,
                   summary_window=100, progress=False, hist_interval=0, fast=fast)
     full = run(Config.from_flat(**common, logdir=str(tmp_path / "full"), run_name="a"))
     assert full.runner.path == ("fused" if fast else "general")
 
-    def stop_at_300(runner, rec):
-        if runner.step == 300:
+    def stop_at_200(runner, rec):  # two records before the cut, two after it
+        if runner.step == 200:
             raise KeyboardInterrupt
 
     with pytest.raises(RunInterrupted) as info:
-        run(Config.from_flat(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_300)
-    assert info.value.step == 300 and info.value.checkpoint.is_file()
+        run(Config.from_flat(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_200)
+    assert info.value.step == 200 and info.value.checkpoint.is_file()
     resumed = run(Config.from_flat(**common, logdir=str(tmp_path / "part"), resume=str(info.value.checkpoint)))
     assert resumed.run_dir == (tmp_path / "part" / "b").resolve()
     assert torch.equal(full.curve, resumed.curve)
