@@ -2,11 +2,11 @@
 README quotes, which is also what the Gymnasium guide quotes."""
 
 import re
-import subprocess
-import sys
+import runpy
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "gymnasium_loop.py"
@@ -41,8 +41,17 @@ def test_the_quote_reaches_the_target():
 
 
 @pytest.mark.slow
-def test_the_example_prints_what_the_readme_quotes(tmp_path):
+def test_the_example_prints_what_the_readme_quotes(tmp_path, monkeypatch, capsys):
+    """The script as ``python examples/gymnasium_loop.py`` runs it (``runpy``, as ``__main__``, in a
+    scratch folder), in this process: the start of a second interpreter and torch's import would cost
+    about as much as a fifth of the run. The global RNG and thread count it sets are restored after."""
     pytest.importorskip("gymnasium")
-    run = subprocess.run([sys.executable, str(EXAMPLE)], cwd=tmp_path, capture_output=True, text=True, timeout=600)
-    assert run.returncode == 0, run.stderr
-    assert run.stdout == _readme_quote()
+    monkeypatch.chdir(tmp_path)
+    threads = torch.get_num_threads()
+    capsys.readouterr()
+    try:
+        with torch.random.fork_rng():
+            runpy.run_path(str(EXAMPLE), run_name="__main__")
+    finally:
+        torch.set_num_threads(threads)
+    assert capsys.readouterr().out == _readme_quote()
