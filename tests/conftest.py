@@ -1,6 +1,10 @@
-"""Fixtures shared by the test modules, and the ``slow`` marks of the tests listed in :data:`SLOW`."""
+"""Fixtures shared by the test modules, the ``slow`` marks of the tests listed in :data:`SLOW`, and
+``--cpu-times FILE``: each test's wall time, CPU time and its child processes' CPU time."""
 
+import collections
 import os
+import resource
+import time
 import warnings
 
 # OpenMP threads that wait for work sleep instead of spinning (as train.py sets for itself): read once,
@@ -103,3 +107,52 @@ def fused_kernel(tmp_path_factory):
     most once per session, into a session folder, where the install did not build a matching one."""
     with kernel_for_session(tmp_path_factory.mktemp("kernel_cache")) as lib:
         yield lib
+
+
+# ---- --cpu-times: what each test costs, in CPU seconds (a measure a busy machine changes less than wall time)
+
+
+def pytest_addoption(parser):
+    parser.addoption("--cpu-times", metavar="FILE", default=None,
+                     help="write each test's wall s, CPU s (this process, all threads) and CPU s of the child "
+                          "processes it waited for (setup, call and teardown) to FILE, tab-separated, and print "
+                          "the 15 costliest files")
+
+
+def _clock():
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.perf_counter(), time.process_time(), children.ru_utime + children.ru_stime
+
+
+_started: dict[str, tuple[float, float, float]] = {}
+_costs: list[tuple[str, float, float, float]] = []
+
+
+def pytest_runtest_logstart(nodeid, location):
+    _started[nodeid] = _clock()
+
+
+def pytest_runtest_logfinish(nodeid, location):
+    if nodeid in _started:
+        before = _started.pop(nodeid)
+        _costs.append((nodeid, *(b - a for a, b in zip(before, _clock()))))
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    path = config.getoption("--cpu-times")
+    if not path:
+        return
+    with open(path, "w") as f:
+        f.writelines(f"{node}\t{wall:.3f}\t{cpu:.3f}\t{children:.3f}\n" for node, wall, cpu, children in _costs)
+    files = collections.defaultdict(lambda: [0.0, 0.0, 0.0, 0])
+    for node, *costs in _costs:
+        row = files[node.split("::")[0]]
+        for i, c in enumerate(costs):
+            row[i] += c
+        row[3] += 1
+    total = [sum(row[i] for row in files.values()) for i in range(3)]
+    write = terminalreporter.write_line
+    write(f"cpu times ({path}): {len(_costs)} tests, wall {total[0]:.1f} s, CPU {total[1]:.1f} s, "
+          f"child processes' CPU {total[2]:.1f} s; the 15 costliest files (CPU + children):")
+    for name, (wall, cpu, children, n) in sorted(files.items(), key=lambda kv: -(kv[1][1] + kv[1][2]))[:15]:
+        write(f"{cpu + children:7.1f} s  (wall {wall:6.1f}, CPU {cpu:6.1f}, children {children:6.1f}, {n:3d} tests)  {name}")
