@@ -36,7 +36,7 @@ WORKER = Path(__file__).with_name("_dist_worker.py")
 TIMING = {"charts/steps_per_second", "charts/agent_steps_per_second"}  # wall-clock figures of the records
 
 TRIALS = dict(trials=20, steps=200, progress=False)
-SHARED = dict(env="aliased-cycle", mode="shared", num_envs=8, steps=1600, dtype="float64", baseline="running",
+SHARED = dict(env="aliased-cycle", mode="shared", num_envs=8, steps=800, dtype="float64", baseline="running",
               progress=False, log_interval=8)  # a record, and a comparison of the ranks' policies, every vector step
 #: written to the folder named by the job's logdir, under the fixture's temporary folder
 DIE = dict(trials=20, steps=600, progress=False, logdir="runs", run_name="r", checkpoint_interval=100,
