@@ -49,7 +49,7 @@ def _plain(fast: bool, **kw) -> torch.Tensor:
 
 @pytest.mark.parametrize("fast", [False, True], ids=["general", "fused"])
 def test_every_setting_computes_what_a_plain_run_of_it_computes(fast: bool) -> None:
-    base = dict(steps=500, trials=6)
+    base = dict(steps=200, trials=6, summary_window=100)  # a wrong column's lr or gamma shows from step 1
     sweep = run(Config.from_flat(progress=False, fast=fast, sweep="lr=0.2,0.8 gamma=0.8,0.95", **base), log=False)
     assert sweep.runner.path == ("fused" if fast else "general"), sweep.runner.path_note
     assert sweep.curve.shape[1] == 4 * 6
