@@ -1,10 +1,20 @@
-"""Fixtures shared by the test modules, and the ``slow`` marks of the tests listed in :data:`SLOW`."""
+"""Fixtures shared by the test modules, the ``slow`` marks of the tests listed in :data:`SLOW`, and
+``--cpu-times FILE``: each test's wall time, CPU time and its child processes' CPU time."""
 
+import collections
+import os
+import resource
+import time
 import warnings
 
-import pytest
-import torch
-from _helpers import kernel_for_session
+# OpenMP threads that wait for work sleep instead of spinning (as train.py sets for itself): read once,
+# when torch loads its runtime, so before the import below; the processes the tests start inherit it.
+# A policy set by the caller is kept.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+from _helpers import kernel_for_session  # noqa: E402
 
 #: Tests marked ``slow`` here (a file: all its tests; ``file::function``: every case of it): those
 #: that take about 3 s or more (``pytest --durations=0``), or that share a module fixture of that cost. A new slow test takes ``@pytest.mark.slow`` (or a module's
@@ -27,7 +37,6 @@ SLOW = frozenset({
     "tests/integration/test_library_hygiene.py::test_plotting_and_logging_leave_the_backend_and_pyplot_alone",
     "tests/integration/test_library_hygiene.py::test_torchsga_and_envs_import_without_matplotlib_and_gymnasium",
     "tests/integration/test_train.py::test_ctrl_c_saves_a_checkpoint_and_exits_cleanly",
-    "tests/integration/test_train.py::test_help_lists_every_option",
     "tests/integration/test_train.py::test_resume_is_bit_identical_to_the_uninterrupted_run",
     "tests/integration/test_train.py::test_train_script_entry_point_runs",
     "tests/unit/envs/test_crawler_env.py::test_start_state_uniform_within_limits_body_at_zero",
@@ -67,12 +76,25 @@ def pytest_collection_modifyitems(config, items):
             warnings.warn(pytest.PytestWarning(f"tests/conftest.py SLOW names {entry}, which {path} does not define"))
 
 
-@pytest.fixture
-def one_intra_op_thread():
+@pytest.fixture(scope="session", autouse=True)
+def one_intra_op_thread_per_session():
     """Transcendental kernels (exp, log, softmax, logsigmoid) enter torch's OpenMP pool even for
     ``[K, 4]`` inputs; on a loaded machine with few cores each call can then wait a scheduler slice
-    (~16 ms) for a descheduled worker. One intra-op thread keeps these tests fast; restored after.
-    Modules use it with ``pytestmark = pytest.mark.usefixtures("one_intra_op_thread")``."""
+    (~16 ms) for a descheduled worker, and a 3,000-env POMDP step takes 16 ms instead of 0.5 ms. So
+    every test runs with one intra-op thread (restored at the end of the session); a test of
+    several threads sets them itself (``torch.set_num_threads``, or ``threads=`` of the fused kernel),
+    and the processes the tests start keep torch's default unless their test sets
+    ``OMP_NUM_THREADS``."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture
+def one_intra_op_thread():
+    """One intra-op thread for a test that sets other counts meanwhile: restored to the session's one
+    after it. Modules use it with ``pytestmark = pytest.mark.usefixtures("one_intra_op_thread")``."""
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
@@ -85,3 +107,52 @@ def fused_kernel(tmp_path_factory):
     most once per session, into a session folder, where the install did not build a matching one."""
     with kernel_for_session(tmp_path_factory.mktemp("kernel_cache")) as lib:
         yield lib
+
+
+# ---- --cpu-times: what each test costs, in CPU seconds (a measure a busy machine changes less than wall time)
+
+
+def pytest_addoption(parser):
+    parser.addoption("--cpu-times", metavar="FILE", default=None,
+                     help="write each test's wall s, CPU s (this process, all threads) and CPU s of the child "
+                          "processes it waited for (setup, call and teardown) to FILE, tab-separated, and print "
+                          "the 15 costliest files")
+
+
+def _clock():
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.perf_counter(), time.process_time(), children.ru_utime + children.ru_stime
+
+
+_started: dict[str, tuple[float, float, float]] = {}
+_costs: list[tuple[str, float, float, float]] = []
+
+
+def pytest_runtest_logstart(nodeid, location):
+    _started[nodeid] = _clock()
+
+
+def pytest_runtest_logfinish(nodeid, location):
+    if nodeid in _started:
+        before = _started.pop(nodeid)
+        _costs.append((nodeid, *(b - a for a, b in zip(before, _clock()))))
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    path = config.getoption("--cpu-times")
+    if not path:
+        return
+    with open(path, "w") as f:
+        f.writelines(f"{node}\t{wall:.3f}\t{cpu:.3f}\t{children:.3f}\n" for node, wall, cpu, children in _costs)
+    files = collections.defaultdict(lambda: [0.0, 0.0, 0.0, 0])
+    for node, *costs in _costs:
+        row = files[node.split("::")[0]]
+        for i, c in enumerate(costs):
+            row[i] += c
+        row[3] += 1
+    total = [sum(row[i] for row in files.values()) for i in range(3)]
+    write = terminalreporter.write_line
+    write(f"cpu times ({path}): {len(_costs)} tests, wall {total[0]:.1f} s, CPU {total[1]:.1f} s, "
+          f"child processes' CPU {total[2]:.1f} s; the 15 costliest files (CPU + children):")
+    for name, (wall, cpu, children, n) in sorted(files.items(), key=lambda kv: -(kv[1][1] + kv[1][2]))[:15]:
+        write(f"{cpu + children:7.1f} s  (wall {wall:6.1f}, CPU {cpu:6.1f}, children {children:6.1f}, {n:3d} tests)  {name}")

@@ -63,13 +63,17 @@ def test_train_script_entry_point_runs(tmp_path):
     assert (_only_run_dir(tmp_path) / "checkpoint.pt").is_file()
 
 
-def test_help_lists_every_option():
-    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--help"], capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0
+def test_help_lists_every_option(capsys):
+    """train.py's --help is torchsga.cli.main's (train.py is the glue test_train_script_entry_point_runs
+    runs as a script): read in this process, with no start of its own."""
+    with pytest.raises(SystemExit) as info:
+        main(["--help"])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
     for flag in ["--learner", "--observation", "--trials", "--steps", "--seed", "--lr", "--gamma", "--baseline",
                  "--q-alpha", "--q-temp-numerator", "--jsj-gamma", "--noise-std", "--substeps", "--device",
                  "--logdir", "--log-interval", "--checkpoint-interval", "--resume", "--config", "--experiment"]:
-        assert flag in proc.stdout
+        assert flag in out, flag
 
 
 def test_event_file_scalars_match_the_runners_numbers(tmp_path, monkeypatch):
@@ -112,18 +116,18 @@ def test_event_file_scalars_match_the_runners_numbers(tmp_path, monkeypatch):
 @pytest.mark.parametrize("learner, observation", [("sga", 3), ("q", 3), ("jsj", 3), ("sga", "continuous"),
                                                   ("q", "continuous")])
 def test_resume_is_bit_identical_to_the_uninterrupted_run(tmp_path, learner, observation, fast):
-    common = dict(learner=learner, observation=observation, trials=4, steps=600, log_interval=100, curve_bin=100,
+    common = dict(learner=learner, observation=observation, trials=4, steps=400, log_interval=100, curve_bin=100,
                   summary_window=100, progress=False, hist_interval=0, fast=fast)
     full = run(Config.from_flat(**common, logdir=str(tmp_path / "full"), run_name="a"))
     assert full.runner.path == ("fused" if fast else "general")
 
-    def stop_at_300(runner, rec):
-        if runner.step == 300:
+    def stop_at_200(runner, rec):  # two records before the cut, two after it
+        if runner.step == 200:
             raise KeyboardInterrupt
 
     with pytest.raises(RunInterrupted) as info:
-        run(Config.from_flat(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_300)
-    assert info.value.step == 300 and info.value.checkpoint.is_file()
+        run(Config.from_flat(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_200)
+    assert info.value.step == 200 and info.value.checkpoint.is_file()
     resumed = run(Config.from_flat(**common, logdir=str(tmp_path / "part"), resume=str(info.value.checkpoint)))
     assert resumed.run_dir == (tmp_path / "part" / "b").resolve()
     assert torch.equal(full.curve, resumed.curve)
