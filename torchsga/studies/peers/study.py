@@ -33,13 +33,14 @@ from torchsga.experiment.config import Config
 from torchsga.experiment.preflight import check_folder
 from torchsga.experiment.runner import run
 from torchsga.studies.cache import JobCache, job_key, sources_hash, versions
-from torchsga.studies.peers.protocol import (CARTPOLE_TARGET, CURVE_BIN, EPISODE_GRID, FINAL_WINDOW, METHODS,
-                                             REPORTED_SEEDS, TASKS, TUNING_SEEDS, VERSIONS, PeerMethod, PeerTask)
+from torchsga.studies.peers.protocol import (CURVE_BIN, EPISODE_GRID, FINAL_WINDOW, METHODS, REPORTED_SEEDS,
+                                             SB3_METHODS, TASKS, TORCHSGA_METHODS, TUNING_SEEDS, VERSIONS,
+                                             PeerMethod, PeerTask)
 from torchsga.studies.peers.report import write_report
 from torchsga.studies.registry import StudyCall
 
 #: the protocol (TASKS, METHODS, seeds, PeerTask, ...) is torchsga.studies.peers.protocol's, imported here
-__all__ = ["run_record", "run_peers", "parse_budgets"]
+__all__ = ["run_record", "run_peers", "parse_budgets", "steps_to_target"]
 
 
 # ---- one run ------------------------------------------------------------------------------------------
@@ -50,6 +51,7 @@ class _Log:
         self.steps = 0
         self.rewards: list[float] = []
         self.episodes: list[tuple[int, float]] = []  # (env steps when it ended, return)
+        self.stopped = False  # ended early, at its target
 
 
 def _recorder(env: Any, log: _Log, keep_rewards: bool) -> Any:
@@ -82,6 +84,33 @@ def _linear(start: float) -> Callable[[float], float]:
     return lambda progress_remaining: progress_remaining * start
 
 
+def _reached(log: _Log, target: float, window: int = 100) -> bool:
+    """Whether the mean return of the last ``window`` episodes of ``log`` is at least ``target``."""
+    if len(log.episodes) < window:
+        return False
+    return sum(g for _, g in log.episodes[-window:]) / window >= target
+
+
+def _stop_callback(log: _Log, target: float) -> Any:
+    """An SB3 callback that ends training at the first env step after which the last 100 episodes'
+    mean return is at least ``target`` (checked once per new episode)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class StopAtTarget(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self._seen = 0
+
+        def _on_step(self) -> bool:
+            if len(log.episodes) == self._seen:
+                return True
+            self._seen = len(log.episodes)
+            log.stopped = _reached(log, target)
+            return not log.stopped
+
+    return StopAtTarget()
+
+
 def _sb3_run(task: PeerTask, method: PeerMethod, seed: int) -> _Log:
     import gymnasium
     import stable_baselines3 as sb3
@@ -95,37 +124,44 @@ def _sb3_run(task: PeerTask, method: PeerMethod, seed: int) -> _Log:
     log = _Log()
     env = make_vec_env(lambda: _recorder(gymnasium.make(task.env_id, **task.env_kwargs), log, not task.episodic),
                        n_envs=n_envs, seed=seed)
-    algo = {"ppo": sb3.PPO, "ppo-zoo": sb3.PPO, "a2c": sb3.A2C}[method.key]
+    algo = sb3.A2C if method.key == "a2c" else sb3.PPO
     model = algo("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **settings)
-    model.learn(total_timesteps=task.budget)
+    stop = _stop_callback(log, task.target) if task.stop_at_target else None
+    model.learn(total_timesteps=task.budget, callback=stop)
     env.close()
     return log
 
 
-def _sga_config(task: PeerTask, seed: int) -> Any:
-    """The config an SGA run of ``task`` uses: ``train.py``'s defaults for the env, at the budget."""
+def _torchsga_config(task: PeerTask, method: PeerMethod, seed: int) -> Any:
+    """The config a run of this library's ``method`` on ``task`` uses: ``train.py``'s defaults for the
+    env and the method's learner (``method.settings``), at the budget; a task stopped at its target
+    adds ``log.stop_at_target``."""
     if task.episodic:
-        return Config.for_env(task.env_id, seed=seed, steps=task.budget, progress=False, threads=1)
+        extra: dict[str, Any] = dict(method.settings)
+        if task.stop_at_target:
+            extra.update({"log.target_return": task.target, "log.stop_at_target": True})
+        return Config.for_env(task.env_id, seed=seed, steps=task.budget, progress=False, threads=1, **extra)
     return Config.for_env("crawler", observation=task.observation, trials=1, seed=seed, steps=task.budget,
-                          progress=False, threads=1, curve_bin=CURVE_BIN)
+                          progress=False, threads=1, curve_bin=CURVE_BIN, **method.settings)
 
 
-def _sga_run(task: PeerTask, seed: int) -> _Log:
+def _torchsga_run(task: PeerTask, method: PeerMethod, seed: int) -> _Log:
     log = _Log()
-    cfg = _sga_config(task, seed)
+    cfg = _torchsga_config(task, method, seed)
+    result = run(cfg, log=False)
+    log.steps = int(result.runner.steps_done)  # env steps, all environments together
+    log.stopped = result.stopped_by == "StopOnTarget"
     if task.episodic:
-        result = run(cfg, log=False)
         eps = result.runner.episodes.episodes
-        # the library's episodes log the standard return as the length (sutton_barto_reward=True)
+        # the figure of log.report: on CartPole the episode length, its standard return (the preset
+        # trains on sutton_barto_reward=True); elsewhere the return
+        column = cfg.log.report
         if len(eps):
-            log.episodes = [(int(s), float(n)) for s, n in zip(eps.column("step").tolist(),
-                                                               eps.column("length").tolist())]
-        log.steps = int(result.runner.steps_done)  # env steps, all environments together
+            log.episodes = [(int(s), float(g)) for s, g in zip(eps.column("step").tolist(),
+                                                               eps.column(column).tolist())]
     else:
-        result = run(cfg, log=False)
         bins = result.curve[:, 0].double().tolist()  # mean reward per step of each 100-step bin
         log.rewards = [r for r in bins for _ in range(CURVE_BIN)]
-        log.steps = int(result.runner.steps_done)
     return log
 
 
@@ -166,6 +202,19 @@ def _random_gym_run(task: PeerTask, seed: int) -> _Log:
     return log
 
 
+def steps_to_target(log: _Log, target: float, budget: int, window: int = 100) -> int | None:
+    """The env steps at the end of the episode with which the mean return of the last ``window``
+    episodes (of those ended by ``budget``) first reaches ``target``; None if it never does. Read from
+    the episodes, so a run that went on past that step, or was stopped there, gives the same number."""
+    returns = np.asarray([g for s, g in log.episodes if s <= budget], dtype=np.float64)
+    ends = np.asarray([s for s, _ in log.episodes if s <= budget], dtype=np.int64)
+    if returns.size < window:
+        return None
+    means = np.convolve(returns, np.ones(window) / window, mode="valid")
+    reached = np.flatnonzero(means >= target)
+    return int(ends[window - 1 + reached[0]]) if reached.size else None
+
+
 def _measures(task: PeerTask, log: _Log) -> dict[str, Any]:
     """The run's figures, from what it recorded up to the budget."""
     if not task.episodic:
@@ -178,19 +227,26 @@ def _measures(task: PeerTask, log: _Log) -> dict[str, Any]:
     eps = [(s, g) for s, g in log.episodes if s <= task.budget]
     returns = np.asarray([g for _, g in eps], dtype=np.float64)
     ends = np.asarray([s for s, _ in eps], dtype=np.int64)
-    hit = None
-    if returns.size >= 100:
-        means = np.convolve(returns, np.ones(100) / 100, mode="valid")
-        reached = np.flatnonzero(means >= CARTPOLE_TARGET)
-        hit = int(ends[99 + reached[0]]) if reached.size else None
     grid = np.arange(EPISODE_GRID, task.budget + 1, EPISODE_GRID)
     curve = []
     for g in grid:
         k = int(np.searchsorted(ends, g, side="right"))
-        curve.append(float(returns[max(0, k - 100):k].mean()) if k else float("nan"))
-    return {"steps_to_target": hit, "reached": hit is not None,
-            "last100": float(returns[-100:].mean()) if returns.size else float("nan"),
-            "episodes": int(returns.size), "curve": curve}
+        # past a stopped run's last step its curve is not known: NaN
+        known = g <= log.steps or not task.stop_at_target
+        curve.append(float(returns[max(0, k - 100):k].mean()) if k and known else float("nan"))
+    out = {"last100": float(returns[-100:].mean()) if returns.size else float("nan"),
+           "episodes": int(returns.size), "curve": curve}
+    if task.target is not None:
+        hit = steps_to_target(log, task.target, task.budget)
+        out.update(steps_to_target=hit, reached=hit is not None)
+    if task.stop_at_target:
+        # the engine's stop reads the mean of the last episodes at the end of a logging interval (of
+        # fewer than 100 before 100 have ended): a stop the episodes do not bear out is refused
+        if log.stopped and (hit is None or hit > log.steps):
+            raise RuntimeError(f"the run stopped at its target after {log.steps:,} env steps, but the mean of its "
+                               f"last 100 episodes reaches {task.target:g} at {hit}")
+        out["stopped"] = log.stopped
+    return out
 
 
 def run_record(task: PeerTask, method: PeerMethod, seed: int) -> dict[str, Any]:
@@ -207,9 +263,9 @@ def run_record(task: PeerTask, method: PeerMethod, seed: int) -> dict[str, Any]:
     try:
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         t0, c0 = time.perf_counter(), time.process_time()
-        if method.key == "sga":
-            log = _sga_run(task, seed)
-        elif method.key in ("ppo", "ppo-zoo", "a2c"):
+        if method.key in TORCHSGA_METHODS:
+            log = _torchsga_run(task, method, seed)
+        elif method.key in SB3_METHODS:
             log = _sb3_run(task, method, seed)
         elif not task.episodic:
             log = _tensor_crawler_run(task, method, seed)
@@ -242,10 +298,12 @@ def _run_key(task: PeerTask, method: PeerMethod, seed: int) -> str:
     # what changes the run's numbers, not the words around it: titles and notes may change
     spec: dict[str, Any] = {"env": [task.env_id, task.env_kwargs, task.budget, list(task.measure_at)],
                             "method": [method.key, method.settings], "seed": seed, "versions": versions(VERSIONS)}
-    if method.key in ("sga", "random", "gait"):  # this library's code and its measures make the numbers
+    if task.stop_at_target:  # (the spec of a task without it is what it was before stopping existed)
+        spec["stop_at_target"] = task.target
+    if method.key in (*TORCHSGA_METHODS, "random", "gait"):  # this library's code and its measures make the numbers
         spec["code"] = [RECORD_VERSION, sources_hash("torchsga", "envs", exclude=_REPORT_ONLY)]
-        if method.key == "sga":
-            spec["config"] = _sga_config(task, seed).to_dict()
+        if method.key in TORCHSGA_METHODS:
+            spec["config"] = _torchsga_config(task, method, seed).to_dict()
     elif task.env_id.startswith("torchsga/"):  # SB3 on the crawler: the env's code
         spec["code"] = [RECORD_VERSION, sources_hash("envs")]
     return job_key(spec)
@@ -289,7 +347,7 @@ def parse_budgets(text: str) -> dict[str, int]:
 def run_peers(
     out: str | Path = "reports/peers",
     *,
-    seeds: tuple[int, ...] = REPORTED_SEEDS,
+    seeds: tuple[int, ...] | None = None,
     budgets: dict[str, int] | None = None,
     tasks: tuple[str, ...] | None = None,
     methods: tuple[str, ...] | None = None,
@@ -303,12 +361,15 @@ def run_peers(
     :class:`~torchsga.studies.cache.JobCache`) on
     ``workers`` processes (0: in this process, one after another; peak memory is then not per
     run), then write the report into ``out`` (``report=False``: only fill the cache; returns the
-    records). ``budgets`` changes tasks' budgets (``{key: steps}``); ``settings`` changes SB3 methods'
+    records). ``seeds``: the reported seeds of every task (None: each task's own, ``task.seeds``, else
+    :data:`REPORTED_SEEDS`). ``budgets`` changes tasks' budgets (``{key: steps}``); ``settings`` changes SB3 methods'
     settings (``{"ppo": {"n_steps": 128}}``: a smoke test's tiny rollouts; the report lists them)."""
-    seeds = _check_seeds(seeds)
+    if seeds is not None:
+        seeds = _check_seeds(seeds)
     if not isinstance(workers, int) or isinstance(workers, bool) or workers < 0:
         raise ValueError(f"Invalid workers value: {workers!r} (expected an int >= 0)")
     chosen = _check_tasks(tasks, budgets)
+    task_seeds = {k: seeds if seeds is not None else _check_seeds(t.seeds or REPORTED_SEEDS) for k, t in chosen.items()}
     ms = tuple(methods or METHODS)
     if any(m not in METHODS for m in ms) or len(set(ms)) != len(ms):
         raise ValueError(f"Invalid methods value: {ms!r} (expected distinct keys of METHODS: {sorted(METHODS)})")
@@ -324,7 +385,7 @@ def run_peers(
         if previous is not None:
             signal.signal(signal.SIGTERM, _terminate)  # SIGTERM as Ctrl-C: the pool is torn down, finished runs kept
         try:
-            records, info = _run_jobs(chosen, ms, chosen_methods, seeds, workers, jobs, log)
+            records, info = _run_jobs(chosen, ms, chosen_methods, task_seeds, workers, jobs, log)
         finally:
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
@@ -369,9 +430,9 @@ def _check_tasks(tasks: tuple[str, ...] | None, budgets: dict[str, int] | None) 
 def _check_settings(settings: dict[str, dict[str, Any]] | None) -> dict[str, PeerMethod]:
     chosen = dict(METHODS)
     for mk, extra in (settings or {}).items():
-        if mk not in ("ppo", "ppo-zoo", "a2c") or not isinstance(extra, dict):
+        if mk not in SB3_METHODS or not isinstance(extra, dict):
             raise ValueError(f"Invalid settings value: {mk!r}: {extra!r} (expected a dict of keyword arguments "
-                             "for one of 'ppo', 'ppo-zoo', 'a2c')")
+                             f"for one of {', '.join(map(repr, SB3_METHODS))})")
         import inspect
 
         import stable_baselines3 as sb3
@@ -387,7 +448,7 @@ def _check_settings(settings: dict[str, dict[str, Any]] | None) -> dict[str, Pee
 
 
 def _run_jobs(chosen: dict[str, PeerTask], ms: tuple[str, ...], methods: dict[str, PeerMethod],
-              seeds: tuple[int, ...], workers: int, cache: JobCache, log: Callable[[str], None]
+              seeds: dict[str, tuple[int, ...]], workers: int, cache: JobCache, log: Callable[[str], None]
               ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     t_all = time.perf_counter()
     jobs, records = [], []
@@ -396,7 +457,7 @@ def _run_jobs(chosen: dict[str, PeerTask], ms: tuple[str, ...], methods: dict[st
             method = methods[mk]
             if task.key not in method.tasks:
                 continue
-            for seed in seeds:
+            for seed in seeds[task.key]:
                 path = cache.path(task.key, mk, f"seed{seed}", key=_run_key(task, method, seed))
                 rec = cache.read(path, {"task": task.key, "method": mk, "seed": seed, "budget": task.budget})
                 if rec is not None:
@@ -405,7 +466,7 @@ def _run_jobs(chosen: dict[str, PeerTask], ms: tuple[str, ...], methods: dict[st
                     jobs.append((task, method, seed, str(path)))
     log(f"peers: {len(records)} runs from {cache.root}, {len(jobs)} to run on {max(workers, 1)} process(es)")
     # the longest first, so that the workers end together
-    jobs.sort(key=lambda j: -j[0].budget * (3 if j[1].key in ("ppo", "a2c", "ppo-zoo") else 1))
+    jobs.sort(key=lambda j: -j[0].budget * (3 if j[1].key in SB3_METHODS else 1))
     loads: list[float] = []
     done = 0
     if workers == 0:
@@ -432,14 +493,16 @@ def _run_jobs(chosen: dict[str, PeerTask], ms: tuple[str, ...], methods: dict[st
             pool.terminate()
             pool.join()
     info = {"wall_s": time.perf_counter() - t_all, "new_runs": len(jobs), "cached_runs": len(records) - len(jobs),
-            "workers": workers, "load": loads, "seeds": list(seeds), "methods": methods}
+            "workers": workers, "load": loads, "seeds": sorted({s for ss in seeds.values() for s in ss}),
+            "task_seeds": {k: list(v) for k, v in seeds.items()}, "methods": methods}
     return records, info
 
 
 def _headline(rec: dict[str, Any]) -> str:
     if "last100" in rec:
-        hit = rec["steps_to_target"]
-        return f"last 100 episodes {rec['last100']:.1f}, 475 at {hit:,}" if hit else f"last 100 {rec['last100']:.1f}"
+        hit = rec.get("steps_to_target")
+        return (f"last 100 episodes {rec['last100']:.1f}, target at {hit:,} env steps" if hit
+                else f"last 100 episodes {rec['last100']:.1f}") + f", {rec['env_steps']:,} env steps run"
     finals = [k for k in rec if k.startswith("final_")]
     return ", ".join(f"{k[6:]}: {rec[k]:+.3f}" for k in finals)
 
@@ -450,7 +513,12 @@ def add_arguments(group: Any) -> None:
     """The options of ``train.py --experiment peers``."""
     group.add_argument("--workers", type=int, default=2, help="runs at a time, each in its own process (default: 2)")
     group.add_argument("--peer-seeds", type=int, nargs="+", default=None, metavar="SEED",
-                       help="the reported seeds (default: 2001-2010; seeds used for tuning are refused)")
+                       help="the reported seeds of every task (default: each task's own, 2001-2010 but for "
+                            "cartpole-475's 2001-2020; seeds used for tuning are refused)")
+    group.add_argument("--peer-tasks", nargs="+", default=None, metavar="TASK",
+                       help=f"run and report only these tasks (default: all of {', '.join(TASKS)})")
+    group.add_argument("--peer-methods", nargs="+", default=None, metavar="METHOD",
+                       help=f"run and report only these methods (default: all of {', '.join(METHODS)})")
     group.add_argument("--peer-budgets", default="", metavar="TASK=STEPS,...",
                        help="other env-step budgets, e.g. 'cartpole=600' (default: each task's own)")
     group.add_argument("--peer-cache", default="runs/peers-cache",
@@ -466,7 +534,9 @@ def from_command_line(call: StudyCall) -> int:
     args = call.args
     budgets = parse_budgets(args.peer_budgets)
     try:
-        result = run_peers(call.out, seeds=tuple(args.peer_seeds or REPORTED_SEEDS), budgets=budgets,
+        result = run_peers(call.out, seeds=tuple(args.peer_seeds) if args.peer_seeds else None, budgets=budgets,
+                           tasks=tuple(args.peer_tasks) if args.peer_tasks else None,
+                           methods=tuple(args.peer_methods) if args.peer_methods else None,
                            workers=args.workers, cache=args.peer_cache, log=call.log)
     except KeyboardInterrupt:
         print(f"train.py: interrupted; the finished runs are kept in {args.peer_cache}: the same command goes on",
