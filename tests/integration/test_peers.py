@@ -16,8 +16,10 @@ from torchsga.studies.peers import stats as peer_stats  # noqa: E402
 from torchsga.studies.peers.report import task_measures  # noqa: E402
 from torchsga.studies.peers.study import METHODS, TASKS, run_peers  # noqa: E402
 
-TINY = {"crawler16": 200, "crawler-continuous": 200, "cartpole": 1000}
-SMALL_ROLLOUTS = {"ppo": {"n_steps": 64, "batch_size": 64, "n_epochs": 1}, "a2c": {"n_steps": 25}}
+TINY = {"crawler16": 200, "crawler-continuous": 200, "cartpole": 1000, "cartpole-475": 1000, "acrobot": 1000,
+        "pendulum": 1000}
+SMALL_ROLLOUTS = {"ppo": {"n_steps": 64, "batch_size": 64, "n_epochs": 1}, "a2c": {"n_steps": 25},
+                  "ppo-zoo-pendulum": {"n_steps": 64, "batch_size": 64, "n_epochs": 1}}
 SEEDS = (2001, 2002)
 
 
@@ -82,8 +84,12 @@ def test_every_run_row_is_the_runs_own_numbers(smoke):
             v = r[key]
             if key == "steps_to_target":
                 cells.append(f"not reached (> {task.budget:,})" if v is None else f"{v:,}")
+            elif key == "last100":
+                cells.append("no episode ended" if np.isnan(v) else f"{v:.1f}")
             else:
-                cells.append(f"{v:.1f}" if key == "last100" else f"{v:+.3f}")
+                cells.append(f"{v:+.3f}")
+        if task.stop_at_target:
+            cells += [f"{r['env_steps']:,}", f"{r['last100']:.1f}"]
         row = f"| {METHODS[r['method']].title} | {r['seed']} | " + " | ".join(cells) + f" | {r['wall_s']:.1f} |"
         assert row in text, row
 
@@ -96,15 +102,21 @@ def test_summary_rows_are_recomputed_from_runs_csv(smoke):
     assert len(rows) == len(_records(root))
     for tk in TASKS:
         task = TASKS[tk].scaled(TINY[tk])
-        key = f"final_{task.budget}" if not task.episodic else "last100"
+        key = f"final_{task.budget}" if not task.episodic else "steps_to_target" if task.stop_at_target else "last100"
         section = text.split(f"## {task.title}\n")[1].split("\n## ")[0]
         table = section.split("### ")[[k for k, _, _ in task_measures(task)].index(key) + 1]
+        checked = 0
         for mk, m in METHODS.items():
             if tk not in m.tasks:
                 continue
-            x = np.array([float(r[key]) for r in rows if r["task"] == tk and r["method"] == mk])
-            q, mean = peer_stats.iqm_and_mean(x)
-            assert f"| {m.title} | {len(x)} | {q} | {mean} |" in table
+            x = np.array([float(r[key]) if r[key] != "" else task.budget for r in rows
+                          if r["task"] == tk and r["method"] == mk])  # steps to target: never reached -> budget
+            x = x[~np.isnan(x)]  # tiny budgets: runs in which no episode ended have no figure
+            if x.size:
+                q, mean = peer_stats.iqm_and_mean(x)
+                assert f"| {m.title} | {len(x)} | {q} | {mean} |" in table
+                checked += 1
+        assert checked >= 2
 
 
 def test_the_reported_costs_are_the_medians_of_the_runs(smoke):
@@ -308,11 +320,13 @@ def test_verdicts_name_the_winner_and_put_ppo_first(tmp_path):
     res = write_report(tmp_path, recs, {"cartpole": task}, ("sga", "ppo", "random"), info)
     first = res["verdicts"][0]
     assert first.startswith("**CartPole-v1, env steps until the mean return") and "PPO (SB3 defaults) is better" in first
-    poi = res["poi"][("cartpole", "steps_to_target", "ppo")]
+    poi = res["poi"][("cartpole", "steps_to_target", "sga", "ppo")]
     assert poi.value == 0.0 and poi.high < 0.5  # every PPO run reached 475 sooner than every SGA run
-    same = res["poi"][("cartpole", "steps_to_target", "random")]
+    same = res["poi"][("cartpole", "steps_to_target", "sga", "random")]
     assert same.value == 0.5  # both censored everywhere: ties
-    assert any("no clear difference between SGA and uniform random" in v for v in res["verdicts"])
+    assert any("no verdict on SGA (torchsga defaults) against uniform random: no run of either reached 475" in v
+               for v in res["verdicts"])
+    assert any("no clear difference between SGA (torchsga defaults) and uniform random" in v for v in res["verdicts"])
     text = (tmp_path / "REPORT.md").read_text()
     assert "| PPO (SB3 defaults) | 6 | 22,500.0 [" not in text  # steps print as whole numbers
     assert "| SGA (torchsga defaults) | 6 | 50,000 [50,000, 50,000] | 50,000 [50,000, 50,000] | 0 of 6 |" in text

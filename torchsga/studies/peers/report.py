@@ -14,15 +14,15 @@ import numpy as np
 
 from torchsga.plots.figures import agg_figure, finish_axes
 from torchsga.studies.cache import versions
-from torchsga.studies.peers.protocol import (CARTPOLE_TARGET, CURVE_BIN, EPISODE_GRID, FINAL_WINDOW, METHODS,
+from torchsga.studies.peers.protocol import (CURVE_BIN, EPISODE_GRID, FINAL_WINDOW, METHODS, TORCHSGA_METHODS,
                                              TUNING_SEEDS, VERSIONS, PeerTask)
 from torchsga.studies.writing import markdown_table, write_csv, write_markdown
-from torchsga.studies.peers.stats import RESAMPLES, Estimate, iqm_and_mean, performance_profile, \
+from torchsga.studies.peers.stats import RESAMPLES, Estimate, iqm_and_mean, iqm_ratio, performance_profile, \
     probability_of_improvement
 
 __all__ = ["write_report", "task_measures"]
 
-RIVAL_ORDER = ("ppo", "ppo-zoo", "a2c", "random", "gait")
+RIVAL_ORDER = ("ppo", "ppo-zoo", "ppo-zoo-pendulum", "a2c", "random", "gait")
 
 
 def _machine() -> str:
@@ -40,9 +40,14 @@ def _machine() -> str:
 def task_measures(task: PeerTask) -> list[tuple[str, str, bool]]:
     """``(record key, what it is, higher is better)`` for each measure of ``task``."""
     if task.episodic:
-        return [("steps_to_target", f"env steps until the mean return of the last 100 episodes first reaches "
-                 f"{CARTPOLE_TARGET:g} (runs that never reach it: censored at the budget, {task.budget:,})", False),
-                ("last100", f"mean return of the last 100 episodes at the budget ({task.budget:,} env steps)", True)]
+        out = []
+        if task.target is not None:
+            out.append(("steps_to_target", f"env steps until the mean return of the last 100 episodes first reaches "
+                        f"{task.target:g} (runs that never reach it: censored at the budget, {task.budget:,})", False))
+        if not task.stop_at_target:
+            out.append(("last100", f"mean return of the last 100 episodes at the budget ({task.budget:,} env steps)",
+                        True))
+        return out
     return [(f"final_{b}", f"mean reward per step over the last {min(FINAL_WINDOW, b):,} steps before step {b:,}",
              True) for b in task.measure_at]
 
@@ -81,6 +86,20 @@ def _smooth(x: np.ndarray, k: int) -> np.ndarray:
     return np.apply_along_axis(lambda v: np.convolve(v, kernel, mode="valid"), -1, x)
 
 
+def _reached_figure(task: PeerTask, hits: dict[str, list[int | None]], path: Path) -> None:
+    """A task whose runs stop at the target: the fraction of runs that have reached it by each step."""
+    fig = agg_figure((7, 4.2), dpi=110)
+    ax = fig.add_subplot()
+    x = np.arange(0, task.budget + 1, EPISODE_GRID)
+    for mk, h in hits.items():
+        steps = np.asarray([v if v is not None else np.inf for v in h], dtype=np.float64)
+        frac = (steps[:, None] <= x[None, :]).mean(axis=0)
+        ax.step(x, frac, where="post", lw=1.4, label=f"{METHODS[mk].title} ({len(h)} runs)")
+    ax.set_ylim(-0.02, 1.02)
+    finish_axes(fig, ax, xlabel="environment steps", ylabel=f"fraction of runs at a 100-episode mean of {task.target:g}",
+                path=path, title=f"{task.title}: runs that have reached {task.target:g}")
+
+
 def _curve_figure(task: PeerTask, curves: dict[str, np.ndarray], path: Path) -> None:
     fig = agg_figure((7, 4.2), dpi=110)
     ax = fig.add_subplot()
@@ -98,8 +117,8 @@ def _curve_figure(task: PeerTask, curves: dict[str, np.ndarray], path: Path) -> 
         mean, lo, hi = _band(c)
         line, = ax.plot(x, mean, lw=1.4, label=f"{METHODS[mk].title} ({c.shape[0]} runs)")
         ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.18, lw=0)
-    if task.episodic:
-        ax.axhline(CARTPOLE_TARGET, color="0.4", ls=":", lw=1)
+    if task.target is not None:
+        ax.axhline(task.target, color="0.4", ls=":", lw=1)
     ylabel = "mean return of the last 100 episodes" if task.episodic else "reward per step (500-step mean)"
     finish_axes(fig, ax, xlabel="environment steps", ylabel=ylabel, path=path,
                 title=f"{task.title}: mean and 95% bootstrap band across seeds")
@@ -125,7 +144,7 @@ def _fmt_value(x: Any, key: str, budget: int) -> str:
     if key == "steps_to_target":
         return f"not reached (> {budget:,})" if x is None else f"{x:,}"
     if key == "last100":
-        return f"{x:.1f}"
+        return "no episode ended" if np.isnan(x) else f"{x:.1f}"
     return f"{x:+.3f}"
 
 
@@ -136,10 +155,34 @@ def _verdict_word(poi: Estimate, n: int) -> str:
     if n < MIN_RUNS:
         return "few"
     if poi.low > 0.5:
-        return "sga"
+        return "ours"
     if poi.high < 0.5:
         return "rival"
     return "neither"
+
+
+def _pairs(present: list[str]) -> list[tuple[str, str]]:
+    """Every pair compared: each of this library's learners against every rival and every learner of
+    the library after it (one row per unordered pair)."""
+    ours = [mk for mk in TORCHSGA_METHODS if mk in present]
+    rivals = [mk for mk in RIVAL_ORDER if mk in present]
+    return [(a, b) for i, a in enumerate(ours) for b in ours[i + 1:] + rivals]
+
+
+def _verdict(task: PeerTask, short: str, a: str, b: str, poi: Estimate, word: str, n: int) -> tuple[int, str]:
+    ta, tb = METHODS[a].title, METHODS[b].title
+    rank = {"rival": 0 if b.startswith("ppo") else 1, "neither": 2, "ours": 3, "few": 4, "none": 4}[word]
+    if word == "none":
+        return rank, (f"{task.title}, {short}: no verdict on {ta} against {tb}: no run of either reached "
+                      f"{task.target:g} within {task.budget:,} env steps.")
+    if word == "few":
+        return rank, f"{task.title}, {short}: no verdict on {ta} against {tb} from {n} runs."
+    if word == "rival":
+        return rank, f"**{task.title}, {short}: {tb} is better than {ta}** (P({ta} better) = {poi})."
+    if word == "ours":
+        return rank, f"{task.title}, {short}: {ta} is better than {tb} (P({ta} better) = {poi})."
+    return rank, (f"{task.title}, {short}: no clear difference between {ta} and {tb} (P({ta} better) = {poi}, "
+                  "the interval holds 0.5).")
 
 
 def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, PeerTask], methods: tuple[str, ...],
@@ -149,85 +192,108 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     seeds = info["seeds"]
+    task_seeds = info.get("task_seeds") or {k: seeds for k in tasks}
     verdicts: list[tuple[int, str]] = []
-    results: dict[str, Any] = {"verdicts": [], "estimates": {}, "poi": {}}
+    results: dict[str, Any] = {"verdicts": [], "estimates": {}, "poi": {}, "ratios": {}, "missing": []}
     task_sections: list[str] = []
     for task in tasks.values():
-        present = [mk for mk in methods if task.key in METHODS[mk].tasks and _by(records, task.key, mk)]
+        meant = [mk for mk in methods if task.key in METHODS[mk].tasks]
+        present = [mk for mk in meant if _by(records, task.key, mk)]
         recs = {mk: _by(records, task.key, mk) for mk in present}
+        n_seeds = len(task_seeds[task.key])
         sec = [f"## {task.title}", ""]
         sec.append(f"`{task.env_id}`" + (f" with `{task.env_kwargs}`" if task.env_kwargs else "")
-                   + f", {task.budget:,} env steps per run, {len(seeds)} seeds per method.")
+                   + (f", at most {task.budget:,} env steps per run, each run stopped once the mean return of its "
+                      f"last 100 episodes reaches {task.target:g}" if task.stop_at_target
+                      else f", {task.budget:,} env steps per run") + f", {n_seeds} seeds per method.")
         sec.append("")
-        curves = {}
-        for mk in present:
-            c = np.asarray([r["curve"] for r in recs[mk]], dtype=np.float64)
-            curves[mk] = c
-        _curve_figure(task, curves, out / f"curves_{task.key}.png")
+        short_of = [(mk, len(recs.get(mk, []))) for mk in meant if len(recs.get(mk, [])) < n_seeds]
+        if short_of:
+            results["missing"] += [(task.key, mk, n) for mk, n in short_of]
+            sec += ["**Incomplete:** " + "; ".join(f"{METHODS[mk].title}: {n} of {n_seeds} runs" for mk, n in short_of)
+                    + " (the runs missing had not finished when this report was written; every figure of this "
+                      "section is from the runs present).", ""]
+        if task.stop_at_target:
+            _reached_figure(task, {mk: [r["steps_to_target"] for r in recs[mk]] for mk in present},
+                            out / f"curves_{task.key}.png")
+        else:
+            curves = {mk: np.asarray([r["curve"] for r in recs[mk]], dtype=np.float64) for mk in present}
+            _curve_figure(task, curves, out / f"curves_{task.key}.png")
         sec += [f"![learning curves, {task.title}](curves_{task.key}.png)", ""]
         for key, what, higher in task_measures(task):
             sec += [f"### {what[0].upper() + what[1:]}", ""]
             reached = key == "steps_to_target"
-            scores = {mk: _scores(recs[mk], key, task) for mk in present}
+            # a run in which no episode ended by the budget has no mean return (only at a smoke test's tiny
+            # budgets: every task truncates its episodes); such runs are counted and left out of the figures
+            raw = {mk: _scores(recs[mk], key, task) for mk in present}
+            blank = {mk: int(np.isnan(v).sum()) for mk, v in raw.items()}
+            scores = {mk: v[~np.isnan(v)] for mk, v in raw.items() if blank[mk] < v.size}
+            if any(blank.values()):
+                sec += ["Runs in which no episode ended within the budget (no figure; left out below): "
+                        + "; ".join(f"{METHODS[mk].title}: {n} of {len(recs[mk])}" for mk, n in blank.items() if n)
+                        + ".", ""]
             rows = []
-            for mk in present:
+            for mk in scores:
                 q, m = iqm_and_mean(scores[mk])
                 results["estimates"][(task.key, key, mk)] = (q, m)
                 rows.append([METHODS[mk].title, len(scores[mk]), q, m]
                             + ([f"{sum(r['reached'] for r in recs[mk])} of {len(recs[mk])}"] if reached else []))
             sec += markdown_table(["method", "runs", "IQM [95% CI]", "mean [95% CI]"]
-                                  + (["reached 475"] if reached else []), "lrrrr" if reached else "lrrr", rows)
+                                  + ([f"reached {task.target:g}"] if reached else []), "lrrrr" if reached else "lrrr",
+                                  rows)
             sec.append("")
-            if "sga" in present and len(present) > 1:
+            if reached and "ppo" in present:
+                rows = []
+                for mk in [m for m in TORCHSGA_METHODS if m in present]:
+                    ratio = iqm_ratio(scores[mk], scores["ppo"])
+                    results["ratios"][(task.key, mk, "ppo")] = ratio
+                    rows.append([METHODS[mk].title, ratio, "fewer steps than PPO" if ratio.high < 1 else
+                                 "more steps than PPO" if ratio.low > 1 else "not told apart (the interval holds 1)"])
+                if rows:
+                    sec += [f"The IQM of each torchsga learner's env steps to {task.target:g} divided by PPO's (SB3 "
+                            "defaults), with its 95% bootstrap interval (each method's runs resampled on their own; "
+                            "runs that never reached it count as the budget):", ""]
+                    sec += markdown_table(["learner", "IQM steps / PPO's IQM steps [95% CI]", "reading"], "lrl", rows)
+                    sec.append("")
+            pairs = _pairs(list(scores))
+            if pairs:
                 better = "higher" if higher else "fewer steps"
-                sec += [f"Probability that a run of SGA does better ({better}) than a run of the other method "
+                sec += [f"Probability that a run of the first method does better ({better}) than a run of the second "
                         "(ties count one half), with its 95% bootstrap interval:", ""]
                 rows = []
                 # lower is better: compare negated scores; a censored run ranks below one that reached the
                 # target at the budget's last step (budget + 1)
                 ranked = {mk: -_scores(recs[mk], key, task, censored=1) if not higher else scores[mk]
-                          for mk in present}
-                sga = ranked["sga"]
-                for mk in [m for m in RIVAL_ORDER if m in present]:
-                    rival = ranked[mk]
-                    poi = probability_of_improvement(sga, rival)
-                    results["poi"][(task.key, key, mk)] = poi
-                    word = _verdict_word(poi, min(len(sga), len(rival)))
-                    if key == "steps_to_target" and not any(r["reached"] for r in recs["sga"] + recs[mk]):
+                          for mk in scores}
+                short = what.split(" (")[0]
+                for a, b in pairs:
+                    poi = probability_of_improvement(ranked[a], ranked[b])
+                    results["poi"][(task.key, key, a, b)] = poi
+                    n = min(len(ranked[a]), len(ranked[b]))
+                    word = _verdict_word(poi, n)
+                    if reached and not any(r["reached"] for r in recs[a] + recs[b]):
                         word = "none"
-                    text = {"sga": "SGA better", "rival": f"{METHODS[mk].title} better",
+                    text = {"ours": f"{METHODS[a].title} better", "rival": f"{METHODS[b].title} better",
                             "neither": "no clear difference", "few": f"none: fewer than {MIN_RUNS} runs",
-                            "none": f"neither reached {CARTPOLE_TARGET:g} in any run"}[word]
-                    rows.append([METHODS[mk].title, poi, text])
-                    short = what.split(" (")[0]
-                    rank = {"rival": 0 if mk.startswith("ppo") else 1, "neither": 2, "sga": 3, "few": 4, "none": 4}[word]
-                    if word == "none":
-                        verdicts.append((rank, f"{task.title}, {short}: no verdict on SGA against {METHODS[mk].title}: "
-                                               f"no run of either reached {CARTPOLE_TARGET:g} within "
-                                               f"{task.budget:,} env steps."))
-                    elif word == "few":
-                        verdicts.append((rank, f"{task.title}, {short}: no verdict on SGA against "
-                                               f"{METHODS[mk].title} from {min(len(sga), len(rival))} runs."))
-                    elif word == "rival":
-                        verdicts.append((rank, f"**{task.title}, {short}: {METHODS[mk].title} is better than SGA** "
-                                               f"(P(SGA better) = {poi})."))
-                    elif word == "sga":
-                        verdicts.append((rank, f"{task.title}, {short}: SGA is better than {METHODS[mk].title} "
-                                               f"(P(SGA better) = {poi})."))
-                    else:
-                        verdicts.append((rank, f"{task.title}, {short}: no clear difference between SGA and "
-                                               f"{METHODS[mk].title} (P(SGA better) = {poi}, the interval holds 0.5)."))
-                sec += markdown_table(["SGA against", "P(SGA better) [95% CI]", "verdict"], "lrl", rows)
+                            "none": f"neither reached {task.target or 0:g} in any run"}[word]
+                    rows.append([METHODS[a].title, METHODS[b].title, poi, text])
+                    verdicts.append(_verdict(task, short, a, b, poi, word, n))
+                sec += markdown_table(["method", "against", "P(method better) [95% CI]", "verdict"], "llrl", rows)
                 sec.append("")
-            if key in ("last100", f"final_{task.budget}"):
+            if key in ("last100", f"final_{task.budget}") and scores:
+                _profile_figure(task, key, what.split(" (")[0], scores, out / f"profile_{task.key}.png")
+                sec += [f"![performance profile, {task.title}](profile_{task.key}.png)", ""]
+            elif key == "steps_to_target" and task.stop_at_target and scores:
                 _profile_figure(task, key, what.split(" (")[0], scores, out / f"profile_{task.key}.png")
                 sec += [f"![performance profile, {task.title}](profile_{task.key}.png)", ""]
         # every run, every seed
         sec += ["### Every run", ""]
         keys = [k for k, _, _ in task_measures(task)]
-        sec += markdown_table(["method", "seed", *(k.replace("_", " ") for k in keys), "wall (s)"],
-                              "lr" + "r" * (len(keys) + 1),
+        extra = ["env steps run", "last 100 when it ended"] if task.stop_at_target else []
+        sec += markdown_table(["method", "seed", *(k.replace("_", " ") for k in keys), *extra, "wall (s)"],
+                              "lr" + "r" * (len(keys) + len(extra) + 1),
                               [[METHODS[mk].title, r["seed"], *(_fmt_value(r[k], k, task.budget) for k in keys),
+                                *([f"{r['env_steps']:,}", f"{r['last100']:.1f}"] if task.stop_at_target else []),
                                 f"{r['wall_s']:.1f}"] for mk in present for r in recs[mk]])
         sec.append("")
         task_sections += sec
@@ -267,10 +333,23 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
                             "CPU per env step (µs)", "torch threads", "peak memory, max (MB)",
                             "grown during the run (its libraries' imports included), max (MB)"], "llrrrrrrr", rows)
     cost.append("")
-    example = {t.key: (300_000 if t.episodic else 100_000) for t in tasks.values()}
-    projected = sum(us * 1e-6 * example[tk] * len(seeds) for (tk, _), us in cpu_step.items())
-    cost.append(f"At the budgets of a full study (100,000 env steps on the crawler, 300,000 on "
-                f"CartPole-v1), {len(seeds)} seeds each, these CPU times per env step come to "
+    shown = [mk for mk in methods if any((t, mk) in cpu_step for t in tasks)]
+    cost += ["CPU time per env step (µs, median over runs) of each method on each task:", ""]
+    cost += markdown_table(["method", *(t.title for t in tasks.values())], "l" + "r" * len(tasks),
+                           [[METHODS[mk].title, *(f"{cpu_step[(t, mk)]:,.0f}" if (t, mk) in cpu_step else "-"
+                                                  for t in tasks)] for mk in shown])
+    cost.append("")
+    # every task, method and seed of the protocol at its budget (a stopped run: at the median length of
+    # those here), at the CPU time per env step measured here
+    projected = 0.0
+    for task in tasks.values():
+        for mk in methods:
+            rs = _by(records, task.key, mk)
+            if task.key in METHODS[mk].tasks and rs:
+                length = float(np.median([r["env_steps"] for r in rs])) if task.stop_at_target else task.budget
+                projected += cpu_step[(task.key, mk)] * 1e-6 * length * len(task_seeds[task.key])
+    cost.append(f"The whole protocol (every task, method and seed above at its budget; a run stopped at its target "
+                f"at the median length of those here), at these CPU times per env step, comes to "
                 f"{projected / 3600:.1f} hours of CPU time on this machine, about {projected / 7200:.1f} hours with "
                 "two runs at a time on its two cores.")
     cost.append("")
@@ -283,7 +362,7 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
 
     total_wall = sum(r["wall_s"] for r in records)
     total_cpu = sum(r["cpu_s"] for r in records)
-    head = ["# SGA beside PPO and A2C: the same tasks, the same env-step budgets", "",
+    head = ["# torchsga's learners beside PPO and A2C: the same tasks, the same env-step budgets", "",
             "Generated by `python train.py --experiment peers` (torchsga/studies/peers/, "
             "the `peers` extra brings Stable-Baselines3). Every number below "
             "comes from the runs listed in the \"Every run\" tables (also `runs.csv`; the curves in `curves.csv`).",
@@ -296,32 +375,48 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
             f"time in all: the whole experiment needs at least {total_cpu / max(info['workers'], 1) / 60:.0f} minutes "
             f"of this machine with {max(info['workers'], 1)} run(s) at a time.",
             "", "## Protocol", ""]
-    head += markdown_table(["task", "Gymnasium id", "env-step budget", "measured at"], "llrl",
+    head += markdown_table(["task", "Gymnasium id", "env-step budget", "measured at", "stopped at", "seeds"], "llrlll",
                            [[t.title, f"`{t.env_id}` {t.env_kwargs or ''}", f"{t.budget:,}",
-                             "every episode's end" if t.episodic else ", ".join(f"{b:,}" for b in t.measure_at)]
+                             "every episode's end" if t.episodic else ", ".join(f"{b:,}" for b in t.measure_at),
+                             f"a 100-episode mean of {t.target:g}" if t.stop_at_target else "the budget",
+                             _seed_list(tuple(task_seeds[t.key]))]
                             for t in tasks.values()])
     shown = info.get("methods", METHODS)
     head += [""] + markdown_table(["method", "what runs", "settings"], "lll",
                                   [[shown[mk].title, shown[mk].source, shown[mk].settings or "defaults"]
                                    for mk in methods])
     head += ["",
-             f"- Reported seeds: {', '.join(map(str, seeds))}. Every method runs every seed; no run is dropped.",
+             f"- Reported seeds: {', '.join(map(str, seeds))} (each task's in the table above). Every method runs "
+             "every seed of its tasks; no run is dropped.",
              "- Seeds on which a default used here was chosen (none of them is reported): "
              + "; ".join(f"{k}: {_seed_list(v)}" for k, v in TUNING_SEEDS.items())
              + ". SB3's defaults and the RL Zoo's hyperparameters were chosen by their authors, on seeds unknown to "
                "us. The Zoo's `lin_` schedules decay linearly to 0 over the run's budget (the Zoo's own runs are "
                "100,000 steps long).",
-             "- On the crawler, SGA, the random policy and the gait run this library's own crawler env (the model "
-             "behind the Gymnasium id, with the same observations, actions and rewards), SB3 runs the Gymnasium id; "
-             "on CartPole-v1 every method runs Gymnasium's env (SGA through its vector env, 32 at a time).",
+             "- On the crawler, this library's learners, the random policy and the gait run this library's own "
+             "crawler env (the model behind the Gymnasium id, with the same observations, actions and rewards), SB3 "
+             "runs the Gymnasium id; on the Gymnasium tasks every method runs Gymnasium's env (this library's "
+             "learners through its vector env, as many at a time as train.py's defaults for the task say). On "
+             "CartPole-v1 this library's learners train on `sutton_barto_reward=True` (their preset) and every "
+             "figure is the standard return (the episode length).",
+             "- Stopping at the target: SB3's runs stop at the first env step after which the mean return of the "
+             "last 100 episodes is at least the target (a callback); this library's stop at the end of the "
+             "logging interval in which it first is (`log.stop_at_target`). Either way the env steps to the target "
+             "are read from the episodes (the step at which the 100th episode of the first such window ended), so "
+             "where a run stopped does not change them; CPU per env step counts the steps each run ran.",
              f"- Statistics (torchsga/studies/peers/stats.py): interquartile mean (IQM: the mean once 25% of the "
              f"runs are trimmed from each end, as rliable computes it) and mean, each with a 95% percentile-bootstrap interval from `scipy.stats.bootstrap` "
              f"({RESAMPLES:,} resamples; each task on its own, i.e. the stratified bootstrap of Agarwal et al. 2021). "
-             "The probability of improvement P(SGA better) is the chance that a random run of SGA beats a random "
-             "run of the other method; its interval resamples each method's runs on their own. A verdict names a "
-             "winner only when that interval excludes 0.5.",
+             "The probability of improvement P(A better) is the chance that a random run of A beats a random "
+             "run of B; its interval resamples each method's runs on their own. A verdict names a "
+             "winner only when that interval excludes 0.5. Each of this library's learners is compared with every "
+             "rival and with this library's other learners.",
              ""]
-    verdict_lines = ["## Verdicts", "", "Where a rival beats SGA it is listed first.", ""]
+    verdict_lines = ["## Verdicts", "", "Where a rival beats one of this library's learners it is listed first.", ""]
+    if results["missing"]:
+        verdict_lines += ["**This report is incomplete.** Runs missing (not finished when it was written): "
+                          + "; ".join(f"{tasks[t].title}, {METHODS[mk].title}: {n} of {len(task_seeds[t])} runs present"
+                                      for t, mk, n in results["missing"]) + ".", ""]
     verdict_lines += [f"- {v}" for v in results["verdicts"]] + [""]
     write_markdown(out / "REPORT.md", head + verdict_lines + task_sections + cost)
     _write_csvs(out, records, tasks)

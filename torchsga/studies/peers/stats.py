@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Estimate", "iqm", "interval", "iqm_and_mean", "probability_of_improvement", "performance_profile",
-           "RESAMPLES"]
+__all__ = ["Estimate", "iqm", "interval", "iqm_and_mean", "iqm_ratio", "probability_of_improvement",
+           "performance_profile", "RESAMPLES"]
 
 RESAMPLES = 10_000  #: bootstrap resamples of every interval
 CONFIDENCE = 0.95
@@ -84,6 +84,20 @@ def iqm_and_mean(scores: np.ndarray, *, seed: int = 0) -> tuple[Estimate, Estima
         lo, hi = interval(stat, x, seed=seed)
         out.append(Estimate(float(stat(x)), lo, hi))
     return out[0], out[1]
+
+
+def _ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+    return iqm(x, axis=axis) / iqm(y, axis=axis)
+
+
+def iqm_ratio(x: np.ndarray, y: np.ndarray, *, seed: int = 0) -> Estimate:
+    """IQM(x) / IQM(y) with its 95% interval (each method's runs resampled on their own): e.g. the
+    env steps one method needs to a target as a fraction of another's."""
+    x, y = _check(x, "x"), _check(y, "y")
+    if not (iqm(y) > 0 and (y > 0).all()):
+        raise ValueError(f"Invalid y: expected positive scores (the ratio's denominator), got {y!r}")
+    lo, hi = interval(_ratio, x, y, seed=seed)
+    return Estimate(float(_ratio(x, y)), lo, hi)
 
 
 def _poi(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:

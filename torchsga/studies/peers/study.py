@@ -355,6 +355,7 @@ def run_peers(
     cache: str | Path | None = None,
     settings: dict[str, dict[str, Any]] | None = None,
     report: bool = True,
+    cached_only: bool = False,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Run every (task, method, seed) not already in ``cache`` (default ``runs/peers-cache``, a
@@ -363,7 +364,9 @@ def run_peers(
     run), then write the report into ``out`` (``report=False``: only fill the cache; returns the
     records). ``seeds``: the reported seeds of every task (None: each task's own, ``task.seeds``, else
     :data:`REPORTED_SEEDS`). ``budgets`` changes tasks' budgets (``{key: steps}``); ``settings`` changes SB3 methods'
-    settings (``{"ppo": {"n_steps": 128}}``: a smoke test's tiny rollouts; the report lists them)."""
+    settings (``{"ppo": {"n_steps": 128}}``: a smoke test's tiny rollouts; the report lists them).
+    ``cached_only``: run nothing; report the runs already in the cache (the report names the rows
+    that are missing), e.g. while another invocation is still filling it."""
     if seeds is not None:
         seeds = _check_seeds(seeds)
     if not isinstance(workers, int) or isinstance(workers, bool) or workers < 0:
@@ -380,6 +383,9 @@ def run_peers(
     out = Path(out)
     check_folder(out, "out")
     jobs = JobCache(cache if cache is not None else Path("runs") / "peers-cache", name="cache")
+    if cached_only:  # reads only (each record is written atomically): no lock
+        records, info = _run_jobs(chosen, ms, chosen_methods, task_seeds, workers, jobs, log, cached_only=True)
+        return write_report(out, records, chosen, ms, info) if report else {"records": records, **info}
     with jobs.locked():  # one experiment at a time writes a cache (a second is refused, naming the first)
         previous = signal.getsignal(signal.SIGTERM) if _main_thread() else None
         if previous is not None:
@@ -448,8 +454,8 @@ def _check_settings(settings: dict[str, dict[str, Any]] | None) -> dict[str, Pee
 
 
 def _run_jobs(chosen: dict[str, PeerTask], ms: tuple[str, ...], methods: dict[str, PeerMethod],
-              seeds: dict[str, tuple[int, ...]], workers: int, cache: JobCache, log: Callable[[str], None]
-              ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+              seeds: dict[str, tuple[int, ...]], workers: int, cache: JobCache, log: Callable[[str], None],
+              cached_only: bool = False) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     t_all = time.perf_counter()
     jobs, records = [], []
     for task in chosen.values():
@@ -464,7 +470,11 @@ def _run_jobs(chosen: dict[str, PeerTask], ms: tuple[str, ...], methods: dict[st
                     records.append(rec)
                 else:
                     jobs.append((task, method, seed, str(path)))
-    log(f"peers: {len(records)} runs from {cache.root}, {len(jobs)} to run on {max(workers, 1)} process(es)")
+    if cached_only:
+        log(f"peers: {len(records)} runs from {cache.root}, {len(jobs)} not there (not run: cached_only)")
+        jobs = []
+    else:
+        log(f"peers: {len(records)} runs from {cache.root}, {len(jobs)} to run on {max(workers, 1)} process(es)")
     # the longest first, so that the workers end together
     jobs.sort(key=lambda j: -j[0].budget * (3 if j[1].key in SB3_METHODS else 1))
     loads: list[float] = []
@@ -521,6 +531,8 @@ def add_arguments(group: Any) -> None:
                        help=f"run and report only these methods (default: all of {', '.join(METHODS)})")
     group.add_argument("--peer-budgets", default="", metavar="TASK=STEPS,...",
                        help="other env-step budgets, e.g. 'cartpole=600' (default: each task's own)")
+    group.add_argument("--peer-report-only", action="store_true",
+                       help="run nothing: report the runs already in --peer-cache, naming the rows missing")
     group.add_argument("--peer-cache", default="runs/peers-cache",
                        help="folder of finished runs, reused by a rerun (default: runs/peers-cache)")
 
@@ -537,7 +549,8 @@ def from_command_line(call: StudyCall) -> int:
         result = run_peers(call.out, seeds=tuple(args.peer_seeds) if args.peer_seeds else None, budgets=budgets,
                            tasks=tuple(args.peer_tasks) if args.peer_tasks else None,
                            methods=tuple(args.peer_methods) if args.peer_methods else None,
-                           workers=args.workers, cache=args.peer_cache, log=call.log)
+                           workers=args.workers, cache=args.peer_cache, cached_only=args.peer_report_only,
+                           log=call.log)
     except KeyboardInterrupt:
         print(f"train.py: interrupted; the finished runs are kept in {args.peer_cache}: the same command goes on",
               file=sys.stderr)
