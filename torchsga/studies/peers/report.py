@@ -247,8 +247,11 @@ def write_report(out: Path, records: list[dict[str, Any]], tasks: dict[str, Peer
                 for mk in [m for m in TORCHSGA_METHODS if m in present]:
                     ratio = iqm_ratio(scores[mk], scores["ppo"])
                     results["ratios"][(task.key, mk, "ppo")] = ratio
-                    rows.append([METHODS[mk].title, ratio, "fewer steps than PPO" if ratio.high < 1 else
-                                 "more steps than PPO" if ratio.low > 1 else "not told apart (the interval holds 1)"])
+                    reading = ("fewer steps than PPO" if ratio.high < 1 else "more steps than PPO" if ratio.low > 1
+                               else "not told apart (the interval holds 1)")
+                    if not any(r["reached"] for r in recs[mk] + recs["ppo"]):
+                        reading = f"no verdict: no run of either reached {task.target:g}"
+                    rows.append([METHODS[mk].title, ratio, reading])
                 if rows:
                     sec += [f"The IQM of each torchsga learner's env steps to {task.target:g} divided by PPO's (SB3 "
                             "defaults), with its 95% bootstrap interval (each method's runs resampled on their own; "
