@@ -330,3 +330,19 @@ def test_verdicts_name_the_winner_and_put_ppo_first(tmp_path):
     text = (tmp_path / "REPORT.md").read_text()
     assert "| PPO (SB3 defaults) | 6 | 22,500.0 [" not in text  # steps print as whole numbers
     assert "| SGA (torchsga defaults) | 6 | 50,000 [50,000, 50,000] | 50,000 [50,000, 50,000] | 0 of 6 |" in text
+
+
+def test_sb3_runs_stop_at_the_step_their_episodes_reach_the_target():
+    """The SB3 callback inside PPO's own loop: the run ends at the env step at which the last 100
+    episodes' mean first reaches the target (a low one here, so that it comes within seconds)."""
+    from dataclasses import replace
+
+    from torchsga.studies.peers.study import PeerMethod, run_record
+
+    task = replace(TASKS["cartpole-475"], budget=20_000, target=23.0)
+    ppo = METHODS["ppo"]
+    small = {"n_steps": 128, "batch_size": 64, "n_epochs": 2}
+    ppo = PeerMethod(ppo.key, ppo.title, ppo.tasks, {**ppo.settings, **small}, ppo.source)
+    rec = run_record(task, ppo, 2001)
+    assert rec["stopped"] and rec["reached"] and rec["episodes"] >= 100
+    assert rec["env_steps"] == rec["steps_to_target"] < task.budget
