@@ -1,12 +1,14 @@
-"""SGA beside what a user would pick instead: Stable-Baselines3 PPO and A2C, on the same tasks and
-the same env-step budgets (``python train.py --experiment peers``; the ``peers`` extra).
+"""This library's learners beside what a user would pick instead: Stable-Baselines3 PPO and A2C, on
+the same tasks and the same env-step budgets (``python train.py --experiment peers``; the ``peers`` extra).
 
 Tasks (:data:`TASKS`): the crawler at 16 cells and with continuous input, through its Gymnasium id
 ``torchsga/Crawler-v1`` (``action_type="discrete"``, the four motor commands, as an SB3 user would
-run it), and ``CartPole-v1``. Methods (:data:`METHODS`): SGA with this library's defaults
-(``train.py``'s), SB3 PPO at its library defaults and at the RL Zoo's published hyperparameters
-for CartPole-v1, SB3 A2C at its defaults, a uniform random policy and, on the crawler, the
-scripted gait (:func:`torchsga.envs.scripted_gait`) as a reference point.
+run it), ``CartPole-v1`` at a fixed budget and to a 100-episode mean of 475 (every run stopped
+there), ``Acrobot-v1`` and ``Pendulum-v1``. Methods (:data:`METHODS`): SGA, Stream AC and, on the
+crawler, the actor-critic ``ac``, each with this library's defaults (``train.py``'s), SB3 PPO at
+its library defaults and at the RL Zoo's published hyperparameters for CartPole-v1 and
+Pendulum-v1, SB3 A2C at its defaults, a uniform random policy and, on the crawler, the scripted
+gait (:func:`torchsga.envs.scripted_gait`) as a reference point.
 
 Every (task, method, seed) is one run in a fresh process (``spawn``, one torch thread), so its
 peak memory is its own; each run's record is written atomically to ``<cache>/<task>/<method>/``
