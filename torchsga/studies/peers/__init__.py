@@ -7,4 +7,5 @@ from torchsga.studies.registry import register_study
 __all__: list[str] = []
 
 register_study("peers", from_command_line, add_arguments=add_arguments,
-               help="compares SGA with Stable-Baselines3 PPO and A2C into reports/peers/ (the peers extra)")
+               help="compares torchsga's learners (SGA, Stream AC, AC) with Stable-Baselines3 PPO and A2C into "
+                    "reports/peers/ (the peers extra)")
