@@ -11,7 +11,7 @@ from torchsga._primitives import index_to_bits
 from torchsga.experiment import Config, Runner, run
 from torchsga.experiment.curve import BinnedCurve
 from torchsga.fast import FusedSGACrawler, NotApplicable, fused_engine
-from torchsga.learners import SGALearner
+from torchsga.learners import ACLearner, SGALearner
 from torchsga.stats import welch_ci
 
 # small [K, ...] tensors: one intra-op thread, so that a busy machine does not stall each op on a
@@ -95,6 +95,11 @@ def _learned(learner):
             out["reward_mean"] = state["reward_mean"]
         return {k: v.to(F64, copy=True) for k, v in out.items()}
     out = dict(learner.parameters_per_trial())
+    if isinstance(learner, ACLearner):  # the two traces, and the last TD error
+        for name, opt, p in (("actor", learner.actor_optimizer, learner.policy.weight),
+                             ("critic", learner.critic_optimizer, learner.critic.weight)):
+            out[f"{name}.trace"] = opt.state[p].get("trace", torch.zeros_like(p))
+        out["delta"] = learner.delta if learner.delta is not None else torch.zeros(learner.n_trials)
     for key in ("k_xa", "k_x", "beta_xa", "beta_x", "reward_mean"):
         if hasattr(learner, key):
             out[key] = getattr(learner, key)
@@ -108,12 +113,16 @@ CASES = [("sga", 4, 1, 0.01), ("sga", 8, 1, "running"), ("sga", "continuous", 1,
 
 # every kernel runs on its widest build (the default) and on its one-lane build (simd=False)
 CASES_KERNELS = [(*case, True) for case in CASES] + [(*case, False) for case in CASES]
+# actor-critic: cells, continuous input, a history window of cells; float32 on the widest build
+AC_CASES = [("ac", 4, 1, None), ("ac", "continuous", 1, None), ("ac", 3, 2, None)]
+AC_F64 = [(*case, True) for case in AC_CASES] + [(*case, False) for case in AC_CASES]
+AC_F32 = [(*case, True) for case in AC_CASES[:2]]
 
 
-@pytest.mark.parametrize("learner, observation, m, baseline, simd", CASES_KERNELS)
+@pytest.mark.parametrize("learner, observation, m, baseline, simd", CASES_KERNELS + AC_F64)
 def test_fused_kernel_equals_the_librarys_learner_on_the_same_draws_in_float64(learner, observation, m, baseline,
                                                                                 simd):
-    """SGALearner / TabularQLearner / LinearQLearner / JSJLearner through their own act and learn,
+    """SGALearner / TabularQLearner / LinearQLearner / JSJLearner / ACLearner through their own act and learn,
     their action draws replayed from the kernel's draws, against the fused kernel: to 1e-9."""
     K, n = 12, 400
     extra = {} if baseline is None else {"baseline": baseline}
@@ -138,8 +147,10 @@ def test_fused_kernel_equals_the_librarys_learner_on_the_same_draws_in_float64(l
         assert torch.allclose(learned_f[key], value, **tol), key
     key = "weight" if learner == "sga" else next(iter(l_g.parameters_per_trial()))
     assert (learned_g[key] - before[key]).abs().max() > 0.01, "the learner learned something"
-    if learner != "sga":
+    if learner in ("q", "jsj"):
         assert l_f.step == l_g.step == n
+    elif learner == "ac":
+        assert (learned_g["critic.weight"] - before["critic.weight"]).abs().max() > 0.01, "the critic learned"
     elif baseline == "running":
         w_f = l_f.policy.weight
         assert l_f.optimizer.state[w_f]["reward_count"] == l_g.optimizer.state[l_g.policy.weight]["reward_count"] == n
@@ -182,6 +193,9 @@ def _float32_worst(learner, observation, m, baseline, *, wrong=1.0, K=12, n=400,
     elif learner == "q":
         l_f.alpha *= wrong
         A = 1 / (1 - l_g.gamma)
+    elif learner == "ac":  # the traces carry each rounding on for up to 1 / (1 - gamma) steps
+        l_f.actor_optimizer.param_groups[0]["lr"] *= wrong
+        A = 1 / (1 - l_g.gamma)
     else:
         l_f.increment *= wrong
         A = 1.0
@@ -215,7 +229,7 @@ def _float32_worst(learner, observation, m, baseline, *, wrong=1.0, K=12, n=400,
     return worst, compared / (K * n)
 
 
-@pytest.mark.parametrize("learner, observation, m, baseline, simd", CASES_KERNELS)
+@pytest.mark.parametrize("learner, observation, m, baseline, simd", CASES_KERNELS + AC_F32)
 def test_fused_kernel_equals_the_librarys_learner_in_float32_within_a_derived_bound(learner, observation, m, baseline,
                                                                                    simd):
     worst, share = _float32_worst(learner, observation, m, baseline, simd=simd)
@@ -223,9 +237,9 @@ def test_fused_kernel_equals_the_librarys_learner_in_float32_within_a_derived_bo
     assert worst <= 1.0, worst
 
 
-@pytest.mark.parametrize("learner, observation", [("sga", 4), ("q", 4), ("jsj", 3)])
+@pytest.mark.parametrize("learner, observation", [("sga", 4), ("q", 4), ("jsj", 3), ("ac", 4)])
 def test_the_float32_bound_rejects_a_kernel_with_a_step_size_10_percent_off(learner, observation):
-    """lr (SGA), alpha (Q-learning) or increment (JSJ) 10% off in the kernel only: the bound of the
+    """lr (SGA), alpha (Q-learning), increment (JSJ) or the actor's lr (actor-critic) 10% off in the kernel only: the bound of the
     float32 comparison is exceeded."""
     worst, _ = _float32_worst(learner, observation, 1, 0.01 if learner == "sga" else None, wrong=1.1)
     assert worst > 1.0, worst
@@ -467,7 +481,8 @@ class _CountingKernel:
 
 
 @pytest.mark.parametrize("learner, observation, simd", [("sga", 4, True), ("sga", "continuous", False), ("q", 4, True),
-                                                        ("q", "continuous", True), ("jsj", 3, True)])
+                                                        ("q", "continuous", True), ("jsj", 3, True), ("ac", 4, True),
+                                                        ("ac", "continuous", False)])
 def test_advance_in_many_short_kernel_calls_equals_one_call_bit_for_bit(learner, observation, simd):
     """The same run as one kernel call of 300 steps and as calls of one step (call_seconds tiny):
     torch.equal on every output and every piece of state, in float32 where rounding would show."""
@@ -485,7 +500,7 @@ def test_advance_in_many_short_kernel_calls_equals_one_call_bit_for_bit(learner,
         state = {"rewards": rewards, "obs": obs, "log_acc": log_acc, "curve": curve.values()[1], "acc": curve.accumulator,
                  "theta": env.state.theta, "body_x": env.state.body_x, "steps": env.state.steps, "rng": e.rng,
                  **{f"learner.{k}": v for k, v in _learned(l).items()}}
-        if learner != "sga":
+        if learner in ("q", "jsj"):
             state["step"] = torch.tensor(l.step)
         outs.append({k: v.clone() for k, v in state.items()})
     assert (outs[0]["rewards"] != 0).float().mean() > 0.1, "the trajectories include contact"

@@ -36,12 +36,12 @@ from torch import Tensor
 import torchsga.fast._build as _build
 from torchsga.envs import Crawler
 from torchsga.envs.history import HistoryWindow
-from torchsga.learners import BoltzmannSchedule, JSJLearner, LinearQLearner, SGALearner, TabularQLearner
+from torchsga.learners import ACLearner, BoltzmannSchedule, JSJLearner, LinearQLearner, SGALearner, TabularQLearner
 from torchsga.learners.registry import learner_spec, register_kernel, registered_learners
-from torchsga.optim import SGAOptimizer
-from torchsga.policies import BernoulliPolicy
+from torchsga.optim import SGAOptimizer, TDLambda
+from torchsga.policies import AgentLinear, BernoulliPolicy
 
-__all__ = ["FusedSGACrawler", "FusedQCrawler", "FusedJSJCrawler", "NotApplicable", "StructLayoutError", "fused_engine",
+__all__ = ["FusedSGACrawler", "FusedQCrawler", "FusedJSJCrawler", "FusedACCrawler", "NotApplicable", "StructLayoutError", "fused_engine",
            "check_struct_layout", "check_rng_state", "kernel_struct", "kernel_structs", "fill_struct", "struct_layout"]
 
 
@@ -54,7 +54,8 @@ _I = ctypes.c_int64
 
 
 #: the per-trial hyperparameter arrays of ``Common`` ([K] float64 each), in the struct's order
-HYPERPARAMETERS = ("lr", "gamma", "baseline", "q_alpha", "q_gamma", "temp_numerator", "gamma_t", "increment")
+HYPERPARAMETERS = ("lr", "gamma", "baseline", "q_alpha", "q_gamma", "temp_numerator", "gamma_t", "increment",
+                   "critic_lr", "actor_lambda", "critic_lambda")
 
 
 class StructLayoutError(NotApplicable):
@@ -161,9 +162,12 @@ _ARGTYPES = {  # (Params *, K, n, threads, the learner's arrays and counters, Co
     "sga": [_P, _I, _I, _I, _P, _P, _P, _I, _P],
     "q": [_P, _I, _I, _I, _P, _I, _P],
     "jsj": [_P, _I, _I, _I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _P],
+    "ac": [_P, _I, _I, _I, _P, _P, _P, _P, _P, _P],
 }
 #: each kernel's C name, before the build's suffix (_f32, _f64_avx2, ...)
-_SYMBOLS = {"sga": "sga_simd_crawler_run", "q": "q_crawler_run", "jsj": "jsj_crawler_run"}
+_SYMBOLS = {"sga": "sga_simd_crawler_run", "q": "q_crawler_run", "jsj": "jsj_crawler_run", "ac": "ac_crawler_run"}
+#: the kernels that return a status (0, or -1 where their lane buffers could not be allocated)
+_RETURNS_STATUS = ("sga", "ac")
 
 
 def _asin_bound(ratio: float) -> float:
@@ -240,7 +244,7 @@ class _FusedCrawler:
         self.hist = 1
         if self.window is not None:
             if not self.supports_history or self.window.include_action or env.params.cells_per_joint is None:
-                raise NotApplicable("the fused kernels run history windows of cells (without actions) for SGA only")
+                raise NotApplicable("the fused kernels run history windows of cells (without actions) for SGA and ac only")
             if not 1 <= self.window.m <= 16:
                 raise NotApplicable("the fused kernel runs history windows of at most 16 observations")
             self.hist = self.window.m
@@ -271,7 +275,7 @@ class _FusedCrawler:
         #: trials per group of the kernel's build (the crawler runs them side by side in vector lanes)
         self.lanes = int(lanes())
         self._fn.argtypes = _ARGTYPES[self.kind]
-        self._fn.restype = _I if self.kind == "sga" else None
+        self._fn.restype = _I if self.kind in _RETURNS_STATUS else None
         self.env, self.learner = env, learner
         self.threads = threads
         self.flush_subnormals = flush_subnormals
@@ -401,7 +405,7 @@ class _FusedCrawler:
             status = self._fn(ctypes.addressof(params), K, n, threads,
                               *[a.data_ptr() if isinstance(a, Tensor) else a for a in head], ctypes.addressof(common))
         if status:  # the SIMD kernel changes nothing when it cannot allocate its lane buffers
-            raise MemoryError(f"the fused SIMD kernel could not allocate its buffers for obs_dim {self.env.obs_dim}")
+            raise MemoryError(f"the fused {self.kind} kernel could not allocate its buffers for obs_dim {self.env.obs_dim}")
         self.learner.after_external_steps(n)
         if self.window is not None:  # the kernel wrote the window; the caller's tensor (which may be the
             caller_obs.copy_(obs.view(K, -1))  # window's own view, a harmless self-copy) gets the new observation
@@ -546,6 +550,71 @@ class FusedJSJCrawler(_FusedCrawler):
         return [*tensors, L.step], tensors
 
 
+class FusedACCrawler(_FusedCrawler):
+    """Actor-critic with eligibility traces (an :class:`~torchsga.learners.ACLearner` built by
+    ``ACLearner.bernoulli``: the paper's :class:`~torchsga.policies.BernoulliPolicy` with two outputs
+    and a linear critic, each stepped by a :class:`~torchsga.optim.TDLambda` of one group without
+    a bound) on the crawler through the C kernel, all in vector lanes: cells, history windows of
+    cells, and continuous input. Arguments as :class:`FusedSGACrawler`'s."""
+
+    kind = "ac"
+    supports_history = True
+
+    def _check_learner(self, env: Any, learner: Any) -> None:
+        if type(learner) is not ACLearner:
+            raise NotApplicable("FusedACCrawler runs an ACLearner")
+        policy, critic = learner.policy, learner.critic
+        if type(policy) is not BernoulliPolicy or policy.weight.shape[-1] != 2 or list(policy.parameters()) != [
+                policy.weight]:
+            raise NotApplicable("the ac kernel needs a BernoulliPolicy with two outputs (its weight only)")
+        if type(critic) is not AgentLinear or critic.bias is not None or list(critic.parameters()) != [critic.weight]:
+            raise NotApplicable("the ac kernel needs a linear critic without bias (AgentLinear(obs_dim, 1, K))")
+        for w in (policy.weight, critic.weight):
+            if w.dtype != env.dtype or w.shape[1] != env.obs_dim or not w.is_contiguous():
+                raise NotApplicable("env, actor and critic disagree on dtype or observation size")
+        for name, opt, w in (("actor", learner.actor_optimizer, policy.weight),
+                             ("critic", learner.critic_optimizer, critic.weight)):
+            if type(opt) is not TDLambda or len(opt.param_groups) != 1 or opt.param_groups[0]["params"] != [w]:
+                raise NotApplicable(f"the ac kernel needs one TDLambda group holding the {name}'s weight")
+            group = opt.param_groups[0]
+            if group["kappa"] is not None or group["adaptive"] or opt.num_envs is not None:
+                raise NotApplicable("the ac kernel runs TDLambda without the overshooting bound (kappa), "
+                                    "adaptive=False, one trace per trial")
+        if not _same_setting(learner.actor_optimizer.param_groups[0]["gamma"],
+                             learner.critic_optimizer.param_groups[0]["gamma"]):
+            raise NotApplicable("the ac kernel needs the actor's and the critic's gamma equal")
+
+    def _hyperparameters(self) -> dict[str, Any]:
+        a, c = self.learner.actor_optimizer.param_groups[0], self.learner.critic_optimizer.param_groups[0]
+        return dict(lr=a["lr"], gamma=c["gamma"], critic_lr=c["lr"], actor_lambda=a["lambda_"],
+                    critic_lambda=c["lambda_"])
+
+    def _learner_args(self, n: int) -> tuple[list[Any], list[Tensor]]:
+        L = self.learner
+        w, u = L.policy.weight, L.critic.weight
+        zw, zu = _trace(L.actor_optimizer, w), _trace(L.critic_optimizer, u)
+        if L.delta is None or L.delta.shape != (L.n_trials,) or L.delta.dtype != w.dtype or not L.delta.is_contiguous():
+            L.delta = torch.zeros(L.n_trials, dtype=w.dtype)
+        tensors = [w.data, zw, u.data, zu, L.delta]
+        return tensors, tensors
+
+
+def _trace(opt: Any, p: Tensor) -> Tensor:
+    """TDLambda's trace of ``p``, created as its first step creates it (zeros) where it has none."""
+    state = opt.state[p]
+    if "trace" not in state:
+        state["trace"] = torch.zeros(p.shape, dtype=p.dtype, device=p.device)
+    return state["trace"]
+
+
+def _same_setting(a: Any, b: Any) -> bool:
+    """Two settings (numbers or [K] tensors) hold the same values."""
+    if isinstance(a, Tensor) or isinstance(b, Tensor):
+        a, b = torch.as_tensor(a, dtype=torch.float64), torch.as_tensor(b, dtype=torch.float64)
+        return bool(torch.equal(*torch.broadcast_tensors(a, b)))
+    return float(a) == float(b)
+
+
 def fused_engine(env: Any, learner: Any, learner_name: str | None = None, **kwargs: Any) -> _FusedCrawler:
     """The fused engine for ``learner`` on ``env``: the kernel registered for learner ``learner_name``
     (:func:`torchsga.learners.register_kernel`), or without a name the first registered kernel that
@@ -565,5 +634,6 @@ def fused_engine(env: Any, learner: Any, learner_name: str | None = None, **kwar
 
 # the kernels of the shipped learners (torchsga.learners.registry): their learners cannot name them, this layer
 # sits above theirs
-for _name, _kernel in (("sga", FusedSGACrawler), ("q", FusedQCrawler), ("jsj", FusedJSJCrawler)):
+for _name, _kernel in (("sga", FusedSGACrawler), ("q", FusedQCrawler), ("jsj", FusedJSJCrawler),
+                       ("ac", FusedACCrawler)):
     register_kernel(_name, _kernel)

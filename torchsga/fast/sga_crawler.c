@@ -7,7 +7,8 @@
  * group_* and vcrawler_* functions below), and every kernel steps the crawler with it:
  *   sga_simd_crawler_run  SGA, its update in lanes too;
  *   q_crawler_run         Q-learning, its Boltzmann probabilities in lanes, the table lane by lane;
- *   jsj_crawler_run       JSJ, its action draw in lanes, evaluation and improvement lane by lane.
+ *   jsj_crawler_run       JSJ, its action draw in lanes, evaluation and improvement lane by lane;
+ *   ac_crawler_run        actor-critic (SGA's actor, a linear TD(lambda) critic), all in lanes.
  * _build.py builds them all for the compiler's default target, with one lane (simd=False), and for
  * AVX2 and AVX-512; every build and lane count gives the same bits.
  *
@@ -191,7 +192,8 @@ static void run_parallel(const Params *p, int64_t team, int64_t units, RangeFn f
  *               expanded to K entries by the engine): SGA reads hp_lr, hp_gamma, hp_baseline (the
  *               constant baseline; read, and zeros, with a running one); Q-learning hp_q_alpha, hp_q_gamma,
  *               hp_temp_numerator (temp = hp_temp_numerator[i] / (temp_offset + step)); JSJ
- *               hp_gamma_t, hp_increment. The arrays a kernel does not read may be NULL.
+ *               hp_gamma_t, hp_increment; actor-critic hp_lr (the actor's), hp_critic_lr, hp_gamma,
+ *               hp_actor_lambda, hp_critic_lambda. The arrays a kernel does not read may be NULL.
  * Rewards are added to the float64 sums one step at a time, in step order, exactly as
  * torchsga.experiment.BinnedCurve.add does. Each kernel runs n steps of K trials on nthreads threads.
  */
@@ -206,7 +208,7 @@ typedef struct {
     double *bins_out, *log_acc;
     real *rewards;
     const double *hp_lr, *hp_gamma, *hp_baseline, *hp_q_alpha, *hp_q_gamma, *hp_temp_numerator, *hp_gamma_t,
-        *hp_increment;
+        *hp_increment, *hp_critic_lr, *hp_actor_lambda, *hp_critic_lambda;
 } Common;
 #define COMMON_ARGS const Common *common
 
@@ -719,6 +721,143 @@ int64_t FN(sga_simd_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t 
     return 0;
 }
 
+/* Actor-critic with eligibility traces (Kimura & Kobayashi 1998): the paper's Bernoulli actor and a
+ * linear TD(lambda) critic v(x) = x . u on the same input, both stepped by the critic's TD error, on
+ * groups of LANES trials spread over threads (torchsga.learners.ACLearner.act / learn, each
+ * optimizer a torchsga.optim.TDLambda without a bound):
+ *   delta = (r + gamma v(x')) - v(x)        both values from the critic before it moves
+ *   z^u = (gamma lambda_c) z^u + x,   u += z^u (alpha_c delta)
+ *   z^W = (gamma lambda_a) z^W + e,   W += z^W (alpha_a delta)    e_ij = x_i (y_j - f_j)
+ * with gamma lambda and alpha delta formed in float64 and rounded to the precision, as TDLambda
+ * forms them. The continuing crawler never ends an episode: no trace is reset.
+ *   W, ZW       [K, obs_dim, 2]  actor weights and trace (in place)
+ *   U, ZU       [K, obs_dim]     critic weights and trace (in place)
+ *   delta_out   [K]              the last step's TD error
+ * Per-trial settings: hp_lr (alpha_a), hp_critic_lr (alpha_c), hp_gamma, hp_actor_lambda,
+ * hp_critic_lambda. History windows of cells as in SGA. Returns 0, or -1 where the lane buffers
+ * could not be allocated (before anything is changed). */
+typedef struct {
+    const Params *p;
+    int64_t K, n;
+    real *W, *ZW, *U, *ZU, *delta_out;
+    const Common *common;
+    vr *buffers;  /* each worker's lane buffers: W, ZW [2X][LANES], U, ZU [X][LANES] */
+} AcJob;
+
+/* the critic's value in lanes: the sum of the blocks' rows (cells) or x0 u0 + x1 u1 + u2 */
+static inline vr ac_value(const vr *ul, const vi *rows, int64_t k, int64_t m, vr x0, vr x1) {
+    if (k > 0) {
+        vr v = VS(0);
+        for (int l = 0; l < LANES; ++l) {
+            real a = ul[rows[0][l]][l];
+            for (int64_t h = 1; h < m; ++h) a += ul[rows[h][l]][l];
+            v[l] = a;
+        }
+        return v;
+    }
+    return x0 * ul[0] + x1 * ul[1] + ul[2];
+}
+
+static void ac_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker) {
+    const AcJob *job = (const AcJob *)arg;
+    const Params *p = job->p;
+    const int64_t K = job->K, n = job->n;
+    const Common *common = job->common;
+    const Body B = body_of(p);
+    const int64_t X = B.X, k = B.k, m = B.m, X0 = B.X0, Q2 = 2 * X;
+    vr *wl = job->buffers + worker * (2 * Q2 + 2 * X), *zl = wl + Q2, *ul = zl + Q2, *zul = ul + X;
+    for (int64_t g = g_begin; g < g_end; ++g) {
+        Group G;
+        group_load(&B, common, g, K, &G);
+        vr gam = VS(0), da = VS(0), dc = VS(0), delta = VS(0);
+        vd alr = (vd){0}, clr = (vd){0};
+        for (int l = 0; l < LANES; ++l) {
+            const int64_t i = G.idx[l];
+            gam[l] = (real)common->hp_gamma[i];
+            da[l] = (real)(common->hp_gamma[i] * common->hp_actor_lambda[i]);
+            dc[l] = (real)(common->hp_gamma[i] * common->hp_critic_lambda[i]);
+            alr[l] = common->hp_lr[i];
+            clr[l] = common->hp_critic_lr[i];
+            const real *w = job->W + i * Q2, *z = job->ZW + i * Q2, *u = job->U + i * X, *zu = job->ZU + i * X;
+            for (int64_t q = 0; q < Q2; ++q) { wl[q][l] = w[q]; zl[q][l] = z[q]; }
+            for (int64_t q = 0; q < X; ++q) { ul[q][l] = u[q]; zul[q][l] = zu[q]; }
+        }
+        for (int64_t t = 0; t < n; ++t) {
+            vr pu0, pu1, mu0, mu1;
+            step_draws(&G, t, K, 4, &pu0, &pu1, &mu0, &mu1);
+            /* the actor: f_j = sigmoid(sum_i x_i w_ij), y_j = [u_j < f_j], as SGA's */
+            vr l0, l1;
+            if (k > 0) {
+                for (int l = 0; l < LANES; ++l) {
+                    real a0 = wl[2 * G.rows[0][l]][l], a1 = wl[2 * G.rows[0][l] + 1][l];
+                    for (int64_t h = 1; h < m; ++h) {
+                        a0 += wl[2 * G.rows[h][l]][l]; a1 += wl[2 * G.rows[h][l] + 1][l];
+                    }
+                    l0[l] = a0; l1[l] = a1;
+                }
+            } else {
+                l0 = G.x0 * wl[0] + G.x1 * wl[2] + wl[4];
+                l1 = G.x0 * wl[1] + G.x1 * wl[3] + wl[5];
+            }
+            vr f0 = (real)1 / ((real)1 + vexp(-l0));
+            vr f1 = (real)1 / ((real)1 + vexp(-l1));
+            vr y0 = vsel(pu0 < f0, VS(1), VS(0)), y1 = vsel(pu1 < f1, VS(1), VS(0));
+            /* x_t, kept for the traces, and its value */
+            vi rows[MAX_HIST];
+            for (int64_t h = 0; h < m; ++h) rows[h] = G.rows[h];
+            const vr x0 = G.x0, x1 = G.x1;
+            const vr v = ac_value(ul, rows, k, m, x0, x1);
+            vr r = vcrawler_move(&B, &G, y0, y1, mu0, mu1);
+            group_record(&G, r, t, K);
+            group_observe(&B, &G, t, K);
+            const vr v_next = ac_value(ul, G.rows, k, m, G.x0, G.x1);
+            delta = (r + gam * v_next) - v;
+            const vd d64 = __builtin_convertvector(delta, vd);
+            const vr ca = __builtin_convertvector(alr * d64, vr), cc = __builtin_convertvector(clr * d64, vr);
+            const vr e0 = y0 - f0, e1 = y1 - f1;
+            if (k > 0) {  /* traces decay everywhere and gain the gradient in each block's row */
+                const vr nz = VS(-0.0);  /* x + -0 is x for every x */
+                for (int64_t h = 0; h < m; ++h) {
+                    const vi row = rows[h];
+                    for (int64_t q = h * X0; q < (h + 1) * X0; ++q) {
+                        vi hit = row == (ireal)q;
+                        vr zu = zul[q] * dc + vsel(hit, VS(1), nz);
+                        zul[q] = zu; ul[q] += zu * cc;
+                        vr z0 = zl[2 * q] * da + vsel(hit, e0, nz), z1 = zl[2 * q + 1] * da + vsel(hit, e1, nz);
+                        zl[2 * q] = z0; zl[2 * q + 1] = z1;
+                        wl[2 * q] += z0 * ca; wl[2 * q + 1] += z1 * ca;
+                    }
+                }
+            } else {
+                vr xs[3] = {x0, x1, VS(1)};
+                for (int q = 0; q < 3; ++q) { zul[q] = zul[q] * dc + xs[q]; ul[q] += zul[q] * cc; }
+                vr e[6] = {x0 * e0, x0 * e1, x1 * e0, x1 * e1, e0, e1};
+                for (int q = 0; q < 6; ++q) { zl[q] = zl[q] * da + e[q]; wl[q] += zl[q] * ca; }
+            }
+        }
+        group_store(&B, common, &G, n);
+        for (int64_t l = 0; l < G.nl; ++l) {  /* the group's real trials' learner back to the arrays */
+            const int64_t i = G.i0 + l;
+            if (n > 0) job->delta_out[i] = delta[l];
+            real *w = job->W + i * Q2, *z = job->ZW + i * Q2, *u = job->U + i * X, *zu = job->ZU + i * X;
+            for (int64_t q = 0; q < Q2; ++q) { w[q] = wl[q][l]; z[q] = zl[q][l]; }
+            for (int64_t q = 0; q < X; ++q) { u[q] = ul[q][l]; zu[q] = zul[q][l]; }
+        }
+    }
+}
+
+int64_t FN(ac_crawler_run)(const Params *p, int64_t K, int64_t n, int64_t nthreads, real *W, real *ZW, real *U,
+                           real *ZU, real *delta_out, COMMON_ARGS) {
+    const int64_t G = (K + LANES - 1) / LANES, X = p->obs_dim;
+    const int64_t team = team_size(nthreads, G, 4);
+    char *mem = (char *)malloc((size_t)team * (size_t)(6 * X) * sizeof(vr) + 64);
+    if (!mem) return -1;
+    AcJob job = {p, K, n, W, ZW, U, ZU, delta_out, common, (vr *)(((uintptr_t)mem + 63) & ~(uintptr_t)63)};
+    run_parallel(p, team, G, ac_groups, &job);
+    free(mem);
+    return 0;
+}
+
 /* the lanes of this build: every kernel in it runs groups of LANES trials */
 int64_t FN(torchsga_lanes)(void) { return LANES; }
 
@@ -936,7 +1075,8 @@ int64_t FN(torchsga_simd_isa)(void) {
     F(Common, draws) F(Common, curve_acc) F(Common, curve_count) F(Common, bin_size)        \
     F(Common, bins_out) F(Common, log_acc) F(Common, rewards) F(Common, hp_lr)              \
     F(Common, hp_gamma) F(Common, hp_baseline) F(Common, hp_q_alpha) F(Common, hp_q_gamma)  \
-    F(Common, hp_temp_numerator) F(Common, hp_gamma_t) F(Common, hp_increment)
+    F(Common, hp_temp_numerator) F(Common, hp_gamma_t) F(Common, hp_increment)               \
+    F(Common, hp_critic_lr) F(Common, hp_actor_lambda) F(Common, hp_critic_lambda)
 
 typedef struct { const char *name; int64_t offset, size, kind; } FieldLayout;
 /* GCC's and clang's type classes: 5 a pointer, 8 a real number (anything else here is an integer) */

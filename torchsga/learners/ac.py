@@ -158,6 +158,11 @@ class ACLearner(Learner):
         self.actor_optimizer.step(delta=delta, reset=reset)
         self.delta = delta
 
+    def after_external_steps(self, n: int) -> None:
+        """The fused kernel stepped the weights, traces and :attr:`delta` in place: drop what
+        :meth:`act` left for :meth:`learn`."""
+        self._obs = None
+
     def episode_reset(self) -> None:
         self.actor_optimizer.reset_traces()
         self.critic_optimizer.reset_traces()
