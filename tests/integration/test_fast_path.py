@@ -113,9 +113,10 @@ CASES = [("sga", 4, 1, 0.01), ("sga", 8, 1, "running"), ("sga", "continuous", 1,
 
 # every kernel runs on its widest build (the default) and on its one-lane build (simd=False)
 CASES_KERNELS = [(*case, True) for case in CASES] + [(*case, False) for case in CASES]
-# actor-critic: cells, continuous input, a history window of cells; float32 on the widest build
+# actor-critic: cells, continuous input, a history window of cells (the one-lane build on cells only, and
+# float32 on the widest build: every build gives the same bits, tests/unit/fast/test_fast_ac.py)
 AC_CASES = [("ac", 4, 1, None), ("ac", "continuous", 1, None), ("ac", 3, 2, None)]
-AC_F64 = [(*case, True) for case in AC_CASES] + [(*case, False) for case in AC_CASES]
+AC_F64 = [(*case, True) for case in AC_CASES] + [(*AC_CASES[0], False)]
 AC_F32 = [(*case, True) for case in AC_CASES[:2]]
 
 

@@ -1,4 +1,5 @@
-"""The fused fast path: crawler + the paper's SGA agent, stepped by a compiled C kernel.
+"""The fused fast path: crawler + the paper's SGA agent (and Q-learning, JSJ, actor-critic), stepped by a
+compiled C kernel.
 
 :class:`FusedSGACrawler` advances an :class:`~torchsga.learners.SGALearner` (a
 :class:`~torchsga.policies.BernoulliPolicy` with two outputs and an
@@ -12,7 +13,8 @@ resumable for a seed without being bit-identical to the general path's.
 
 The learners' hyperparameters reach the kernels per trial: each a number or a ``[K]`` tensor on the
 Python side (``SGAOptimizer``'s lr, gamma and constant baseline; Q-learning's alpha, gamma and
-``BoltzmannSchedule`` numerator; JSJ's gamma_t and increment), always a ``[K]`` float64 array
+``BoltzmannSchedule`` numerator; JSJ's gamma_t and increment; actor-critic's two step sizes, gamma
+and two lambdas), always a ``[K]`` float64 array
 (``Common.hp_*``) on the C side, so a sweep of settings runs as one batch.
 
 The kernel's argument structs (``Params``, ``Common``) are generated here in ctypes from the layout

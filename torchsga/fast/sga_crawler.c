@@ -1,4 +1,5 @@
-/* The fused fast path: crawler model v1 + the paper's learners (SGA, Q-learning, JSJ), many steps per call.
+/* The fused fast path: crawler model v1 + the paper's learners (SGA, Q-learning, JSJ) and the authors'
+ * actor-critic, many steps per call.
  *
  * Every trial is independent, so a group of LANES trials runs all n steps in an inner loop with its
  * weights, traces and state in cache, the trials side by side in vector lanes (GCC / clang vector
@@ -63,6 +64,10 @@
  *                          LinearQLearner._q / _add (continuous)
  *   jsj_evaluate           torchsga.learners.JSJLearner._evaluate
  *   jsj_crawler_run        torchsga.learners.JSJLearner.act / learn (its rbar includes r_t)
+ *   ac_crawler_run         torchsga.learners.ACLearner.act / learn: the actor as sga_simd_crawler_run's,
+ *                          the critic's values (AgentLinear: a sum of the blocks' rows, or
+ *                          x0 u0 + x1 u1 + u2, which torch's product may associate otherwise), the TD
+ *                          error and both torchsga.optim.TDLambda steps (no bound, no reset)
  */
 #if !defined(__GNUC__)
 #error "sga_crawler.c needs GCC or clang (vector extensions)"

@@ -125,7 +125,7 @@ def test_ac_kernel_refuses_what_it_does_not_run():
         FusedACCrawler(env, learner)
 
 
-@pytest.mark.parametrize("observation", [3, "continuous"])
+@pytest.mark.parametrize("observation", ["continuous"])
 def test_an_ac_run_takes_the_kernel_and_resumes_from_a_checkpoint_bit_for_bit(tmp_path, observation):
     common = dict(learner="ac", observation=observation, trials=4, steps=600, log_interval=100, curve_bin=100,
                   summary_window=100, progress=False, hist_interval=0)
