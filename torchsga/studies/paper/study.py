@@ -755,9 +755,9 @@ def _ac_section(results: dict[str, RunCurves], files: dict[str, Path], verdicts:
 
 
 def _ac_time(results: dict[str, RunCurves]) -> str:
-    """'' or ', of which the actor-critic runs (general path) took T s'."""
+    """'' or ', of which the actor-critic runs took T s'."""
     ac = [rc.wall_time for key, rc in results.items() if rc.run.learner == "ac"]
-    return f", of which the actor-critic runs (general path, no fused kernel) took {sum(ac):.1f} s" if ac else ""
+    return f", of which the actor-critic runs took {sum(ac):.1f} s" if ac else ""
 
 
 def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunCurves], verdicts: list[Verdict],
