@@ -613,6 +613,30 @@ static inline void step_draws(Group *G, int64_t t, int64_t K, int nu, vr *pu0, v
     }
 }
 
+/* The paper's Bernoulli policy on a group's lane-interleaved weights wl [2X][LANES] (SGA's policy,
+ * ac's actor): f_j = sigmoid(sum_i x_i w_ij) over the m one-hot blocks of the cells (k > 0) or
+ * (x0, x1, 1) with continuous input, and y_j = [u_j < f_j]. */
+static inline void vbernoulli_policy(const Group *G, const vr *wl, int64_t k, int64_t m, vr pu0, vr pu1,
+                                     vr *f0, vr *f1, vr *y0, vr *y1) {
+    vr l0, l1;
+    if (k > 0) {
+        for (int l = 0; l < LANES; ++l) {
+            real a0 = wl[2 * G->rows[0][l]][l], a1 = wl[2 * G->rows[0][l] + 1][l];
+            for (int64_t h = 1; h < m; ++h) {
+                a0 += wl[2 * G->rows[h][l]][l]; a1 += wl[2 * G->rows[h][l] + 1][l];
+            }
+            l0[l] = a0; l1[l] = a1;
+        }
+    } else {
+        l0 = G->x0 * wl[0] + G->x1 * wl[2] + wl[4];
+        l1 = G->x0 * wl[1] + G->x1 * wl[3] + wl[5];
+    }
+    *f0 = (real)1 / ((real)1 + vexp(-l0));
+    *f1 = (real)1 / ((real)1 + vexp(-l1));
+    *y0 = vsel(pu0 < *f0, VS(1), VS(0));
+    *y1 = vsel(pu1 < *f1, VS(1), VS(0));
+}
+
 /* SGA (Figure 8) with the paper's Bernoulli policy, on groups of LANES trials spread over threads.
  *   W, D        [K, obs_dim, 2]  weights and traces (in place)
  *   reward_mean [K] running baseline (used if p->running_baseline); reward_count: earlier steps
@@ -659,22 +683,8 @@ static void sga_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker
             vr pu0, pu1, mu0, mu1;
             step_draws(&G, t, K, 4, &pu0, &pu1, &mu0, &mu1);
             /* policy: f_j = sigmoid(sum_i x_i w_ij), y_j = [u_j < f_j] */
-            vr l0, l1;
-            if (k > 0) {
-                for (int l = 0; l < LANES; ++l) {
-                    real a0 = wl[2 * G.rows[0][l]][l], a1 = wl[2 * G.rows[0][l] + 1][l];
-                    for (int64_t h = 1; h < m; ++h) {
-                        a0 += wl[2 * G.rows[h][l]][l]; a1 += wl[2 * G.rows[h][l] + 1][l];
-                    }
-                    l0[l] = a0; l1[l] = a1;
-                }
-            } else {
-                l0 = G.x0 * wl[0] + G.x1 * wl[2] + wl[4];
-                l1 = G.x0 * wl[1] + G.x1 * wl[3] + wl[5];
-            }
-            vr f0 = (real)1 / ((real)1 + vexp(-l0));
-            vr f1 = (real)1 / ((real)1 + vexp(-l1));
-            vr y0 = vsel(pu0 < f0, VS(1), VS(0)), y1 = vsel(pu1 < f1, VS(1), VS(0));
+            vr f0, f1, y0, y1;
+            vbernoulli_policy(&G, wl, k, m, pu0, pu1, &f0, &f1, &y0, &y1);
             vr r = vcrawler_move(&B, &G, y0, y1, mu0, mu1);
             /* update: W += lr (1 - gamma) (r - b) D */
             vr base = b;
@@ -790,23 +800,9 @@ static void ac_groups(void *arg, int64_t g_begin, int64_t g_end, int64_t worker)
         for (int64_t t = 0; t < n; ++t) {
             vr pu0, pu1, mu0, mu1;
             step_draws(&G, t, K, 4, &pu0, &pu1, &mu0, &mu1);
-            /* the actor: f_j = sigmoid(sum_i x_i w_ij), y_j = [u_j < f_j], as SGA's */
-            vr l0, l1;
-            if (k > 0) {
-                for (int l = 0; l < LANES; ++l) {
-                    real a0 = wl[2 * G.rows[0][l]][l], a1 = wl[2 * G.rows[0][l] + 1][l];
-                    for (int64_t h = 1; h < m; ++h) {
-                        a0 += wl[2 * G.rows[h][l]][l]; a1 += wl[2 * G.rows[h][l] + 1][l];
-                    }
-                    l0[l] = a0; l1[l] = a1;
-                }
-            } else {
-                l0 = G.x0 * wl[0] + G.x1 * wl[2] + wl[4];
-                l1 = G.x0 * wl[1] + G.x1 * wl[3] + wl[5];
-            }
-            vr f0 = (real)1 / ((real)1 + vexp(-l0));
-            vr f1 = (real)1 / ((real)1 + vexp(-l1));
-            vr y0 = vsel(pu0 < f0, VS(1), VS(0)), y1 = vsel(pu1 < f1, VS(1), VS(0));
+            /* the actor: SGA's policy */
+            vr f0, f1, y0, y1;
+            vbernoulli_policy(&G, wl, k, m, pu0, pu1, &f0, &f1, &y0, &y1);
             /* x_t, kept for the traces, and its value */
             vi rows[MAX_HIST];
             for (int64_t h = 0; h < m; ++h) rows[h] = G.rows[h];
