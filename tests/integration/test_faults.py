@@ -450,6 +450,8 @@ def test_weights_turned_nan_stop_the_run_naming_step_and_step_size_and_keep_the_
             runner.learner.policy.weight.data[1, 0, 0] = float("nan")
 
     cfg = _tiny(tmp_path, trials=4, steps=600, log_interval=50, checkpoint_interval=100, run_name="nan")
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)  # not run()'s own choice here (one thread for 4 trials): a missed restore shows
     threads = torch.get_num_threads()
     with pytest.raises(RunDiverged, match=r"^the run diverged by step 300: the learner's weights \(linear\.weight\) "
                                           r"are NaN, .*lower the step size sga\.lr \(--lr; now 0\.4\) .*the last good "
@@ -461,6 +463,7 @@ def test_weights_turned_nan_stop_the_run_naming_step_and_step_size_and_keep_the_
     assert ckpt["steps_done"] == 200  # the checkpoint due at 300 was not written over it
     assert all(torch.isfinite(t).all() for t in ckpt["learner"]["policy"].values())
     assert torch.get_num_threads() == threads  # restored on the error too
+    torch.set_num_threads(before)
 
 
 def test_cartpole_with_a_huge_lr_exits_2_naming_the_lr_and_its_checkpoint_is_finite(tmp_path, capsys):

@@ -166,12 +166,30 @@ def refusal(params: list[Tensor], *, lr: Any, gamma: Any, baseline: Any, check_w
     return unavailable(dtype)
 
 
+#: torch's grain size of elementwise CPU kernels: tensors this large are split over its threads
+GRAIN = 32_768
+#: with more intra-op threads than this, ``fused=None`` leaves groups holding a tensor of GRAIN or more
+#: entries to the torch path, whose five passes torch splits over its threads while the fused step's
+#: one pass runs on one. Measured at 1 and 2 threads (1,062,916 parameters, wall time: fused 284 and
+#: 280 us, the torch path 978 and 606 us); the crossover above 2 is estimated from the passes, not measured.
+MAX_THREADS = 4
+
+
+def _bump_versions(tensors: list[Tensor]) -> None:
+    """Increment the autograd version counter of each tensor (torch < 2.5 takes one tensor a call)."""
+    try:
+        torch.autograd.graph.increment_version(tensors)
+    except TypeError:
+        for t in tensors:
+            torch.autograd.graph.increment_version(t)
+
+
 class GroupPlan:
     """The fused step of one parameter group: C arrays of its tensors' pointers and sizes, made when
     the group's settings are checked and refilled at each step (:meth:`gather`, then :meth:`run`)."""
 
     __slots__ = ("n", "dtype", "fn", "ctype", "params", "traces", "eligibilities", "sizes", "factors", "gamma", "lr",
-                 "flush", "known", "parameters")
+                 "flush", "known", "parameters", "largest")
 
     def __init__(self, params: list[Tensor], dtype: torch.dtype, *, gamma: float, lr: float, flush: bool) -> None:
         fns, why = _library()
@@ -185,6 +203,7 @@ class GroupPlan:
         self.traces = (ctypes.c_void_p * n)()
         self.eligibilities = (ctypes.c_void_p * n)()
         self.sizes = (ctypes.c_int64 * n)(*(p.numel() for p in params))
+        self.largest = max(self.sizes, default=0)
         self.factors = (ctype * n)()
         # numbers as torch reads them for the tensor's dtype (C's conversion, round to nearest)
         self.gamma, self.lr = ctype(gamma), ctype(lr)
@@ -211,7 +230,7 @@ class GroupPlan:
             else:
                 return f"the grad of parameter {i} is not a dense contiguous {dtype} CPU tensor of its size"
             t = states[i].get("trace")
-            if t is not known[i] and t is not None:
+            if t is not None:  # read every step: a trace's storage can change under the same object (t.data = ...)
                 if (t.layout is not _STRIDED or t.dtype is not dtype or not t.is_cpu or t.numel() != n
                         or not t.is_contiguous()):
                     return f"the trace of parameter {i} is not a dense contiguous {dtype} CPU tensor of its size"
@@ -236,4 +255,4 @@ class GroupPlan:
                      stride, self.lr, *self.flush)
         if rc != 0:
             raise RuntimeError(f"the fused SGA step failed (code {rc}): the CPU lacks AVX2 or FMA")
-        torch.autograd.graph.increment_version(self.parameters + self.known)  # as an in-place op would
+        _bump_versions(self.parameters + self.known)  # as an in-place op would

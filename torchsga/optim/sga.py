@@ -41,7 +41,10 @@ def _step_hooks(func: Callable[..., Any]) -> Callable[..., Any]:
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         self = args[0]
-        if torch.autograd.profiler._is_profiler_enabled or torch.compiler.is_compiling():
+        if type(self).step is not wrapper:  # a subclass's own step, which torch's wrapper (and its hooks) ran
+            with torch.no_grad():
+                return func(*args, **kwargs)
+        if getattr(torch.autograd.profiler, "_is_profiler_enabled", True) or torch.compiler.is_compiling():
             with torch.autograd.profiler.record_function(f"Optimizer.step#{type(self).__name__}.step"):
                 return _run_with_hooks(func, self, args, kwargs, functional=True)
         return _run_with_hooks(func, self, args, kwargs, functional=False)
@@ -163,7 +166,9 @@ class SGAOptimizer(Optimizer):
             steps). ``None`` (default) takes it where it applies and ``foreach`` is ``None``: a
             group of dense contiguous float32 or float64 CPU parameters (one dtype), number ``lr``
             and ``gamma``, a number or ``"running"`` baseline, a number or 0-d CPU reward,
-            ``check_weights`` off, not under ``torch.compile`` or functorch, and a C library built
+            ``check_weights`` off in every group, not under ``torch.compile`` or functorch, at most
+            four intra-op threads where a tensor has 32,768 entries or more (torch splits those over
+            its threads; ``_fused.MAX_THREADS``), and a C library built
             at install (or at first use) on a CPU with AVX2 and FMA whose torch kernels round as
             it does (checked once on a probe); elsewhere the torch path runs. ``True`` raises a
             ``ValueError`` naming what does not fit (at construction where that is known then,
@@ -412,8 +417,18 @@ class SGAOptimizer(Optimizer):
         # Check and gather everything first, so that a bad call changes no state.
         plans = []
         state = self.state
+        guard = any(group["check_weights"] for group in self.param_groups)
         for gi, group in enumerate(self.param_groups):
             foreach, constants, fused = self._check_group(gi, group, reward, compiling)
+            if fused is not None and guard:  # the guard commits every group or none: all on the torch path
+                if group["fused"]:
+                    raise ValueError(f"Invalid fused value: True in group {gi}, but another group has check_weights=True "
+                                     "(the divergence guard forms every group's new weights in copies, which the fused "
+                                     "step does not); pass fused=None to take the fused step only where it applies")
+                fused = None
+            if fused is not None and group["fused"] is None and fused.largest >= _fused.GRAIN \
+                    and torch.get_num_threads() > _fused.MAX_THREADS:
+                fused = None  # torch's path splits tensors this large over its many threads; the fused step runs on one
             params = group["params"]
             grads = [p.grad for p in params]
             for pi, g in enumerate(grads):
@@ -432,7 +447,6 @@ class SGAOptimizer(Optimizer):
         if check_reward:  # a tensor reward: its verdict stays on the device (no host sync)
             ok = self._flag("reward", reward.device)
             ok.logical_and_(_all_finite(reward))
-        guard = any(group["check_weights"] for group in self.param_groups)
         commits = []
         for group, params, grads, states, foreach, constants, fused in plans:
             traces = [s.get("trace") for s in states]
@@ -441,7 +455,7 @@ class SGAOptimizer(Optimizer):
                     if traces[i] is None:
                         traces[i] = s["trace"] = torch.zeros_like(p, memory_format=torch.preserve_format)
             running = isinstance(group["baseline"], str)  # "running"
-            if fused is not None:  # (never with the guard: check_weights refuses the fused step)
+            if fused is not None:  # (never with the guard: see above)
                 _fused_step(fused, params, traces, reward=reward, gamma=group["gamma"], baseline=group["baseline"],
                             running_states=states if running else None,
                             ok=None if ok is None or group["allow_nonfinite"] else ok, constants=constants)

@@ -469,3 +469,79 @@ def test_without_the_library_fused_none_runs_the_torch_path_and_fused_true_says_
     with pytest.raises(ValueError, match=r"^Invalid fused value: True, but its C library is not available \(no C "
                                          r"compiler found"):
         SGAOptimizer([w], fused=True)
+
+
+def test_a_guard_in_another_group_keeps_every_group_off_the_fused_step(fused_here, c_calls):
+    """check_weights commits every group's step or none: a refused step leaves the fused-eligible
+    group's weights and traces as they were too; fused=True there names the other group's guard."""
+    a, b = nn.Parameter(torch.ones(3)), nn.Parameter(torch.ones(3))
+    opt = SGAOptimizer([{"params": [a]}, {"params": [b], "check_weights": True}], lr=0.1, baseline=0.0)
+    a.grad, b.grad = torch.ones(3), torch.tensor([1.0, float("inf"), 1.0])
+    from torchsga.optim import NonFiniteWeightsError
+    with pytest.raises(NonFiniteWeightsError):
+        opt.step(reward=1.0)
+        opt.check_nonfinite()
+    assert torch.equal(a.detach(), torch.ones(3)) and torch.equal(opt.state[a]["trace"], torch.zeros(3))
+    assert c_calls == []
+    strict = SGAOptimizer([{"params": [nn.Parameter(torch.ones(3))], "fused": True},
+                           {"params": [nn.Parameter(torch.ones(3))], "check_weights": True}], lr=0.1)
+    for p in strict.param_groups[0]["params"] + strict.param_groups[1]["params"]:
+        p.grad = torch.ones(3)
+    with pytest.raises(ValueError, match=r"Invalid fused value: True in group 0, but another group has check_weights"):
+        strict.step(reward=1.0)
+
+
+def test_a_trace_whose_storage_is_replaced_is_read_again(fused_here, c_calls):
+    """A trace given new storage under the same object (``trace.data = ...``) is the one the next
+    step writes: the fused step's bits equal the torch path's after the swap."""
+    runs = []
+    for fused in (None, False):
+        w = nn.Parameter(torch.linspace(-1, 1, 5))
+        opt = SGAOptimizer([w], lr=0.5, baseline=0.0, fused=fused, foreach=None if fused is None else False)
+        w.grad = torch.ones(5)
+        opt.step(reward=1.0)
+        trace = opt.state[w]["trace"]
+        trace.data = torch.full((5,), 2.0)  # new storage; the old one is freed
+        w.grad = torch.full((5,), 0.5)
+        opt.step(reward=-1.0)
+        runs.append((w.detach().clone(), opt.state[w]["trace"].clone()))
+    assert c_calls == [1, 1]
+    assert _same(runs[0], runs[1])
+    assert torch.equal(runs[0][1], torch.full((5,), 2.0 * 0.9 + 0.5, dtype=torch.float32))
+
+
+def test_a_subclass_overriding_step_runs_the_hooks_once():
+    """torch's Optimizer wraps a subclass's own step (hooks and profiler range); the base step it calls
+    then runs no hooks of its own."""
+
+    class Logged(SGAOptimizer):
+        def step(self, closure=None, *, reward=None):
+            return super().step(closure, reward=reward)
+
+    w = nn.Parameter(torch.zeros(2))
+    opt = Logged([w], lr=1.0)
+    calls = []
+    opt.register_step_pre_hook(lambda o, a, k: calls.append("pre"))
+    opt.register_step_post_hook(lambda o, a, k: calls.append("post"))
+    w.grad = torch.ones(2)
+    opt.step(reward=1.0)
+    assert calls == ["pre", "post"]
+    assert not torch.equal(w.detach(), torch.zeros(2))
+
+
+def test_fused_none_leaves_large_tensors_to_torchs_threads_beyond_max_threads(fused_here, c_calls):
+    """With more intra-op threads than _fused.MAX_THREADS, a group holding a tensor of GRAIN entries or
+    more takes the torch path under fused=None (torch splits it over its threads); small groups and
+    fused=True stay fused."""
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(_fused.MAX_THREADS + 1)
+        big, small = nn.Parameter(torch.zeros(_fused.GRAIN)), nn.Parameter(torch.zeros(10))
+        forced = nn.Parameter(torch.zeros(_fused.GRAIN))
+        opts = [SGAOptimizer([big], lr=0.1), SGAOptimizer([small], lr=0.1), SGAOptimizer([forced], lr=0.1, fused=True)]
+        for opt, p in zip(opts, (big, small, forced)):
+            p.grad = torch.ones_like(p)
+            opt.step(reward=1.0)
+        assert c_calls == [1, 1]  # small and forced
+    finally:
+        torch.set_num_threads(before)

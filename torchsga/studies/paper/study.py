@@ -754,6 +754,13 @@ def _ac_section(results: dict[str, RunCurves], files: dict[str, Path], verdicts:
     return lines
 
 
+def _load_average() -> str:
+    """'one-minute load average L at the end (...)' where the platform has one (not on Windows)."""
+    if not hasattr(os, "getloadavg"):
+        return "no load average on this platform"
+    return f"one-minute load average {os.getloadavg()[0]:.1f} at the end (other jobs on the machine slow it)"
+
+
 def _ac_time(results: dict[str, RunCurves]) -> str:
     """'' or ', of which the actor-critic runs took T s'."""
     ac = [rc.wall_time for key, rc in results.items() if rc.run.learner == "ac"]
@@ -782,7 +789,7 @@ def _write_report(path: Path, base: Config, trials: int, results: dict[str, RunC
         "t-interval band. \"Final\" = the last 1,000 steps; \"early\" = the first 2,000.",
         f"- Wall time of the whole experiment: {wall:.1f} s on {platform.machine()} with "
         f"{torch.get_num_threads()} torch threads ({platform.processor() or platform.platform()}){_ac_time(results)}; "
-        f"one-minute load average {os.getloadavg()[0]:.1f} at the end (other jobs on the machine slow it).",
+        f"{_load_average()}.",
         "",
         "## Runs",
         "",
