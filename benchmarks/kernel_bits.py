@@ -17,13 +17,13 @@ import argparse
 import os
 import subprocess
 import sys
-import tarfile
 import tempfile
 from pathlib import Path
 
+from _base_tree import ROOT, extract
+
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
 
 CHILD = """
 import sys, torch
@@ -53,14 +53,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("base", help="the commit to compare against (any git revision)")
     args = p.parse_args()
-    rev = subprocess.run(["git", "rev-parse", "--short", args.base], cwd=ROOT, capture_output=True, text=True,
-                         check=True).stdout.strip()
     with tempfile.TemporaryDirectory(prefix="torchsga-base-") as tmp:
-        archive = Path(tmp) / "base.tar"
-        subprocess.run(["git", "archive", "-o", str(archive), rev], cwd=ROOT, check=True)
-        base_tree = Path(tmp) / "tree"
-        with tarfile.open(archive) as tar:
-            tar.extractall(base_tree, filter="data")
+        rev, base_tree = extract(args.base, Path(tmp))
         base, this = _runs(base_tree, Path(tmp) / "base.pt"), _runs(ROOT, Path(tmp) / "this.pt")
     print(f"the paper's runs, base {rev} vs this tree (100 trials each)")
     for key, b in base.items():

@@ -19,11 +19,11 @@ import os
 import statistics
 import subprocess
 import sys
-import tarfile
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from _base_tree import ROOT, extract
+
 LEARNERS = ("sga", "q", "jsj")
 
 CHILD = """
@@ -66,14 +66,8 @@ def main() -> None:
     p.add_argument("--learners", nargs="+", default=list(LEARNERS), choices=LEARNERS)
     p.add_argument("--rounds", type=int, default=5)
     args = p.parse_args()
-    rev = subprocess.run(["git", "rev-parse", "--short", args.base], cwd=ROOT, capture_output=True, text=True,
-                         check=True).stdout.strip()
     with tempfile.TemporaryDirectory(prefix="torchsga-base-") as tmp:
-        archive = Path(tmp) / "base.tar"
-        subprocess.run(["git", "archive", "-o", str(archive), rev], cwd=ROOT, check=True)
-        base = Path(tmp) / "tree"
-        with tarfile.open(archive) as tar:
-            tar.extractall(base, filter="data")
+        rev, base = extract(args.base, Path(tmp))
         runs: dict[str, list[dict[str, float]]] = {"base": [], "this": []}
         for r in range(args.rounds):
             order = [("base", base), ("this", ROOT)] if r % 2 == 0 else [("this", ROOT), ("base", base)]
