@@ -89,7 +89,8 @@ def test_a_rerun_takes_every_job_from_the_shared_cache(spread, tmp_path, monkeyp
     assert len(list((out / "cache").rglob("*.json"))) == 4
 
 
-def test_the_study_is_a_choice_of_the_help_and_its_option_belongs_to_it(spread, capsys):
+def test_the_study_is_a_choice_of_the_help_and_its_option_belongs_to_it(spread, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "10000")  # one line per entry: argparse also wraps at the hyphen of 'seed-spread'
     with pytest.raises(SystemExit) as e:
         main(["--help"])
     assert e.value.code == 0
