@@ -1,7 +1,7 @@
 """The actor-critic kernel (ac_crawler_run) in lanes: each trial's numbers depend on its own state and
-stream only, whatever K, lane, group, lane count or instruction set; a run through the runner takes
-it on the crawler and resumes from a checkpoint bit for bit. (tests/integration/test_fast_path.py
-compares it with ACLearner on identical draws.)"""
+stream only, whatever K, lane, group, lane count or instruction set. (tests/integration/test_fast_path.py
+compares it with ACLearner on identical draws; tests/unit/learners/test_ac.py resumes a run through it
+from a checkpoint bit for bit.)"""
 
 import pytest
 import torch
@@ -9,7 +9,7 @@ import torch
 from torchsga.envs import Crawler
 from torchsga.envs._crawler_core import CrawlerState
 from torchsga.envs.history import HistoryWindow
-from torchsga.experiment import Config, RunInterrupted, run
+from torchsga.experiment import Config
 from torchsga.experiment.curve import BinnedCurve
 from torchsga.experiment.factory import make_learner
 from torchsga.fast import fused_engine
@@ -123,30 +123,3 @@ def test_ac_kernel_refuses_what_it_does_not_run():
     learner.actor_optimizer.param_groups[0]["gamma"] = 0.5
     with pytest.raises(NotApplicable, match=r"actor's and the critic's gamma equal"):
         FusedACCrawler(env, learner)
-
-
-@pytest.mark.parametrize("observation", ["continuous"])
-def test_an_ac_run_takes_the_kernel_and_resumes_from_a_checkpoint_bit_for_bit(tmp_path, observation):
-    common = dict(learner="ac", observation=observation, trials=4, steps=600, log_interval=100, curve_bin=100,
-                  summary_window=100, progress=False, hist_interval=0)
-    full = run(Config.from_flat(**common, logdir=str(tmp_path / "full"), run_name="a"))
-    assert full.runner.path == "fused"
-
-    def stop_at_300(runner, rec):
-        if runner.step == 300:
-            raise KeyboardInterrupt
-
-    with pytest.raises(RunInterrupted) as info:
-        run(Config.from_flat(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_300)
-    assert info.value.step == 300 and info.value.checkpoint.is_file()
-    resumed = run(Config.from_flat(**common, logdir=str(tmp_path / "part"), resume=str(info.value.checkpoint)))
-    assert resumed.runner.path == "fused"
-    assert torch.equal(full.curve, resumed.curve)
-    a, b = full.runner.learner, resumed.runner.learner
-    pa, pb = a.parameters_per_trial(), b.parameters_per_trial()
-    assert pa.keys() == pb.keys() and all(torch.equal(pa[k], pb[k]) for k in pa)
-    for opt_a, opt_b, p_a, p_b in ((a.actor_optimizer, b.actor_optimizer, a.policy.weight, b.policy.weight),
-                                   (a.critic_optimizer, b.critic_optimizer, a.critic.weight, b.critic.weight)):
-        assert torch.equal(opt_a.state[p_a]["trace"], opt_b.state[p_b]["trace"])
-    assert torch.equal(full.runner.env.body_x, resumed.runner.env.body_x)
-    assert full.final_mean == resumed.final_mean

@@ -133,22 +133,32 @@ def test_per_agent_settings_row_k_equals_a_run_with_that_setting_alone():
     assert not torch.allclose(together["critic.weight"][0], together["critic.weight"][1])
 
 
-def test_a_resumed_run_equals_the_uninterrupted_one(tmp_path):
-    common = dict(learner="ac", observation=2, trials=2, steps=400, log_interval=100, curve_bin=100,
-                  summary_window=100, progress=False, hist_interval=0)
+@pytest.mark.parametrize("observation, trials, steps, cut", [(2, 2, 400, 200), ("continuous", 4, 600, 300)])
+def test_a_resumed_run_equals_the_uninterrupted_one(tmp_path, observation, trials, steps, cut):
+    """Both runs take ac's C kernel on the crawler; the resumed one ends with the same curve, weights,
+    traces, body positions and final level, from a checkpoint cut at step ``cut``."""
+    common = dict(learner="ac", observation=observation, trials=trials, steps=steps, log_interval=100,
+                  curve_bin=100, summary_window=100, progress=False, hist_interval=0)
     full = run(Config.from_flat(**common, logdir=str(tmp_path / "full"), run_name="a"))
+    assert full.runner.path == "fused"
 
-    def stop_at_300(runner, rec):
-        if runner.step == 200:
+    def stop_at_cut(runner, rec):
+        if runner.step == cut:
             raise KeyboardInterrupt
 
     with pytest.raises(RunInterrupted) as info:
-        run(Config.from_flat(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_300)
-    assert info.value.step == 200 and info.value.checkpoint.is_file()
+        run(Config.from_flat(**common, logdir=str(tmp_path / "part"), run_name="b"), on_interval=stop_at_cut)
+    assert info.value.step == cut and info.value.checkpoint.is_file()
     resumed = run(Config.from_flat(**common, logdir=str(tmp_path / "part"), resume=str(info.value.checkpoint)))
+    assert resumed.runner.path == "fused"
     assert torch.equal(full.curve, resumed.curve)
-    a, b = full.runner.learner.parameters_per_trial(), resumed.runner.learner.parameters_per_trial()
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    a, b = full.runner.learner, resumed.runner.learner
+    pa, pb = a.parameters_per_trial(), b.parameters_per_trial()
+    assert pa.keys() == pb.keys() and all(torch.equal(pa[k], pb[k]) for k in pa)
+    for opt_a, opt_b, p_a, p_b in ((a.actor_optimizer, b.actor_optimizer, a.policy.weight, b.policy.weight),
+                                   (a.critic_optimizer, b.critic_optimizer, a.critic.weight, b.critic.weight)):
+        assert torch.equal(opt_a.state[p_a]["trace"], opt_b.state[p_b]["trace"])
+    assert torch.equal(full.runner.env.body_x, resumed.runner.env.body_x)
     assert full.final_mean == resumed.final_mean
 
 
