@@ -313,8 +313,7 @@ class SGAOptimizer(Optimizer):
                                      gamma=merged["gamma"], baseline=merged["baseline"],
                                      check_weights=merged["check_weights"], name=f"group {gi}")
                 if why is not None:
-                    raise ValueError(f"Invalid fused value: True, but {why}; pass fused=None to take the fused step "
-                                     "only where it applies")
+                    raise _fused_refused(why)
         super().add_param_group(param_group)
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -422,9 +421,9 @@ class SGAOptimizer(Optimizer):
             foreach, constants, fused = self._check_group(gi, group, reward, compiling)
             if fused is not None and guard:  # the guard commits every group or none: all on the torch path
                 if group["fused"]:
-                    raise ValueError(f"Invalid fused value: True in group {gi}, but another group has check_weights=True "
-                                     "(the divergence guard forms every group's new weights in copies, which the fused "
-                                     "step does not); pass fused=None to take the fused step only where it applies")
+                    raise _fused_refused(f"group {gi} shares a step with a group that has check_weights=True (the "
+                                         "divergence guard forms every group's new weights in copies, which the "
+                                         "fused step does not)")
                 fused = None
             if fused is not None and group["fused"] is None and fused.largest >= _fused.GRAIN \
                     and torch.get_num_threads() > _fused.MAX_THREADS:
@@ -439,8 +438,7 @@ class SGAOptimizer(Optimizer):
                 why = fused.gather(params, grads, states)
                 if why is not None:
                     if group["fused"]:
-                        raise ValueError(f"Invalid fused value: True, but in group {gi} {why}; pass fused=None to "
-                                         "take the fused step only where it applies")
+                        raise _fused_refused(f"in group {gi} {why}")
                     fused = None
             plans.append((group, params, grads, states, foreach, constants, fused))
         ok = None
@@ -565,8 +563,7 @@ class SGAOptimizer(Optimizer):
             return _fused.GroupPlan(params, params[0].dtype, gamma=group["gamma"], lr=group["lr"],
                                     flush=group["flush_subnormals"])
         if group["fused"]:
-            raise ValueError(f"Invalid fused value: True, but {why}; pass fused=None to take the fused step only "
-                             "where it applies")
+            raise _fused_refused(why)
         return None
 
 
@@ -699,14 +696,19 @@ def _step_tensors(params: list[Tensor], grads: list[Tensor | None], traces: list
         ascend_along_(ps, ts, factor, lr, foreach=foreach, scratch=buffer)
 
 
+def _fused_refused(why: str) -> ValueError:
+    """The error of ``fused=True`` where the fused step cannot apply, ``why`` saying what does not fit."""
+    return ValueError(f"Invalid fused value: True, but {why}; pass fused=None to take the fused step only where it "
+                      "applies")
+
+
 def _fused_takes(reward: Reward, gi: int, fused: bool | None) -> bool:
     """Whether the fused step takes ``reward`` (a number, or a 0-d CPU tensor); ``fused=True`` raises where not."""
     if not isinstance(reward, Tensor) or (reward.ndim == 0 and reward.device.type == "cpu"):
         return True
     if fused:
-        raise ValueError(f"Invalid fused value: True, but the reward is a {tuple(reward.shape)} tensor on "
-                         f"{reward.device} (the fused step of group {gi} takes a number or a 0-d CPU tensor); pass "
-                         "fused=None to take the fused step only where it applies")
+        raise _fused_refused(f"the reward is a {tuple(reward.shape)} tensor on {reward.device} (the fused step of "
+                             f"group {gi} takes a number or a 0-d CPU tensor)")
     return False
 
 

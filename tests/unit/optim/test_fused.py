@@ -487,7 +487,7 @@ def test_a_guard_in_another_group_keeps_every_group_off_the_fused_step(fused_her
                            {"params": [nn.Parameter(torch.ones(3))], "check_weights": True}], lr=0.1)
     for p in strict.param_groups[0]["params"] + strict.param_groups[1]["params"]:
         p.grad = torch.ones(3)
-    with pytest.raises(ValueError, match=r"Invalid fused value: True in group 0, but another group has check_weights"):
+    with pytest.raises(ValueError, match=r"Invalid fused value: True, but group 0 shares a step with a group that has check_weights=True"):
         strict.step(reward=1.0)
 
 
