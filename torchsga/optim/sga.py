@@ -7,7 +7,7 @@ import math
 import operator
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from itertools import chain
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -267,8 +267,7 @@ class SGAOptimizer(Optimizer):
     def _init_runtime(self) -> None:
         """What the optimizer keeps between steps that is not state: the groups' checked settings
         (cache keys) and the flags of refused steps (a pending error, see :meth:`check_nonfinite`)."""
-        # group index -> (settings key, reward key, foreach, constants, the fused plan or None)
-        self._checked: dict[int, tuple[Any, Any, bool, Any, Any]] = {}
+        self._checked: dict[int, _Checked] = {}  # group index -> its last check
         self._ok: dict[tuple[str, torch.device], Tensor] = {}  # ("reward" | "weights", device) -> 0-d bool
         self._unread = 0  # steps whose flags were updated on the device and not read since
         self._scratch: dict[Any, Tensor] = {}  # (device, dtype) -> a flat buffer the directions are formed in
@@ -506,18 +505,18 @@ class SGAOptimizer(Optimizer):
         reward_key = (reward.shape, reward.device) if isinstance(reward, Tensor) else None
         cached = self._checked.get(gi)
         values = None if compiling else _SETTINGS(group)  # (itemgetter: not traced by dynamo)
-        if (values is not None and cached is not None and cached[5] is not None and cached[1] == reward_key
-                and all(map(operator.is_, values, cached[5])) and len(params) == cached[7]
-                and (not params or params[0].device == cached[8])
-                and all(v._version == version for v, version in cached[6])):
-            return cached[2], cached[3], cached[4]
+        if (values is not None and cached is not None and cached.values is not None and cached.reward_key == reward_key
+                and all(map(operator.is_, values, cached.values)) and len(params) == cached.n_params
+                and (not params or params[0].device == cached.device)
+                and all(v._version == version for v, version in cached.versions)):
+            return cached.foreach, cached.constants, cached.fits
         key = [_setting_key(group[k], compiling) for k in _HYPERPARAMETERS]
         key.append(len(params))
         key.append(params[0].device if params else None)
-        if cached is not None and cached[0] == key and cached[1] == reward_key:
-            self._checked[gi] = (*cached[:5], values, _versions(values), *cached[7:])
-            return cached[2], cached[3], cached[4]
-        if cached is None or cached[0] != key:
+        if cached is not None and cached.key == key and cached.reward_key == reward_key:
+            self._checked[gi] = cached._replace(values=values, versions=_versions(values))
+            return cached.foreach, cached.constants, cached.fits
+        if cached is None or cached.key != key:
             if compiling:  # numbers only: tensors were checked entry by entry when they were set
                 _check_hyperparameters(**{k: group[k] for k in _HYPERPARAMETERS if not isinstance(group[k], Tensor)})
             else:
@@ -541,10 +540,10 @@ class SGAOptimizer(Optimizer):
             foreach = _default_to_fused_or_foreach(params, differentiable=False, use_fused=False)[1]
         constants = None if compiling else _group_constants(group, params)
         # the plan of these settings (kept while only the reward's shape changes), then its fit to this reward
-        plan = cached[9] if cached is not None and cached[0] == key else self._fused_plan(gi, group, compiling)
+        plan = cached.plan if cached is not None and cached.key == key else self._fused_plan(gi, group, compiling)
         fits = plan if plan is None or _fused_takes(reward, gi, group["fused"]) else None
-        self._checked[gi] = (key, reward_key, foreach, constants, fits, values, _versions(values), len(params),
-                             params[0].device if params else None, plan)
+        self._checked[gi] = _Checked(key, reward_key, foreach, constants, fits, values, _versions(values), len(params),
+                                     params[0].device if params else None, plan)
         return foreach, constants, fits
 
     def _fused_plan(self, gi: int, group: dict[str, Any], compiling: bool) -> _fused.GroupPlan | None:
@@ -694,6 +693,25 @@ def _step_tensors(params: list[Tensor], grads: list[Tensor | None], traces: list
                 if buffer is None or buffer.numel() < n:
                     buffer = scratch[(p.device, p.dtype)] = torch.empty(n, dtype=p.dtype, device=p.device)
         ascend_along_(ps, ts, factor, lr, foreach=foreach, scratch=buffer)
+
+
+class _Checked(NamedTuple):
+    """A group's last check (:meth:`SGAOptimizer._check_group`): the key of its settings and of the
+    reward's shape and device; what the step runs (foreach, the constant operands, the fused plan
+    that fits this reward or None); the settings objects checked and their tensors' version counters
+    (a step with the very same objects skips building the key); the parameter count and device; the
+    fused plan of these settings, kept while only the reward changes."""
+
+    key: list[Any]
+    reward_key: Any
+    foreach: bool
+    constants: Any
+    fits: _fused.GroupPlan | None
+    values: tuple[Any, ...] | None
+    versions: Any
+    n_params: int
+    device: torch.device | None
+    plan: _fused.GroupPlan | None
 
 
 def _fused_refused(why: str) -> ValueError:
